@@ -1,0 +1,237 @@
+"""A simulated soft body: everything about a mesh that does not change while it moves.
+
+:func:`make_body` turns a host :class:`~tripod.fem.mesh.Mesh` into a :class:`Body` pytree of
+constant device arrays (shape-function gradients, volumes, mass fractions, fixed-node mask, cable
+embedding, shared stiffness operators, the preconditioner) plus static metadata (names, counts,
+:class:`~tripod.fem.types.SimConfig`). Differentiable physical parameters live apart, in
+:class:`~tripod.fem.types.Params`.
+
+Shared operators. The rest stiffness is linear in the Lamé parameters,
+``K0 = λ K_λ + μ K_μ`` with two constant sparse matrices (3N × 3N, node-major dofs), so a
+per-copy (λ, μ) costs nothing extra. The dense preconditioner is the exact inverse of the rest
+system matrix ``A0 = (1 + hα) M + h (h + β) K0`` at the *nominal* parameters given to
+:func:`make_body`, rows and columns of fixed nodes replaced by the identity. Because node masses
+are scalars, ``R A0 Rᵀ`` with per-node rotations R has inverse ``R A0⁻¹ Rᵀ``: exact for the warped
+tangent at nominal parameters, and a close preconditioner otherwise.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse as sp
+from flax import struct
+from jax.experimental import sparse as jsparse
+
+from tripod.fem import cables as cab
+from tripod.fem import elements as el
+from tripod.fem.mesh import Mesh
+from tripod.fem.types import Params, SimConfig
+
+
+@struct.dataclass
+class Body:
+    """Constant data of one simulated body (shared by every copy).
+
+    Attributes:
+      rest_x: (N, 3) rest node positions (mm).
+      tets: (E, 4) int32 connectivity.
+      grad_n: (E, 4, 3) shape-function gradients (1/mm).
+      vol: (E,) rest volumes (mm³).
+      dm_inv: (E, 3, 3) inverse rest edge matrices (1/mm).
+      rest_frame: (3, 3, E) rest Gram–Schmidt frames (rows first).
+      mass_w: (N,) fraction of the total mass carried by each node (sums to 1).
+      free: (N,) 1.0 for free nodes, 0.0 for fixed ones.
+      k_lam, k_mu: (3N, 3N) sparse BCSR rest-stiffness parts (mm), component-major dofs.
+      precond: (3N, 3N) dense inverse of the nominal rest matrix (1/kg), or (3, 3, N) block
+        inverses.
+      cable_nodes: (C, P, 4) int32; cable_w: (C, P, 4); cable_seg: (C, P−1); cable_rest: (C,)
+        rest lengths (mm).
+      config: static :class:`SimConfig`.
+      node_set_names, cable_names: static names; node_sets: static dict name → tuple(indices).
+      dense_precond: static, whether ``precond`` is dense.
+    """
+
+    rest_x: jnp.ndarray
+    tets: jnp.ndarray
+    grad_n: jnp.ndarray
+    vol: jnp.ndarray
+    dm_inv: jnp.ndarray
+    rest_frame: jnp.ndarray
+    mass_w: jnp.ndarray
+    free: jnp.ndarray
+    k_lam: jsparse.BCSR
+    k_mu: jsparse.BCSR
+    precond: jnp.ndarray
+    cable_nodes: jnp.ndarray
+    cable_w: jnp.ndarray
+    cable_seg: jnp.ndarray
+    cable_rest: jnp.ndarray
+    config: SimConfig = struct.field(pytree_node=False)
+    cable_names: tuple = struct.field(pytree_node=False, default=())
+    node_sets: dict = struct.field(pytree_node=False, default_factory=dict)
+    dense_precond: bool = struct.field(pytree_node=False, default=True)
+    name: str = struct.field(pytree_node=False, default="body")
+
+    @property
+    def n_nodes(self) -> int:
+        return int(self.rest_x.shape[0])
+
+    @property
+    def n_tets(self) -> int:
+        return int(self.tets.shape[0])
+
+    @property
+    def n_cables(self) -> int:
+        return len(self.cable_names)
+
+    def node_set(self, name: str) -> np.ndarray:
+        """Indices of a named node set (host array); clear error for unknown names."""
+        try:
+            return np.asarray(self.node_sets[name], dtype=np.int32)
+        except KeyError:
+            raise KeyError(f"unknown node set {name!r}; this body has {sorted(self.node_sets)}"
+                           ) from None
+
+    def cable_index(self, name: str) -> int:
+        try:
+            return self.cable_names.index(name)
+        except ValueError:
+            raise KeyError(f"unknown cable {name!r}; this body has {list(self.cable_names)}"
+                           ) from None
+
+
+def stiffness_parts(nodes: np.ndarray, tets: np.ndarray, grad_n: np.ndarray, vol: np.ndarray):
+    """Assemble ``K_λ`` and ``K_μ`` (scipy CSR, 3N × 3N) with ``K0 = λ K_λ + μ K_μ``.
+
+    Dofs are component-major (dof ``c·N + n``), matching the (3, N, B) node-field layout.
+
+    ``K_λ[ia, jb] = V ∂_a N_i ∂_b N_j``; ``K_μ[ia, jb] = V (δ_ab ∇N_i·∇N_j + ∂_b N_i ∂_a N_j)``.
+    """
+    n = len(nodes)
+    g = grad_n  # (E, 4, 3)
+    kl = np.einsum("e,eia,ejb->eiajb", vol, g, g)
+    dot = np.einsum("eik,ejk->eij", g, g)
+    km = np.einsum("e,eij,ab->eiajb", vol, dot, np.eye(3)) + np.einsum(
+        "e,eib,eja->eiajb", vol, g, g)
+    dof = (tets[:, :, None] + n * np.arange(3)[None, None, :]).reshape(len(tets), 12)
+    rows = np.repeat(dof[:, :, None], 12, axis=2).ravel()
+    cols = np.repeat(dof[:, None, :], 12, axis=1).ravel()
+    shape = (3 * n, 3 * n)
+    kl = sp.coo_matrix((kl.reshape(len(tets), 12, 12).ravel(), (rows, cols)), shape).tocsr()
+    km = sp.coo_matrix((km.reshape(len(tets), 12, 12).ravel(), (rows, cols)), shape).tocsr()
+    return kl, km
+
+
+def _resolve_fixed(mesh: Mesh, fixed) -> np.ndarray:
+    if fixed is None:
+        return np.zeros(0, dtype=np.int64)
+    if isinstance(fixed, str):
+        return mesh.node_set(fixed)
+    if isinstance(fixed, dict):  # {"box": (lo, hi)}
+        if set(fixed) != {"box"}:
+            raise ValueError(f"fixed must be a node-set name, list of names, index array or "
+                             f"{{'box': (lo, hi)}}, got keys {sorted(fixed)}")
+        idx = mesh.nodes_in_box(*fixed["box"])
+        if idx.size == 0:
+            raise ValueError(f"fixed box {fixed['box']} contains no nodes")
+        return idx
+    if isinstance(fixed, Sequence) and fixed and all(isinstance(f, str) for f in fixed):
+        return np.unique(np.concatenate([mesh.node_set(f) for f in fixed]))
+    idx = np.unique(np.asarray(fixed, dtype=np.int64))
+    if idx.size and (idx.min() < 0 or idx.max() >= mesh.n_nodes):
+        raise ValueError(f"fixed node indices must lie in 0..{mesh.n_nodes - 1}")
+    return idx
+
+
+def make_body(mesh: Mesh, *, fixed=None, cables: Sequence[str] | None = None,
+              config: SimConfig | None = None, params: Params | None = None,
+              dtype=None) -> Body:
+    """Build a :class:`Body` from a mesh.
+
+    Args:
+      mesh: validated mesh (see :mod:`tripod.fem.mesh`).
+      fixed: nodes held at rest (Dirichlet): a node-set name, a list of names, an index array,
+        or ``{"box": (lo, hi)}`` (mm).
+      cables: names of ``mesh.cables`` to simulate, in action order (default: all, sorted).
+      config: static solver configuration (default :class:`SimConfig`).
+      params: nominal parameters for the preconditioner (default: the study's).
+      dtype: float dtype (default: JAX's default, float64 with x64 enabled).
+    """
+    config = config or SimConfig()
+    params = (params or Params.create()).validate()
+    dtype = dtype or jnp.zeros(()).dtype
+    nodes, tets = mesh.nodes, mesh.tets.astype(np.int64)
+    n = mesh.n_nodes
+    grad_n, vol, dm_inv = el.shape_gradients(nodes, tets)
+    x = nodes[tets]
+    frame = _gs_frame_np(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0])
+    if config.mass_mode == "uniform":
+        mass_w = np.full(n, 1.0 / n)
+    else:
+        mass_w = np.zeros(n)
+        np.add.at(mass_w, tets.ravel(), np.repeat(vol / 4.0, 4))
+        mass_w /= mass_w.sum()
+    fixed_idx = _resolve_fixed(mesh, fixed)
+    free = np.ones(n)
+    free[fixed_idx] = 0.0
+    names = tuple(sorted(mesh.cables) if cables is None else cables)
+    for c in names:
+        if c not in mesh.cables:
+            raise KeyError(f"unknown cable {c!r}; this mesh has {sorted(mesh.cables)}")
+    packed = cab.pack_cables(nodes, tets, {c: mesh.cables[c] for c in names})
+    kl, km = stiffness_parts(nodes, tets, grad_n, vol)
+
+    # Nominal rest system matrix and its (dense or block) inverse.
+    lam, mu = el.lame(float(params.E), float(params.nu))
+    h, alpha, beta = config.dt, float(params.alpha), float(params.beta)
+    m_node = np.tile(mass_w * float(params.mass), 3)
+    free_dof = np.tile(free, 3)
+    k0 = (lam * kl + mu * km).tocsr()
+    use_dense = config.preconditioner == "dense" or (
+        config.preconditioner == "auto" and 3 * n <= config.dense_max_dofs)
+    if use_dense:
+        a0 = h * (h + beta) * k0.toarray()
+        a0[np.diag_indices(3 * n)] += (1 + h * alpha) * m_node
+        a0 = a0 * free_dof[:, None] * free_dof[None, :]
+        a0[np.diag_indices(3 * n)] += 1.0 - free_dof
+        precond = np.linalg.inv(a0)
+        precond = 0.5 * (precond + precond.T)
+    else:
+        diag_blocks = np.zeros((n, 3, 3))
+        k0c = k0.tocoo()
+        same = (k0c.row % n) == (k0c.col % n)
+        np.add.at(diag_blocks, (k0c.row[same] % n, k0c.row[same] // n, k0c.col[same] // n),
+                  k0c.data[same])
+        a0 = h * (h + beta) * diag_blocks + (1 + h * alpha) * (mass_w * float(params.mass)
+                                                              )[:, None, None] * np.eye(3)
+        a0 = np.where(free[:, None, None] > 0, a0, np.eye(3))
+        precond = np.linalg.inv(a0).transpose(1, 2, 0)  # (3, 3, N)
+
+    def arr(a):
+        return jnp.asarray(a, dtype=dtype)
+
+    def bcsr(m):
+        m = m.astype(np.dtype(dtype)).tocsr()
+        m.sort_indices()
+        return jsparse.BCSR.from_scipy_sparse(m)
+
+    node_sets = {k: tuple(int(i) for i in v) for k, v in mesh.node_sets.items()}
+    return Body(
+        rest_x=arr(nodes), tets=jnp.asarray(tets, jnp.int32), grad_n=arr(grad_n), vol=arr(vol),
+        dm_inv=arr(dm_inv), rest_frame=arr(frame.transpose(1, 2, 0)), mass_w=arr(mass_w), free=arr(free),
+        k_lam=bcsr(kl), k_mu=bcsr(km), precond=arr(precond),
+        cable_nodes=jnp.asarray(packed["nodes"], jnp.int32), cable_w=arr(packed["weights"]),
+        cable_seg=arr(packed["seg_mask"]), cable_rest=arr(packed["rest_length"]),
+        config=config, cable_names=names, node_sets=node_sets, dense_precond=use_dense,
+        name=mesh.name)
+
+
+def _gs_frame_np(e1, e2):
+    ex = e1 / np.linalg.norm(e1, axis=1, keepdims=True)
+    ez = np.cross(ex, e2)
+    ez /= np.linalg.norm(ez, axis=1, keepdims=True)
+    ey = np.cross(ez, ex)
+    return np.stack([ex, ey, ez], axis=1)

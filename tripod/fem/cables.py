@@ -1,0 +1,119 @@
+"""Cables: polylines embedded in the mesh, their lengths and length Jacobians.
+
+Each cable point is attached to one tetrahedron with barycentric weights: the containing one, or
+(for points on or just outside the surface) the nearest one with extrapolated weights, as SOFA's
+barycentric mapping does. The cable length is the sum of its segment lengths,
+``L = Σ_k |p_{k+1} − p_k|``, so a tension T acts at every point along the unit tangents
+(eyelet forces at interior points, pulls at the two ends). Cables of different point counts are
+padded to a common count ``P`` with zero-length segments masked out.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def embed_points(nodes: np.ndarray, tets: np.ndarray, points: np.ndarray, tol: float = 1e-9):
+    """Barycentric embedding of points (host, NumPy).
+
+    Args:
+      nodes: (N, 3) mesh nodes (mm); tets: (E, 4) connectivity; points: (M, 3) points (mm).
+
+    Returns:
+      ``(tet_index (M,), node_index (M, 4), weights (M, 4), outside_distance (M,))``: the
+      element whose smallest barycentric coordinate is largest (the containing one when there is
+      one); the outside distance (mm) is 0 inside, else the distance from the point to that
+      element (weights then extrapolate, as SOFA's barycentric mapping does).
+    """
+    x = nodes[tets]  # (E, 4, 3)
+    t_mat = np.stack([x[:, 1] - x[:, 0], x[:, 2] - x[:, 0], x[:, 3] - x[:, 0]], axis=2)
+    t_inv = np.linalg.inv(t_mat)
+    rel = points[:, None, :] - x[None, :, 0, :]  # (M, E, 3)
+    lam123 = np.einsum("eij,mej->mei", t_inv, rel)
+    lam = np.concatenate([1.0 - lam123.sum(-1, keepdims=True), lam123], axis=-1)  # (M, E, 4)
+    worst = lam.min(axis=-1)  # ≥ 0 inside
+    best = worst.argmax(axis=1)
+    w = lam[np.arange(len(points)), best]
+    # distance outside: reconstruct point from clipped weights
+    wc = np.clip(w, 0, None)
+    wc = wc / wc.sum(axis=1, keepdims=True)
+    proj = np.einsum("mi,mij->mj", wc, x[best])
+    dist = np.where(worst[np.arange(len(points)), best] >= -tol, 0.0,
+                    np.linalg.norm(proj - points, axis=1))
+    return best, tets[best], w, dist
+
+
+def polyline_length(pts: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+
+
+def pack_cables(nodes, tets, cables: dict[str, np.ndarray], max_outside: float = 5.0):
+    """Embed named polylines and pad them to one point count.
+
+    Returns:
+      dict with ``nodes`` (C, P, 4) int32, ``weights`` (C, P, 4), ``seg_mask`` (C, P−1) and
+      ``rest_length`` (C,) (mm), plus ``names`` (tuple) and ``outside`` (C, P) distances.
+
+    Raises:
+      ValueError: a point lies more than ``max_outside`` mm outside the mesh.
+    """
+    names = tuple(cables)
+    if not names:
+        return dict(names=(), nodes=np.zeros((0, 2, 4), np.int32), weights=np.zeros((0, 2, 4)),
+                    seg_mask=np.zeros((0, 1)), rest_length=np.zeros((0,)),
+                    outside=np.zeros((0, 2)))
+    p_max = max(len(v) for v in cables.values())
+    c = len(names)
+    nid = np.zeros((c, p_max, 4), np.int32)
+    wts = np.zeros((c, p_max, 4))
+    seg = np.zeros((c, p_max - 1))
+    rest = np.zeros(c)
+    out = np.zeros((c, p_max))
+    for k, name in enumerate(names):
+        pts = np.asarray(cables[name], dtype=np.float64)
+        _, nn, w, d = embed_points(nodes, tets, pts)
+        if np.any(d > max_outside):
+            raise ValueError(f"cable {name!r}: point(s) {np.flatnonzero(d > max_outside).tolist()} "
+                             f"lie up to {d.max():.1f} mm outside the mesh")
+        n = len(pts)
+        nid[k, :n], wts[k, :n], out[k, :n] = nn, w, d
+        # pad by repeating the last point: zero-length segments, masked
+        nid[k, n:], wts[k, n:] = nn[-1], w[-1]
+        seg[k, : n - 1] = 1.0
+        rest[k] = polyline_length(np.einsum("pi,pij->pj", w, nodes[nn]))
+    return dict(names=names, nodes=nid, weights=wts, seg_mask=seg, rest_length=rest, outside=out)
+
+
+def cable_points(x, cnodes, cweights):
+    """Current cable points: x (3, N, B) → (3, C, P, B)."""
+    return jnp.sum(x[:, cnodes] * cweights[None, :, :, :, None], axis=3)
+
+
+def lengths_and_tangents(x, cnodes, cweights, seg_mask):
+    """Cable lengths (C, B) and point gradients ∂L/∂p (3, C, P, B) at x (3, N, B)."""
+    p = cable_points(x, cnodes, cweights)
+    d = p[:, :, 1:] - p[:, :, :-1]  # (3, C, P-1, B)
+    sq = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+    ok = sq > 0
+    n = jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+    t = jnp.where(ok, d / jnp.where(ok, n, 1.0), 0.0) * seg_mask[None, :, :, None]
+    length = jnp.sum(n * seg_mask[:, :, None], axis=1)
+    zero = jnp.zeros_like(t[:, :, :1])
+    grad = jnp.concatenate([zero, t], axis=2) - jnp.concatenate([t, zero], axis=2)
+    return length, grad
+
+
+def jac_apply(grad, cnodes, cweights, v):
+    """J v: (3, C, P, B) point gradients, v (3, N, B) → (C, B)."""
+    return jnp.sum(grad * cable_points(v, cnodes, cweights), axis=(0, 2))
+
+
+def jac_transpose_apply(grad, cnodes, cweights, mu, n_nodes: int):
+    """Jᵀ μ: μ (C, B) → node vectors (3, N, B)."""
+    pf = grad * mu[None, :, None, :]  # (3, C, P, B)
+    nf = pf[:, :, :, None, :] * cweights[None, :, :, :, None]  # (3, C, P, 4, B)
+    flat = nf.reshape(3, -1, nf.shape[-1])
+    ids = cnodes.reshape(-1)
+    return jax.vmap(lambda f: jax.ops.segment_sum(f, ids, num_segments=n_nodes))(flat)

@@ -1,0 +1,223 @@
+"""Linear tetrahedra: shape-function gradients, rotations, corotational and neo-Hookean forces.
+
+Layout. The hot kernels work on a whole batch of copies at once, *component axes first and the
+copy axis last*: node fields are ``(3, N, B)``, element matrices ``(3, 3, E, B)``. Gathering an
+element's nodes copies contiguous rows of ``B`` numbers, and every 3×3 product is unrolled into
+sums of products of ``(E, B)`` planes that XLA fuses into tight vector loops. (Measured on the
+2-core CI CPU: broadcast-multiply-reduce 3×3 products ran 40× slower, ``einsum`` over (e, b) batch
+dimensions 1.6× slower.) Per-copy material parameters are ``(B,)`` vectors broadcast along the
+last axis.
+
+Corotational element (SOFA ``TetrahedronFEMForceField``, method ``"large"``). For element ``e`` with
+rest positions ``X`` and current positions ``x`` the force on its nodes is::
+
+    f_e = −Q K0_e (Qᵀ x − X)          tangent  K_e = −Q K0_e Qᵀ  (no dQ/dx term, as SOFA)
+
+with ``K0_e`` the linear-elastic rest stiffness and ``Q`` the element rotation. We never form
+``K0_e``: with shape gradients ``∇N_i`` (rest frame) ``K0_e p = V Σ_j σ(ε) ∇N``, where
+``ε = sym(Σ_i p_i ⊗ ∇N_i)`` and ``σ = λ tr(ε) I + 2μ ε``. So one element product costs two
+4×3×3 gradient contractions and two 3×3 rotations (≈130 multiply-adds) instead of a 12×12 matrix.
+
+Rotation extraction (``rotation=`` option):
+  * ``"large"`` (default, SOFA's): the Gram–Schmidt frame of edges (x1−x0, x2−x0):
+    ``ê_x = (x1−x0)/|·|, ê_z = ê_x × (x2−x0)/|·|, ê_y = ê_z × ê_x``; ``Q = R_curᵀ R_rest`` with the
+    frames as rows. Exact for rigid motions, node-order dependent under shear (as in SOFA).
+  * ``"polar"``: the rotation factor of the polar decomposition of ``F`` by 8 scaled Newton
+    iterations ``X ← ½(ζX + ζ⁻¹X⁻ᵀ)``; order independent, defined while ``det F > 0``.
+
+Hyperelastic option: stable neo-Hookean (Smith et al. 2018, without the log term),
+``Ψ(F) = μ/2 (I_C − 3) − μ (J − 1) + (λ + μ)/2 (J − 1)²`` whose linearisation at rest equals
+linear elasticity with the same (λ, μ); forces and stiffness products by automatic
+differentiation of the element energy.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def lame(E, nu):
+    """Lamé parameters (λ, μ) from Young's modulus ``E`` (kPa ≡ kg/(mm·s²)) and Poisson ``nu``."""
+    lam = E * nu / ((1.0 + nu) * (1.0 - 2.0 * nu))
+    mu = E / (2.0 * (1.0 + nu))
+    return lam, mu
+
+
+def shape_gradients(nodes: np.ndarray, tets: np.ndarray):
+    """Rest-state element data (host, float64).
+
+    Returns:
+      grad_n: (E, 4, 3) gradients of the four linear shape functions (1/mm), rest frame.
+      vol: (E,) rest volumes (mm³).
+      dm_inv: (E, 3, 3) inverse of the rest edge matrix ``[X1−X0, X2−X0, X3−X0]`` (columns).
+    """
+    x = nodes[tets]
+    dm = np.stack([x[:, 1] - x[:, 0], x[:, 2] - x[:, 0], x[:, 3] - x[:, 0]], axis=2)
+    vol = np.linalg.det(dm) / 6.0
+    dm_inv = np.linalg.inv(dm)
+    g123 = dm_inv  # rows k of dm_inv are ∇N_{k+1}
+    g0 = -g123.sum(axis=1, keepdims=True)
+    grad_n = np.concatenate([g0, g123], axis=1)
+    return grad_n, vol, dm_inv
+
+
+def _cross(a, b):
+    """Cross product of (3, ...) component-leading vectors."""
+    return jnp.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                      a[0] * b[1] - a[1] * b[0]])
+
+
+def _normalize(a):
+    return a * jax.lax.rsqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+
+
+def gram_schmidt_frame(e1, e2):
+    """Rows of the orthonormal frame of edges e1, e2: (3, ...) → (3 rows, 3 comps, ...)."""
+    ex = _normalize(e1)
+    ez = _normalize(_cross(ex, e2))
+    ey = _cross(ez, ex)
+    return jnp.stack([ex, ey, ez])
+
+
+def mm(a, b):
+    """3×3 products ``a @ b`` of component-leading (3, 3, ...) fields, unrolled (fuses)."""
+    return jnp.stack([jnp.stack([a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
+                                 for j in range(3)]) for i in range(3)])
+
+
+def mtm(a, b):
+    """``aᵀ @ b`` of (3, 3, ...) fields, unrolled."""
+    return jnp.stack([jnp.stack([a[0, i] * b[0, j] + a[1, i] * b[1, j] + a[2, i] * b[2, j]
+                                 for j in range(3)]) for i in range(3)])
+
+
+def matvec(a, v):
+    """``a @ v`` for (3, 3, ...) matrices and (3, ...) vectors."""
+    return jnp.stack([a[i, 0] * v[0] + a[i, 1] * v[1] + a[i, 2] * v[2] for i in range(3)])
+
+
+def tmatvec(a, v):
+    """``aᵀ @ v`` for (3, 3, ...) matrices and (3, ...) vectors."""
+    return jnp.stack([a[0, i] * v[0] + a[1, i] * v[1] + a[2, i] * v[2] for i in range(3)])
+
+
+def gather_elements(x, tets):
+    """(3, N, B) node field → (3, E, 4, B) element nodes."""
+    return x[:, tets]
+
+
+def grad_field(xe, grad_n):
+    """Σ_i x_i ⊗ ∇N_i: (3, E, 4, B), (E, 4, 3) → (3, 3, E, B) (deformation gradient for x)."""
+    return jnp.einsum("ceib,eij->cjeb", xe, grad_n)
+
+
+def rotations(F, xe, rest_frame, method: str = "large"):
+    """Element rotations Q (3, 3, E, B) at the current configuration.
+
+    Args:
+      F: (3, 3, E, B) deformation gradients.
+      xe: (3, E, 4, B) current element node positions.
+      rest_frame: (3, 3, E) rest Gram–Schmidt frames (rows first).
+      method: ``"large"`` or ``"polar"`` (see module docstring).
+    """
+    if method == "large":
+        frame = gram_schmidt_frame(xe[:, :, 1] - xe[:, :, 0], xe[:, :, 2] - xe[:, :, 0])
+        return mtm(frame, rest_frame[..., None])
+    if method == "polar":
+        return polar_rotation(F)
+    raise ValueError(f"unknown rotation method {method!r}; use 'large' or 'polar'")
+
+
+def det3(a):
+    """Determinants of (3, 3, ...) fields."""
+    return (a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
+            - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
+            + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]))
+
+
+def _cofactor(a):
+    """Cofactor matrix (= det · a⁻ᵀ) of (3, 3, ...) fields."""
+    rows = []
+    for i in range(3):
+        i1, i2 = (i + 1) % 3, (i + 2) % 3
+        row = []
+        for j in range(3):
+            j1, j2 = (j + 1) % 3, (j + 2) % 3
+            row.append(a[i1, j1] * a[i2, j2] - a[i1, j2] * a[i2, j1])
+        rows.append(jnp.stack(row))
+    return jnp.stack(rows)
+
+
+def polar_rotation(F, iters: int = 8):
+    """Rotation factor of F = Q S by scaled Newton iterations (Higham); (3, 3, ...)."""
+
+    def body(_, X):
+        inv_t = _cofactor(X) / det3(X)
+        fro = jnp.sqrt(jnp.sum(X * X, axis=(0, 1)))
+        fro_inv = jnp.sqrt(jnp.sum(inv_t * inv_t, axis=(0, 1)))
+        zeta = jnp.sqrt(fro_inv / fro)
+        return 0.5 * (zeta * X + inv_t / zeta)
+
+    return jax.lax.fori_loop(0, iters, body, F)
+
+
+def corotational_stress_product(G, Q, lam, mu, vol, grad_n, subtract_identity: bool):
+    """Element nodal vectors of the corotational linear element for a gradient field.
+
+    Computes ``V Q σ(sym(Qᵀ G − δ I)) ∇Nᵀ`` per element: ``Q K0_e Qᵀ p`` when ``G`` is the
+    gradient of a direction field ``p`` (``subtract_identity=False``), and the elastic gradient
+    ``−f_e = Q K0_e (Qᵀ x − X)`` when ``G`` is the deformation gradient of ``x``
+    (``subtract_identity=True``).
+
+    Args:
+      G: (3, 3, E, B) gradient field.
+      Q: (3, 3, E, B) element rotations.
+      lam, mu: (B,) Lamé parameters (kPa).
+      vol: (E,) rest volumes (mm³).
+      grad_n: (E, 4, 3) shape-function gradients (1/mm).
+      subtract_identity: see above.
+
+    Returns:
+      (3, E, 4, B) nodal vectors (kg·mm/s²), to be summed into nodes.
+    """
+    L = [[Q[0, a] * G[0, j] + Q[1, a] * G[1, j] + Q[2, a] * G[2, j] for j in range(3)]
+         for a in range(3)]
+    if subtract_identity:
+        for a in range(3):
+            L[a][a] = L[a][a] - 1.0
+    tr = L[0][0] + L[1][1] + L[2][2]
+    sig = [[mu * (L[a][j] + L[j][a]) + (lam * tr if a == j else 0.0) for j in range(3)]
+           for a in range(3)]
+    sig = jax.lax.optimization_barrier(jnp.stack([jnp.stack(r) for r in sig]))
+    v = vol[:, None]
+    S = jnp.stack([jnp.stack([(Q[c, 0] * sig[0, j] + Q[c, 1] * sig[1, j] + Q[c, 2] * sig[2, j])
+                              * v for j in range(3)]) for c in range(3)])
+    return jnp.einsum("cjeb,eij->ceib", S, grad_n)
+
+
+def scatter_nodes(fe, tets, n_nodes: int):
+    """Sum (3, E, 4, B) element nodal vectors into (3, N, B) node vectors."""
+    flat = fe.reshape(fe.shape[0], -1, fe.shape[-1])
+    ids = tets.reshape(-1)
+    return jax.vmap(lambda f: jax.ops.segment_sum(f, ids, num_segments=n_nodes))(flat)
+
+
+def neo_hookean_energy_density(F, lam, mu):
+    """Stable neo-Hookean energy density (kPa = mJ/mm³·1e3...) for one F (3, 3).
+
+    ``Ψ = μ/2 (tr FᵀF − 3) − μ (J − 1) + (λ + μ)/2 (J − 1)²``; matches linear elasticity with
+    (λ, μ) to first order, finite for inverted elements.
+    """
+    J = jnp.linalg.det(F)
+    return 0.5 * mu * (jnp.sum(F * F) - 3.0) - mu * (J - 1.0) + 0.5 * (lam + mu) * (J - 1.0) ** 2
+
+
+def neo_hookean_energy(x, tets, dm_inv, vol, lam, mu):
+    """Total stable neo-Hookean strain energy (kg·mm²/s²) of one copy; x (N, 3), lam/mu scalars."""
+    xe = x[tets]
+    ds = jnp.stack([xe[:, 1] - xe[:, 0], xe[:, 2] - xe[:, 0], xe[:, 3] - xe[:, 0]], axis=2)
+    F = ds @ dm_inv
+    psi = jax.vmap(neo_hookean_energy_density, in_axes=(0, None, None))(F, lam, mu)
+    return jnp.sum(psi * vol)

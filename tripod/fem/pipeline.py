@@ -1,0 +1,473 @@
+"""Time stepping: ``init_state``, ``step``, ``step_batch``, ``rollout`` (pure, jittable).
+
+Implicit step (SOFA's ``EulerImplicitSolver``, Rayleigh damping α, β):
+
+    ((1 + hα) M + h (h + β) T) Δv = h [f(x_t) + f_ext − α M v_t − (h + β) T v_t] + Jᵀ μ
+    J Δv = (L_target − L(x_t)) / h − J v_t
+    v_{t+1} = v_t + Δv,   x_{t+1} = x_t + h v_{t+1}
+
+with T = −∂f/∂x the tangent stiffness (see ``SimConfig.tangent``), J = ∂L/∂x the cable-length
+Jacobian and μ the cable impulses (tension = −μ/h). This is ONE linear solve per step, as SOFA.
+``newton_iters > 1`` adds Newton corrections of nonlinear backward Euler: forces, rotations and
+cable Jacobians are re-evaluated at ``x_t + h v_k`` and the residual
+``M(v_k − v_t) − h[f + f_ext − αMv_k − βTv_k] − Jᵀμ`` is driven to zero.
+
+The saddle-point system is solved by *projected* preconditioned CG (Gould, Hribar & Nocedal
+2001): every iterate satisfies the linearised cable constraints exactly (to round-off), whatever
+the iteration count, and CG only reduces the elastic residual. Iteration counts are fixed, so the
+step jits and vmaps; gradients flow through the iterations (they are the exact derivatives of
+what is computed, which is what finite differences check).
+
+Cable modes: ``two_sided`` (SOFA's default displacement constraint, the cable can push),
+``pull_only`` (a tendon: cables whose solved tension comes out negative are released and the
+system re-solved, a two-pass active set), ``force`` (the command is the tension).
+
+Explicit option: symplectic Euler with ``substeps`` sub-steps; cables then are projected
+position constraints (one Gauss–Newton projection per sub-step, mass-weighted).
+
+Layout: internally every field is (3, N, B) with the copy axis last (see ``elements``); the
+public functions take and return per-copy ``(N, 3)`` states or batched ``(B, N, 3)`` ones.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tripod.fem import cables as cab
+from tripod.fem import elements as el
+from tripod.fem.body import Body
+from tripod.fem.types import Params, State
+
+_TINY = 1e-30
+
+
+class SimulationError(RuntimeError):
+    """A rollout produced non-finite values or inverted elements."""
+
+
+# ----------------------------------------------------------------------------- batch context
+
+
+def _batched_params(params: Params, batch: int, dtype):
+    """Per-copy parameter vectors: scalars are shared; leaves with a leading (B,) axis are not."""
+
+    def leaf(v, trailing):
+        v = jnp.asarray(v, dtype)
+        if v.ndim == trailing:
+            return jnp.broadcast_to(v[..., None], v.shape + (batch,))
+        if v.ndim == trailing + 1 and v.shape[0] == batch:
+            return jnp.moveaxis(v, 0, -1)
+        raise ValueError(f"parameter leaf of shape {v.shape} fits neither a shared value nor a "
+                         f"batch of {batch}")
+
+    E, nu = leaf(params.E, 0), leaf(params.nu, 0)
+    lam, mu = el.lame(E, nu)
+    return dict(lam=lam, mu=mu, mass=leaf(params.mass, 0), alpha=leaf(params.alpha, 0),
+                beta=leaf(params.beta, 0), g=leaf(params.gravity, 1))
+
+
+class _Ops:
+    """Operators of one linearisation point, for a batch (all fields (3, N, B))."""
+
+    def __init__(self, body: Body, pb, x):
+        cfg = body.config
+        self.body, self.pb, self.cfg = body, pb, cfg
+        self.n = body.n_nodes
+        self.h = cfg.dt
+        self.m = body.mass_w[:, None] * pb["mass"][None, :]  # (N, B)
+        self.free = body.free[:, None]  # (N, 1)
+        xe = el.gather_elements(x, body.tets)
+        F = el.grad_field(xe, body.grad_n)
+        self.x = x
+        self.Q = el.rotations(F, xe, body.rest_frame, cfg.rotation)
+        self.F = F
+        self.R = _node_rotations(body, self.Q)
+
+    # forces -------------------------------------------------------------------------------
+    def elastic_force(self):
+        b, pb = self.body, self.pb
+        if self.cfg.material == "corotational":
+            fe = el.corotational_stress_product(self.F, self.Q, pb["lam"], pb["mu"], b.vol,
+                                                b.grad_n, subtract_identity=True)
+            return -el.scatter_nodes(fe, b.tets, self.n)
+        return -jax.grad(self._nh_energy)(self.x)
+
+    def _nh_energy(self, x):
+        b, pb = self.body, self.pb
+        xe = el.gather_elements(x, b.tets)
+        F = el.grad_field(xe, b.grad_n)
+        J = el.det3(F)
+        ic = jnp.sum(F * F, axis=(0, 1))
+        lam, mu = pb["lam"], pb["mu"]
+        psi = 0.5 * mu * (ic - 3.0) - mu * (J - 1.0) + 0.5 * (lam + mu) * (J - 1.0) ** 2
+        return jnp.sum(psi * b.vol[:, None])
+
+    # stiffness ----------------------------------------------------------------------------
+    def tangent(self, p):
+        """T p with T = −∂f/∂x (positive semi-definite), p (3, N, B)."""
+        b, pb, cfg = self.body, self.pb, self.cfg
+        if cfg.tangent == "warped":
+            q = el.tmatvec(self.R, p).reshape(3 * self.n, -1)
+            kq = pb["lam"] * (b.k_lam @ q) + pb["mu"] * (b.k_mu @ q)
+            return el.matvec(self.R, kq.reshape(3, self.n, -1))
+        if cfg.material == "corotational":
+            G = el.grad_field(el.gather_elements(p, b.tets), b.grad_n)
+            fe = el.corotational_stress_product(G, self.Q, pb["lam"], pb["mu"], b.vol, b.grad_n,
+                                                subtract_identity=False)
+            return el.scatter_nodes(fe, b.tets, self.n)
+        return jax.jvp(jax.grad(self._nh_energy), (self.x,), (p,))[1]
+
+    def system(self, p):
+        """A p = (1 + hα) M p + h (h + β) T p on free dofs, identity on fixed ones."""
+        h, pb = self.h, self.pb
+        pf = p * self.free
+        ap = (1.0 + h * pb["alpha"]) * self.m * pf + h * (h + pb["beta"]) * self.tangent(pf)
+        return ap * self.free + p * (1.0 - self.free)
+
+    def precond(self, r):
+        """Approximate A⁻¹ r: the shared nominal inverse rotated by node rotations."""
+        b = self.body
+        q = el.tmatvec(self.R, r)
+        if b.dense_precond:
+            z = (b.precond @ q.reshape(3 * self.n, -1)).reshape(q.shape)
+        else:
+            z = el.matvec(b.precond[..., None], q)
+        return el.matvec(self.R, z)
+
+
+def _node_rotations(body: Body, Q, iters: int = 3):
+    """Per-node rotations (3, 3, N, B): volume-weighted mean of adjacent element rotations,
+    re-orthonormalised by scaled Newton polar iterations."""
+    w = body.vol[:, None]
+    qe = jnp.broadcast_to((Q * w)[:, :, :, None, :], Q.shape[:3] + (4,) + Q.shape[3:])
+    flat = qe.reshape(9, -1, Q.shape[-1])
+    ids = body.tets.reshape(-1)
+    s = jax.vmap(lambda f: jax.ops.segment_sum(f, ids, num_segments=body.n_nodes))(flat)
+    s = s.reshape(3, 3, body.n_nodes, Q.shape[-1])
+    return el.polar_rotation(s, iters=iters)
+
+
+def _dot(a, b):
+    """Per-copy inner products of (…, B) fields → (B,)."""
+    return jnp.sum(a * b, axis=tuple(range(a.ndim - 1)))
+
+
+# ----------------------------------------------------------------------------- KKT solve
+
+
+def _kkt_solve(ops: _Ops, grad, rhs, c, active, iters: int):
+    """Solve ``A δ = rhs + Jᵀ μ, J δ = c`` (active cable rows only) by projected PCG.
+
+    Args:
+      grad: (3, C, P, B) cable point gradients defining J.
+      rhs: (3, N, B); c: (C, B) constraint right-hand sides; active: (C, B) 0/1.
+
+    Returns:
+      ``(δ (3, N, B), μ (C, B))``; μ is zero on inactive rows.
+    """
+    body = ops.body
+    n_c = body.n_cables
+    jac = functools.partial(cab.jac_apply, grad, body.cable_nodes, body.cable_w)
+    jac_t = functools.partial(cab.jac_transpose_apply, grad, body.cable_nodes, body.cable_w,
+                              n_nodes=body.n_nodes)
+    if n_c == 0:
+        return _pcg(ops, rhs, jnp.zeros_like(rhs), _plain_split(ops), iters), jnp.zeros_like(c)
+    eye = jnp.eye(n_c, dtype=rhs.dtype)
+    # P Jᵀ e_i for every active cable: (C, 3, N, B), via one batched preconditioner call.
+    cols = jax.vmap(lambda e: jac_t(e[:, None] * active))(eye)  # (C, 3, N, B)
+    cols = cols * ops.free[None, None]
+    pcols = jax.vmap(ops.precond)(cols)
+    W = jax.vmap(jac, out_axes=1)(pcols)  # W[i, j, b] = J_i P Jᵀ_j
+    W = W * active[:, None] * active[None, :] + eye[:, :, None] * (1.0 - active)[:, None, :]
+    W = jnp.moveaxis(W, -1, 0)  # (B, C, C)
+
+    def w_solve(y):  # y (C, B)
+        return jnp.linalg.solve(W, y.T[..., None])[..., 0].T
+
+    def combine(coef):  # Σ_j P Jᵀ_j coef_j → (3, N, B)
+        return jnp.einsum("jcnb,jb->cnb", pcols, coef)
+
+    def split(r):
+        """Residual with its cable-force part removed, and the projected preconditioned
+        residual: r − Jᵀ y and P r − P Jᵀ y with y = W⁻¹ J P r. Keeping r reduced avoids the
+        cancellation of the large Jᵀμ part (the residual-update variant of Gould et al.)."""
+        pr = ops.precond(r)
+        y = w_solve(jac(pr) * active) * active
+        return r - jac_t(y) * ops.free, pr - combine(y)
+
+    delta0 = combine(w_solve(c * active))
+    delta = _pcg(ops, rhs, delta0, split, iters)
+    # Remove round-off drift off the constraint manifold (exact for the linearised constraint).
+    delta = delta + combine(w_solve((c - jac(delta)) * active))
+    r = ops.system(delta) - rhs
+    mu = w_solve(jac(ops.precond(r)) * active) * active
+    return delta, mu
+
+
+def _plain_split(ops: _Ops):
+    return lambda r: (r, ops.precond(r))
+
+
+def _pcg(ops: _Ops, rhs, x0, split, iters: int):
+    """(Projected) preconditioned CG on ``A x = rhs`` from x0 with a fixed iteration count.
+
+    ``split(r) → (r̃, z)`` returns the residual to keep and the search-direction residual
+    (plain CG: ``(r, P r)``; constrained: see :func:`_kkt_solve`).
+    """
+    r, z = split(ops.system(x0) - rhs)
+    d = -z
+    rz = _dot(r, z)
+    rz0 = rz
+    # Stop (per copy) once the preconditioned residual has dropped by ~1/eps: past that, α is a
+    # ratio of two round-off numbers and would only add noise.
+    eps = jnp.finfo(rhs.dtype).eps
+    floor = (10.0 * eps) ** 2 * jnp.maximum(jnp.maximum(rz0, _dot(rhs, ops.precond(rhs))), _TINY)
+
+    def body_fn(_, carry):
+        x, r, d, rz = carry
+        ad = ops.system(d)
+        dad = _dot(d, ad)
+        ok = (dad > _TINY) & (rz > floor)
+        alpha = jnp.where(ok, rz / jnp.where(ok, dad, 1.0), 0.0)
+        x = x + alpha * d
+        r, z = split(r + alpha * ad)
+        rz_new = _dot(r, z)
+        beta = jnp.where(ok, rz_new / jnp.where(ok, rz, 1.0), 0.0)
+        return x, r, jnp.where(ok, -z + beta * d, d), jnp.where(ok, rz_new, rz)
+
+    x, *_ = jax.lax.fori_loop(0, iters, body_fn, (x0, r, d, rz))
+    return x
+
+
+# ----------------------------------------------------------------------------- steps
+
+
+def _step_core(body: Body, pb, x, v, tension, u):
+    """One step for a batch in internal layout: x, v (3, N, B); tension, u (C, B)."""
+    cfg = body.config
+    if cfg.integrator == "explicit":
+        return _explicit_core(body, pb, x, v, u)
+    h = cfg.dt
+    mode = cfg.cable_mode
+    n_c = body.n_cables
+    target = body.cable_rest[:, None] - u if mode != "force" else None
+    v_k = v
+    mu_acc = jnp.zeros_like(u) if n_c else jnp.zeros((0, x.shape[-1]), x.dtype)
+    for k in range(cfg.newton_iters):
+        x_lin = x if k == 0 else x + h * v_k
+        ops = _Ops(body, pb, x_lin)
+        f = ops.elastic_force()
+        m = ops.m[None]
+        fext = m * pb["g"][:, None, :]
+        length, grad = cab.lengths_and_tangents(x_lin, body.cable_nodes, body.cable_w,
+                                                body.cable_seg)
+        jac_t = functools.partial(cab.jac_transpose_apply, grad, body.cable_nodes, body.cable_w,
+                                  n_nodes=body.n_nodes)
+        jac = functools.partial(cab.jac_apply, grad, body.cable_nodes, body.cable_w)
+        if k == 0:
+            rhs = h * (f + fext - pb["alpha"] * m * v - (h + pb["beta"]) * ops.tangent(v))
+        else:
+            res = m * (v_k - v) - h * (f + fext - pb["alpha"] * m * v_k
+                                       - pb["beta"] * ops.tangent(v_k))
+            rhs = -res + (jac_t(mu_acc) if n_c else 0.0)
+        if mode == "force" or n_c == 0:
+            if n_c:
+                rhs = rhs - h * jac_t(u)  # tension u pulls: force = −T ∂L/∂x
+            rhs = rhs * ops.free
+            delta = _pcg(ops, rhs, jnp.zeros_like(rhs), _plain_split(ops), cfg.cg_iters)
+            dmu = jnp.zeros_like(mu_acc)
+        else:
+            rhs = rhs * ops.free
+            c = (target - length) / h - (jac(v) if k == 0 else 0.0)
+            if mode == "two_sided":
+                active = jnp.ones_like(c)
+                delta, dmu = _kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters)
+            else:  # pull_only: two-pass active set on the sign of the tension
+                pred = length + h * jac(v_k)
+                active = ((pred > target) | (tension > 0)).astype(c.dtype)
+                delta, dmu = _kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters)
+                active = active * ((-(mu_acc + dmu)) > 0).astype(c.dtype)
+                delta, dmu = _kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters)
+        v_k = (v_k + delta) * body.free[:, None]
+        mu_acc = mu_acc + dmu
+    x_new = x + h * v_k
+    if mode == "force":
+        new_tension = u
+    else:
+        new_tension = -mu_acc / h
+    return x_new, v_k, new_tension
+
+
+def _explicit_core(body: Body, pb, x, v, u):
+    cfg = body.config
+    hs = cfg.dt / cfg.substeps
+    free = body.free[:, None]
+    m = (body.mass_w[:, None] * pb["mass"][None, :])[None]
+    inv_m = free[None] / m
+    n_c = body.n_cables
+    target = body.cable_rest[:, None] - u
+
+    def sub(_, carry):
+        x, v, ten = carry
+        ops = _Ops(body, pb, x)
+        f = ops.elastic_force() + m * pb["g"][:, None, :] - pb["alpha"] * m * v
+        if n_c and cfg.cable_mode == "force":
+            _, grad = cab.lengths_and_tangents(x, body.cable_nodes, body.cable_w, body.cable_seg)
+            f = f - cab.jac_transpose_apply(grad, body.cable_nodes, body.cable_w, u,
+                                            n_nodes=body.n_nodes)
+        v = (v + hs * inv_m * f) * free[None]
+        xn = x + hs * v
+        if n_c and cfg.cable_mode != "force":
+            length, grad = cab.lengths_and_tangents(xn, body.cable_nodes, body.cable_w,
+                                                    body.cable_seg)
+            jt = jax.vmap(lambda e: cab.jac_transpose_apply(
+                grad, body.cable_nodes, body.cable_w, jnp.broadcast_to(e[:, None], u.shape),
+                n_nodes=body.n_nodes))(jnp.eye(n_c, dtype=x.dtype))  # (C, 3, N, B)
+            mjt = jt * inv_m[None]
+            W = jax.vmap(lambda col: cab.jac_apply(grad, body.cable_nodes, body.cable_w, col),
+                         out_axes=1)(mjt)
+            viol = length - target
+            act = jnp.ones_like(viol) if cfg.cable_mode == "two_sided" else (viol > 0).astype(
+                viol.dtype)
+            eye = jnp.eye(n_c, dtype=x.dtype)[:, :, None]
+            W = W * act[:, None] * act[None, :] + eye * (1 - act)[:, None, :]
+            lam = jnp.linalg.solve(jnp.moveaxis(W, -1, 0), (viol * act).T[..., None])[..., 0].T
+            dx = -jnp.einsum("jcnb,jb->cnb", mjt, lam)
+            xn = xn + dx
+            v = v + dx / hs
+            ten = lam / hs**2  # force M Δx / h² = −Jᵀ λ / h²  ⇒  tension λ / h²
+        return xn, v, ten
+
+    ten0 = jnp.zeros_like(u)
+    x, v, ten = jax.lax.fori_loop(0, cfg.substeps, sub, (x, v, ten0))
+    return x, v, (u if cfg.cable_mode == "force" else ten)
+
+
+# ----------------------------------------------------------------------------- public API
+
+
+def init_state(body: Body, x=None, v=None) -> State:
+    """A state at rest (or at given positions/velocities (N, 3), mm and mm/s)."""
+    x = body.rest_x if x is None else jnp.asarray(x, body.rest_x.dtype)
+    v = jnp.zeros_like(x) if v is None else jnp.asarray(v, x.dtype)
+    for name, a in (("x", x), ("v", v)):
+        if a.shape != body.rest_x.shape:
+            raise ValueError(f"{name} must have shape {body.rest_x.shape}, got {a.shape}")
+    return State(x=x, v=v, t=jnp.zeros((), x.dtype),
+                 tension=jnp.zeros((body.n_cables,), x.dtype))
+
+
+def _is_concrete(a) -> bool:
+    return not isinstance(a, jax.core.Tracer)
+
+
+def check_controls(body: Body, u, batch: int | None):
+    """Shape check always; finiteness check whenever the values are concrete."""
+    u = jnp.asarray(u, body.rest_x.dtype)
+    want = (body.n_cables,) if batch is None else (batch, body.n_cables)
+    if u.shape != want:
+        raise ValueError(f"cable command must have shape {want} "
+                         f"(cables {list(body.cable_names)}), got {u.shape}")
+    if _is_concrete(u) and not bool(jnp.all(jnp.isfinite(u))):
+        raise ValueError(f"cable command contains NaN or inf: {np.asarray(u)}")
+    return u
+
+
+def _to_internal(a):  # (B, N, 3) → (3, N, B)
+    return jnp.transpose(a, (2, 1, 0))
+
+
+def _from_internal(a):  # (3, N, B) → (B, N, 3)
+    return jnp.transpose(a, (2, 1, 0))
+
+
+def step_batch(body: Body, params: Params, state: State, u) -> State:
+    """Advance a batch of copies one step.
+
+    Args:
+      body: the shared :class:`Body`.
+      params: :class:`Params` with scalar (shared) or (B,)-leading (per-copy) leaves.
+      state: :class:`State` with a leading batch axis: x, v (B, N, 3), t (B,), tension (B, C).
+      u: (B, C) cable commands: shortenings (mm) or tensions (kg·mm/s², force mode).
+
+    Returns:
+      The next :class:`State` (same layout).
+    """
+    batch = state.x.shape[0]
+    u = check_controls(body, u, batch)
+    pb = _batched_params(params, batch, body.rest_x.dtype)
+    x, v, ten = _step_core(body, pb, _to_internal(state.x), _to_internal(state.v),
+                           state.tension.T, u.T)
+    return State(x=_from_internal(x), v=_from_internal(v), t=state.t + body.config.dt,
+                 tension=ten.T)
+
+
+def step(body: Body, params: Params, state: State, u) -> State:
+    """Advance one copy one step: state.x, state.v (N, 3); u (C,). Pure; jit/vmap/grad it."""
+    u = check_controls(body, u, None)
+    batched = jax.tree_util.tree_map(lambda a: a[None], state)
+    out = step_batch(body, params, batched, u[None])
+    return jax.tree_util.tree_map(lambda a: a[0], out)
+
+
+def rollout(body: Body, params: Params, state: State, controls, *, batched: bool = False,
+            remat: bool = True, save_every: int = 1):
+    """Run ``len(controls)`` steps with ``lax.scan``.
+
+    Args:
+      controls: (T, C) cable commands, or (T, B, C) with ``batched=True``.
+      remat: rematerialise each step in the backward pass (``jax.checkpoint``), so memory for
+        ``jax.grad`` grows with T by one state per step, not by the solver's internals.
+      save_every: keep every k-th state in the trajectory (k must divide T).
+
+    Returns:
+      ``(final_state, trajectory)`` where trajectory is a :class:`State` with a leading time
+      axis (T // save_every, ...).
+    """
+    controls = jnp.asarray(controls, body.rest_x.dtype)
+    if controls.ndim != (3 if batched else 2):
+        raise ValueError(f"controls must be (T, {'B, ' if batched else ''}C), got "
+                         f"{controls.shape}")
+    check_controls(body, controls[0], state.x.shape[0] if batched else None)
+    if _is_concrete(controls) and not bool(jnp.all(jnp.isfinite(controls))):
+        bad = int(np.argmax(~np.all(np.isfinite(np.asarray(controls)).reshape(
+            len(controls), -1), axis=1)))
+        raise ValueError(f"controls contain NaN or inf (first at step {bad})")
+    if len(controls) % save_every:
+        raise ValueError(f"save_every={save_every} must divide the number of steps "
+                         f"{len(controls)}")
+    fn = step_batch if batched else step
+    one = jax.checkpoint(fn) if remat else fn
+
+    def inner(s, u):
+        s = one(body, params, s, u)
+        return s, None
+
+    def outer(s, us):
+        s, _ = jax.lax.scan(inner, s, us)
+        return s, s
+
+    chunks = controls.reshape((len(controls) // save_every, save_every) + controls.shape[1:])
+    return jax.lax.scan(outer, state, chunks)
+
+
+def check_finite(traj: State) -> None:
+    """Raise :class:`SimulationError` naming the first step with non-finite positions."""
+    x = np.asarray(traj.x)
+    ok = np.isfinite(x).reshape(len(x), -1).all(axis=1)
+    if not ok.all():
+        raise SimulationError(f"simulation diverged: non-finite positions from saved step "
+                              f"{int(np.argmin(ok))}")
+
+
+def min_volume_ratio(body: Body, x) -> jnp.ndarray:
+    """Smallest det F over elements (per copy for (B, N, 3) input; < 0 means inverted)."""
+    xb = x if x.ndim == 3 else x[None]
+    xi = _to_internal(xb)
+    F = el.grad_field(el.gather_elements(xi, body.tets), body.grad_n)
+    r = el.det3(F).min(axis=0)
+    return r if x.ndim == 3 else r[0]

@@ -1,0 +1,156 @@
+"""Pytrees of the FEM core: physical parameters, per-copy state, static solver configuration.
+
+Units throughout: mm, kg, s. Forces are kg·mm/s² (= mN), stresses and moduli kg/(mm·s²) (= kPa),
+energies kg·mm²/s² (= µJ).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+#: Study values: E = 15997.6 kPa (16 MPa), ν = 0.0822, 2 kg, g = −9810 mm/s² along z.
+STUDY_E = 15997.6155
+STUDY_NU = 0.0821706941
+STUDY_MASS = 2.0
+GRAVITY = (0.0, 0.0, -9810.0)
+
+INTEGRATORS = ("implicit", "explicit")
+TANGENTS = ("element", "warped")
+PRECONDITIONERS = ("auto", "dense", "block_jacobi")
+ROTATIONS = ("large", "polar")
+MATERIALS = ("corotational", "neo_hookean")
+CABLE_MODES = ("two_sided", "pull_only", "force")
+MASS_MODES = ("uniform", "lumped")
+
+
+@struct.dataclass
+class Params:
+    """Differentiable physical parameters (array leaves: vmap them, differentiate them).
+
+    Attributes:
+      E: () Young's modulus (kPa = kg/(mm·s²)).
+      nu: () Poisson ratio, −1 < ν < 0.5.
+      mass: () total mass (kg), spread over nodes by the body's mass mode.
+      alpha: () Rayleigh mass damping (1/s); SOFA's rayleighMass (0 in the study).
+      beta: () Rayleigh stiffness damping (s); SOFA's rayleighStiffness (0 in the study).
+      gravity: (3,) gravitational acceleration (mm/s²).
+    """
+
+    E: jnp.ndarray
+    nu: jnp.ndarray
+    mass: jnp.ndarray
+    alpha: jnp.ndarray
+    beta: jnp.ndarray
+    gravity: jnp.ndarray
+
+    @classmethod
+    def create(cls, E=STUDY_E, nu=STUDY_NU, mass=STUDY_MASS, alpha=0.0, beta=0.0,
+               gravity=GRAVITY, dtype=None) -> Params:
+        """Build parameters (study defaults), validating plain-number inputs."""
+        dtype = dtype or jnp.zeros(()).dtype
+        vals = dict(E=E, nu=nu, mass=mass, alpha=alpha, beta=beta)
+        for k, v in vals.items():
+            if not isinstance(v, jnp.ndarray) or not hasattr(v, "aval"):
+                _check_param(k, np.asarray(v))
+        g = jnp.asarray(gravity, dtype)
+        if g.shape[-1:] != (3,):
+            raise ValueError(f"gravity must have a trailing dimension of 3, got {g.shape}")
+        return cls(**{k: jnp.asarray(v, dtype) for k, v in vals.items()}, gravity=g)
+
+    def validate(self) -> Params:
+        """Check concrete values (host side); raises ValueError naming the bad parameter."""
+        for k in ("E", "nu", "mass", "alpha", "beta"):
+            _check_param(k, np.asarray(getattr(self, k)))
+        return self
+
+
+def _check_param(name: str, v: np.ndarray) -> None:
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"parameter {name} must be finite, got {v}")
+    if name == "E" and np.any(v <= 0):
+        raise ValueError(f"Young's modulus E must be positive, got {v}")
+    if name == "nu" and np.any((v <= -1.0) | (v >= 0.5)):
+        raise ValueError(f"Poisson ratio nu must lie in (-1, 0.5), got {v}")
+    if name == "mass" and np.any(v <= 0):
+        raise ValueError(f"mass must be positive, got {v}")
+    if name in ("alpha", "beta") and np.any(v < 0):
+        raise ValueError(f"damping {name} must be non-negative, got {v}")
+
+
+@struct.dataclass
+class State:
+    """State of one copy (a batch of copies has a leading axis on every field).
+
+    Attributes:
+      x: (N, 3) node positions (mm).
+      v: (N, 3) node velocities (mm/s).
+      t: () simulated time (s).
+      tension: (C,) cable tensions from the last step (kg·mm/s²); positive pulls.
+    """
+
+    x: jnp.ndarray
+    v: jnp.ndarray
+    t: jnp.ndarray
+    tension: jnp.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Static solver configuration (hashable; changing it recompiles).
+
+    Attributes:
+      dt: time step (s); the study uses 0.01.
+      integrator: ``"implicit"`` backward Euler (SOFA's EulerImplicit) or ``"explicit"``
+        symplectic Euler with ``substeps`` sub-steps (only for soft or tiny problems).
+      newton_iters: linear solves per step; 1 is SOFA's linearised step, more are Newton
+        iterations of nonlinear backward Euler (rotations and forces re-evaluated).
+      cg_iters: preconditioned CG iterations per linear solve (fixed, so it jits and vmaps).
+      tangent: stiffness used in the implicit matrix: ``"element"`` is SOFA's per-element
+        corotational tangent ``Σ Q K0 Qᵀ``; ``"warped"`` rotates one shared rest stiffness by
+        per-node rotations ``R K0 Rᵀ`` (Müller et al. 2002), much cheaper. Forces are always the
+        exact per-element corotational (or neo-Hookean) forces, so equilibria are identical.
+      preconditioner: ``"dense"`` (shared exact inverse of the rest matrix, rotated per node),
+        ``"block_jacobi"`` (3×3 node blocks), ``"auto"`` (dense up to ``dense_max_dofs``).
+      dense_max_dofs: size limit of the dense preconditioner.
+      rotation: element rotation extraction, ``"large"`` (SOFA) or ``"polar"``.
+      material: ``"corotational"`` or ``"neo_hookean"``.
+      cable_mode: ``"two_sided"`` length constraint (SOFA default), ``"pull_only"`` (slack
+        tendon), or ``"force"`` (the command is the tension, kg·mm/s²).
+      mass_mode: ``"uniform"`` (SOFA UniformMass) or ``"lumped"`` (volume-weighted).
+      substeps: explicit sub-steps per step.
+    """
+
+    dt: float = 0.01
+    integrator: str = "implicit"
+    newton_iters: int = 1
+    cg_iters: int = 4
+    tangent: str = "warped"
+    preconditioner: str = "auto"
+    dense_max_dofs: int = 6000
+    rotation: str = "large"
+    material: str = "corotational"
+    cable_mode: str = "two_sided"
+    mass_mode: str = "uniform"
+    substeps: int = 1
+
+    def __post_init__(self):
+        checks = dict(integrator=INTEGRATORS, tangent=TANGENTS, preconditioner=PRECONDITIONERS,
+                      rotation=ROTATIONS, material=MATERIALS, cable_mode=CABLE_MODES,
+                      mass_mode=MASS_MODES)
+        for k, allowed in checks.items():
+            if getattr(self, k) not in allowed:
+                raise ValueError(f"SimConfig.{k}={getattr(self, k)!r}; choose one of {allowed}")
+        if not (self.dt > 0 and np.isfinite(self.dt)):
+            raise ValueError(f"SimConfig.dt must be positive, got {self.dt}")
+        for k in ("newton_iters", "cg_iters", "substeps"):
+            if int(getattr(self, k)) < 1:
+                raise ValueError(f"SimConfig.{k} must be >= 1, got {getattr(self, k)}")
+        if self.material == "neo_hookean" and self.tangent == "element":
+            pass  # element tangent of neo-Hookean is its exact Hessian (autodiff)
+
+    def replace(self, **kw) -> SimConfig:
+        return dataclasses.replace(self, **kw)
