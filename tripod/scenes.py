@@ -17,6 +17,10 @@ from tripod.fem.body import Body, make_body
 from tripod.fem.mesh import Mesh, load_mesh
 from tripod.fem.types import Params, SimConfig
 
+#: Cable-end anchor disc radius used by the scenes (mm): spreads the end load over the disc so the
+#: bending response does not depend on the element size at the anchor (see ``pack_cables``).
+ANCHOR_RADIUS = 12.0
+
 #: Mass of the leg scene (kg): the study's 2 kg robot spread over volume; one leg ≈ 0.16 kg.
 LEG_MASS = 2.0 * 3.4361e5 / 4.159e6
 
@@ -37,17 +41,20 @@ class Scene:
 
 
 def leg_scene(mesh: str | Mesh = "leg_coarse", config: SimConfig | None = None,
-              params: Params | None = None, dtype=None) -> Scene:
+              params: Params | None = None, anchor_radius: float = ANCHOR_RADIUS,
+              dtype=None) -> Scene:
     """The single-leg scene: fixed top (``leg_top``), three cables, tip read-out (``leg_tip``).
 
     Args:
       mesh: a committed mesh name (``leg_coarse``, ``leg_fine``), a path, or a :class:`Mesh`.
       config: solver configuration (default :class:`SimConfig`).
       params: physical parameters (default: the study's material, ``LEG_MASS``).
+      anchor_radius: cable-end anchor disc radius (mm); 0 = SOFA's single-element attachment.
     """
     m = mesh if isinstance(mesh, Mesh) else load_mesh(mesh)
     params = params or Params.create(mass=LEG_MASS, dtype=dtype)
-    body = make_body(m, fixed="leg_top", config=config, params=params, dtype=dtype)
+    body = make_body(m, fixed="leg_top", config=config, params=params,
+                     anchor_radius=anchor_radius, dtype=dtype)
     return Scene(body=body, params=params, mesh=m, readout="leg_tip")
 
 

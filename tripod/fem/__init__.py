@@ -17,8 +17,11 @@ from tripod.fem.mesh import Mesh, MeshError, load_mesh, load_surface
 from tripod.fem.pipeline import (
     SimulationError,
     check_finite,
+    elastic_forces,
     init_state,
+    kinetic_energy,
     min_volume_ratio,
+    potential_energy,
     rollout,
     step,
     step_batch,
@@ -27,6 +30,6 @@ from tripod.fem.types import Params, SimConfig, State
 
 __all__ = [
     "Body", "Mesh", "MeshError", "Params", "SimConfig", "SimulationError", "State",
-    "check_finite", "init_state", "load_mesh", "load_surface", "make_body", "min_volume_ratio",
-    "rollout", "step", "step_batch",
+    "check_finite", "elastic_forces", "init_state", "kinetic_energy", "load_mesh", "load_surface", "make_body", "min_volume_ratio",
+    "potential_energy", "rollout", "step", "step_batch",
 ]

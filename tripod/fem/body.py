@@ -43,12 +43,12 @@ class Body:
       dm_inv: (E, 3, 3) inverse rest edge matrices (1/mm).
       rest_frame: (3, 3, E) rest Gram–Schmidt frames (rows first).
       mass_w: (N,) fraction of the total mass carried by each node (sums to 1).
-      free: (N,) 1.0 for free nodes, 0.0 for fixed ones.
+      free: (3, N) 1.0 for free degrees of freedom, 0.0 for fixed ones (component-major).
       k_lam, k_mu: (3N, 3N) sparse BCSR rest-stiffness parts (mm), component-major dofs.
       precond: (3N, 3N) dense inverse of the nominal rest matrix (1/kg), or (3, 3, N) block
         inverses.
-      cable_nodes: (C, P, 4) int32; cable_w: (C, P, 4); cable_seg: (C, P−1); cable_rest: (C,)
-        rest lengths (mm).
+      cable_nodes: (C, P, K) int32; cable_w: (C, P, K) embedding weights; cable_seg: (C, P−1);
+        cable_rest: (C,) rest lengths (mm).
       config: static :class:`SimConfig`.
       node_set_names, cable_names: static names; node_sets: static dict name → tuple(indices).
       dense_precond: static, whether ``precond`` is dense.
@@ -146,18 +146,22 @@ def _resolve_fixed(mesh: Mesh, fixed) -> np.ndarray:
     return idx
 
 
-def make_body(mesh: Mesh, *, fixed=None, cables: Sequence[str] | None = None,
+def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] | None = None,
               config: SimConfig | None = None, params: Params | None = None,
-              dtype=None) -> Body:
+              anchor_radius: float = 0.0, dtype=None) -> Body:
     """Build a :class:`Body` from a mesh.
 
     Args:
       mesh: validated mesh (see :mod:`tripod.fem.mesh`).
-      fixed: nodes held at rest (Dirichlet): a node-set name, a list of names, an index array,
-        or ``{"box": (lo, hi)}`` (mm).
+      fixed: nodes held where the initial state puts them (Dirichlet, all three components): a
+        node-set name, a list of names, an index array, or ``{"box": (lo, hi)}`` (mm).
+      fixed_axes: per-component constraints (rollers), a list of ``(nodes, axes)`` pairs with
+        ``nodes`` in any form ``fixed`` takes and ``axes`` a string such as ``"x"`` or ``"yz"``.
       cables: names of ``mesh.cables`` to simulate, in action order (default: all, sorted).
       config: static solver configuration (default :class:`SimConfig`).
       params: nominal parameters for the preconditioner (default: the study's).
+      anchor_radius: radius (mm) of the disc each cable end is attached to; 0 attaches the end
+        to one tetrahedron, as SOFA does (see :func:`tripod.fem.cables.pack_cables`).
       dtype: float dtype (default: JAX's default, float64 with x64 enabled).
     """
     config = config or SimConfig()
@@ -174,21 +178,27 @@ def make_body(mesh: Mesh, *, fixed=None, cables: Sequence[str] | None = None,
         mass_w = np.zeros(n)
         np.add.at(mass_w, tets.ravel(), np.repeat(vol / 4.0, 4))
         mass_w /= mass_w.sum()
-    fixed_idx = _resolve_fixed(mesh, fixed)
-    free = np.ones(n)
-    free[fixed_idx] = 0.0
+    free3 = np.ones((3, n))
+    free3[:, _resolve_fixed(mesh, fixed)] = 0.0
+    for spec, axes in fixed_axes or ():
+        if not axes or set(axes) - set("xyz"):
+            raise ValueError(f"fixed_axes axes must be letters from 'xyz', got {axes!r}")
+        idx = _resolve_fixed(mesh, spec)
+        for a in axes:
+            free3["xyz".index(a), idx] = 0.0
     names = tuple(sorted(mesh.cables) if cables is None else cables)
     for c in names:
         if c not in mesh.cables:
             raise KeyError(f"unknown cable {c!r}; this mesh has {sorted(mesh.cables)}")
-    packed = cab.pack_cables(nodes, tets, {c: mesh.cables[c] for c in names})
+    packed = cab.pack_cables(nodes, tets, {c: mesh.cables[c] for c in names},
+                             anchor_radius=anchor_radius)
     kl, km = stiffness_parts(nodes, tets, grad_n, vol)
 
     # Nominal rest system matrix and its (dense or block) inverse.
     lam, mu = el.lame(float(params.E), float(params.nu))
     h, alpha, beta = config.dt, float(params.alpha), float(params.beta)
     m_node = np.tile(mass_w * float(params.mass), 3)
-    free_dof = np.tile(free, 3)
+    free_dof = free3.reshape(-1)
     k0 = (lam * kl + mu * km).tocsr()
     use_dense = config.preconditioner == "dense" or (
         config.preconditioner == "auto" and 3 * n <= config.dense_max_dofs)
@@ -207,7 +217,8 @@ def make_body(mesh: Mesh, *, fixed=None, cables: Sequence[str] | None = None,
                   k0c.data[same])
         a0 = h * (h + beta) * diag_blocks + (1 + h * alpha) * (mass_w * float(params.mass)
                                                               )[:, None, None] * np.eye(3)
-        a0 = np.where(free[:, None, None] > 0, a0, np.eye(3))
+        fr = free3.T  # (N, 3)
+        a0 = a0 * fr[:, :, None] * fr[:, None, :] + np.eye(3) * (1.0 - fr)[:, :, None]
         precond = np.linalg.inv(a0).transpose(1, 2, 0)  # (3, 3, N)
 
     def arr(a):
@@ -221,7 +232,8 @@ def make_body(mesh: Mesh, *, fixed=None, cables: Sequence[str] | None = None,
     node_sets = {k: tuple(int(i) for i in v) for k, v in mesh.node_sets.items()}
     return Body(
         rest_x=arr(nodes), tets=jnp.asarray(tets, jnp.int32), grad_n=arr(grad_n), vol=arr(vol),
-        dm_inv=arr(dm_inv), rest_frame=arr(frame.transpose(1, 2, 0)), mass_w=arr(mass_w), free=arr(free),
+        dm_inv=arr(dm_inv), rest_frame=arr(frame.transpose(1, 2, 0)), mass_w=arr(mass_w),
+        free=arr(free3),
         k_lam=bcsr(kl), k_mu=bcsr(km), precond=arr(precond),
         cable_nodes=jnp.asarray(packed["nodes"], jnp.int32), cable_w=arr(packed["weights"]),
         cable_seg=arr(packed["seg_mask"]), cable_rest=arr(packed["rest_length"]),

@@ -49,12 +49,57 @@ def polyline_length(pts: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
 
 
-def pack_cables(nodes, tets, cables: dict[str, np.ndarray], max_outside: float = 5.0):
-    """Embed named polylines and pad them to one point count.
+def _anchor_samples(centre, axis, radius, rings=2, per_ring=8):
+    """Points on a disc of ``radius`` around ``centre``, normal to ``axis`` (centre included)."""
+    axis = axis / np.linalg.norm(axis)
+    a = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(axis, a)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    pts = [centre]
+    for k in range(1, rings + 1):
+        r = radius * k / rings
+        for j in range(per_ring * k):
+            t = 2 * np.pi * j / (per_ring * k)
+            pts.append(centre + r * (np.cos(t) * e1 + np.sin(t) * e2))
+    return np.array(pts)
+
+
+def _embed_anchor(nodes, tets, centre, axis, radius):
+    """Node weights of an anchor disc.
+
+    The disc's sample points that lie inside the mesh are averaged with the weights closest to
+    uniform (least squares) whose weighted mean is exactly the cable's end point, so the anchor's
+    rest position is the end point while its load spreads over the disc.
+    """
+    pts = _anchor_samples(centre, axis, radius)
+    _, nn, w, d = embed_points(nodes, tets, pts)
+    keep = d == 0
+    keep[0] = True
+    p = pts[keep]
+    u = np.full(len(p), 1.0 / len(p))
+    a = np.vstack([p.T, np.ones(len(p))])  # (4, S)
+    b = np.append(centre, 1.0)
+    sw = u + a.T @ np.linalg.lstsq(a @ a.T, b - a @ u, rcond=None)[0]
+    ids, inv = np.unique(nn[keep].ravel(), return_inverse=True)
+    wts = np.zeros(len(ids))
+    np.add.at(wts, inv, (w[keep] * sw[:, None]).ravel())
+    return ids, wts
+
+
+def pack_cables(nodes, tets, cables: dict[str, np.ndarray], max_outside: float = 5.0,
+                anchor_radius: float = 0.0):
+    """Embed named polylines and pad them to common point and node counts.
+
+    Interior (eyelet) points are barycentric in one tetrahedron, as SOFA. With
+    ``anchor_radius > 0`` the two end points are attached to an anchor disc of that radius
+    (normal to the end segment), i.e. the mean position of points spread over the disc, instead
+    of a single element: a point load on one small tetrahedron makes the end sink into the
+    material by an amount that grows as the mesh is refined.
 
     Returns:
-      dict with ``nodes`` (C, P, 4) int32, ``weights`` (C, P, 4), ``seg_mask`` (C, P−1) and
-      ``rest_length`` (C,) (mm), plus ``names`` (tuple) and ``outside`` (C, P) distances.
+      dict with ``nodes`` (C, P, K) int32, ``weights`` (C, P, K), ``seg_mask`` (C, P−1),
+      ``rest_length`` (C,) (mm), ``names`` (tuple) and ``outside`` (C, P) distances (mm).
 
     Raises:
       ValueError: a point lies more than ``max_outside`` mm outside the mesh.
@@ -65,29 +110,41 @@ def pack_cables(nodes, tets, cables: dict[str, np.ndarray], max_outside: float =
                     seg_mask=np.zeros((0, 1)), rest_length=np.zeros((0,)),
                     outside=np.zeros((0, 2)))
     p_max = max(len(v) for v in cables.values())
-    c = len(names)
-    nid = np.zeros((c, p_max, 4), np.int32)
-    wts = np.zeros((c, p_max, 4))
-    seg = np.zeros((c, p_max - 1))
-    rest = np.zeros(c)
-    out = np.zeros((c, p_max))
+    per_point = {}
+    out = np.zeros((len(names), p_max))
     for k, name in enumerate(names):
         pts = np.asarray(cables[name], dtype=np.float64)
         _, nn, w, d = embed_points(nodes, tets, pts)
         if np.any(d > max_outside):
             raise ValueError(f"cable {name!r}: point(s) {np.flatnonzero(d > max_outside).tolist()} "
                              f"lie up to {d.max():.1f} mm outside the mesh")
-        n = len(pts)
-        nid[k, :n], wts[k, :n], out[k, :n] = nn, w, d
+        rows = [(nn[i], w[i]) for i in range(len(pts))]
+        if anchor_radius > 0:
+            for i, j in ((0, 1), (len(pts) - 1, len(pts) - 2)):
+                rows[i] = _embed_anchor(nodes, tets, pts[i], pts[j] - pts[i], anchor_radius)
         # pad by repeating the last point: zero-length segments, masked
-        nid[k, n:], wts[k, n:] = nn[-1], w[-1]
+        rows += [rows[-1]] * (p_max - len(pts))
+        per_point[name] = rows
+        out[k, : len(pts)] = d
+    k_max = max(len(r[0]) for rows in per_point.values() for r in rows)
+    c = len(names)
+    nid = np.zeros((c, p_max, k_max), np.int32)
+    wts = np.zeros((c, p_max, k_max))
+    seg = np.zeros((c, p_max - 1))
+    rest = np.zeros(c)
+    for k, name in enumerate(names):
+        for i, (ids, w) in enumerate(per_point[name]):
+            nid[k, i, : len(ids)], wts[k, i, : len(ids)] = ids, w
+            nid[k, i, len(ids):] = ids[0]  # zero weights
+        n = len(cables[name])
         seg[k, : n - 1] = 1.0
-        rest[k] = polyline_length(np.einsum("pi,pij->pj", w, nodes[nn]))
+        p = np.einsum("pk,pkj->pj", wts[k, :n], nodes[nid[k, :n]])
+        rest[k] = polyline_length(p)
     return dict(names=names, nodes=nid, weights=wts, seg_mask=seg, rest_length=rest, outside=out)
 
 
 def cable_points(x, cnodes, cweights):
-    """Current cable points: x (3, N, B) → (3, C, P, B)."""
+    """Current cable points: x (3, N, B), nodes/weights (C, P, K) → (3, C, P, B)."""
     return jnp.sum(x[:, cnodes] * cweights[None, :, :, :, None], axis=3)
 
 
@@ -105,6 +162,35 @@ def lengths_and_tangents(x, cnodes, cweights, seg_mask):
     return length, grad
 
 
+def hessian_apply(x, cnodes, cweights, seg_mask, weight, v, n_nodes: int):
+    """Σ_c weight_c ∂²L_c/∂x² · v — the geometric stiffness of cables under tension.
+
+    Each segment contributes ``(I − t tᵀ)/ℓ`` acting on the difference of its end points' v
+    (positive semi-definite for non-negative weights).
+
+    Args:
+      x: (3, N, B) positions; weight: (C, B) (e.g. tensions, kg·mm/s²); v: (3, N, B).
+
+    Returns:
+      (3, N, B) node vectors.
+    """
+    p = cable_points(x, cnodes, cweights)
+    d = p[:, :, 1:] - p[:, :, :-1]
+    sq = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+    ok = (sq > 0) & (seg_mask[:, :, None] > 0)
+    inv_len = jnp.where(ok, jax.lax.rsqrt(jnp.where(ok, sq, 1.0)), 0.0)
+    t = d * inv_len
+    pv = cable_points(v, cnodes, cweights)
+    dv = pv[:, :, 1:] - pv[:, :, :-1]
+    proj = (dv - t * jnp.sum(t * dv, axis=0, keepdims=True)) * (inv_len * weight[:, None, :])
+    zero = jnp.zeros_like(proj[:, :, :1])
+    pf = jnp.concatenate([zero, proj], axis=2) - jnp.concatenate([proj, zero], axis=2)
+    nf = pf[:, :, :, None, :] * cweights[None, :, :, :, None]
+    flat = nf.reshape(3, -1, nf.shape[-1])
+    ids = cnodes.reshape(-1)
+    return jax.vmap(lambda f: jax.ops.segment_sum(f, ids, num_segments=n_nodes))(flat)
+
+
 def jac_apply(grad, cnodes, cweights, v):
     """J v: (3, C, P, B) point gradients, v (3, N, B) → (C, B)."""
     return jnp.sum(grad * cable_points(v, cnodes, cweights), axis=(0, 2))
@@ -113,7 +199,7 @@ def jac_apply(grad, cnodes, cweights, v):
 def jac_transpose_apply(grad, cnodes, cweights, mu, n_nodes: int):
     """Jᵀ μ: μ (C, B) → node vectors (3, N, B)."""
     pf = grad * mu[None, :, None, :]  # (3, C, P, B)
-    nf = pf[:, :, :, None, :] * cweights[None, :, :, :, None]  # (3, C, P, 4, B)
+    nf = pf[:, :, :, None, :] * cweights[None, :, :, :, None]  # (3, C, P, K, B)
     flat = nf.reshape(3, -1, nf.shape[-1])
     ids = cnodes.reshape(-1)
     return jax.vmap(lambda f: jax.ops.segment_sum(f, ids, num_segments=n_nodes))(flat)

@@ -61,15 +61,17 @@ def _mesh_volume(gmsh, size: float, circle_points: int = 12, seed: int = 0
     index = np.full(int(tags.max()) + 1, -1, dtype=np.int64)
     index[tags.astype(np.int64)] = np.arange(len(tags))
     types, _, conn = gmsh.model.mesh.getElements(dim=3)
-    tets = [index[c.astype(np.int64)].reshape(-1, 4) for t, c in zip(types, conn) if t == 4]
+    tets = [index[c.astype(np.int64)].reshape(-1, 4)
+            for t, c in zip(types, conn, strict=True) if t == 4]
     if not tets:
         raise RuntimeError("gmsh produced no linear tetrahedra")
     return nodes, np.concatenate(tets)
 
 
-def generate_leg(geom: LegGeometry = LegGeometry(), name: str = "leg",
+def generate_leg(geom: LegGeometry | None = None, name: str = "leg",
                  circle_points: int = 12) -> Mesh:
     """Mesh one leg: a cylinder along −z from z = 0 (fixed top) to z = −length."""
+    geom = geom or LegGeometry()
     geom.validate()
     gmsh = _gmsh_session()
     try:
@@ -83,9 +85,10 @@ def generate_leg(geom: LegGeometry = LegGeometry(), name: str = "leg",
     return mesh.with_node_sets(**geom.node_sets(mesh.nodes)).with_cables(**geom.cables())
 
 
-def generate_tripod(geom: TripodGeometry = TripodGeometry(), name: str = "tripod",
+def generate_tripod(geom: TripodGeometry | None = None, name: str = "tripod",
                     circle_points: int = 12) -> Mesh:
     """Mesh the whole robot: trefoil platform and three legs fused into one body."""
+    geom = geom or TripodGeometry()
     geom.validate()
     gmsh = _gmsh_session()
     try:
@@ -114,6 +117,39 @@ def generate_tripod(geom: TripodGeometry = TripodGeometry(), name: str = "tripod
         gmsh.finalize()
     mesh = Mesh.from_arrays(nodes, tets, name=name)
     return mesh.with_node_sets(**geom.node_sets(mesh.nodes)).with_cables(**geom.cables())
+
+
+def box_mesh(size=(100.0, 20.0, 20.0), cells=(10, 2, 2), origin=(0.0, 0.0, 0.0),
+             name: str = "box") -> Mesh:
+    """A structured box of ``nx·ny·nz`` cubes, six tetrahedra each (Kuhn split; conforming).
+
+    NumPy only (no gmsh), for analytic tests. Node sets ``x0, x1, y0, y1, z0, z1`` are the six
+    faces (``x0``: x = origin_x, ...).
+    """
+    nx, ny, nz = (int(c) for c in cells)
+    if min(nx, ny, nz) < 1 or min(size) <= 0:
+        raise ValueError(f"box needs positive size and cells, got {size}, {cells}")
+    g = np.stack(np.meshgrid(*(np.linspace(o, o + s, c + 1) for o, s, c in
+                               zip(origin, size, (nx, ny, nz), strict=True)), indexing="ij"), -1)
+    nodes = g.reshape(-1, 3)
+
+    def nid(i, j, k):
+        return (i * (ny + 1) + j) * (nz + 1) + k
+
+    i, j, k = (a.ravel() for a in np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz),
+                                               indexing="ij"))
+    corner = [nid(i + (c >> 0 & 1), j + (c >> 1 & 1), k + (c >> 2 & 1)) for c in range(8)]
+    # Kuhn: six tets sharing the main diagonal 0–7, following the axis permutations.
+    paths = [(1, 3), (1, 5), (2, 3), (2, 6), (4, 5), (4, 6)]
+    tets = np.concatenate([np.stack([corner[0], corner[a], corner[b], corner[7]], 1)
+                           for a, b in paths])
+    mesh = Mesh.from_arrays(nodes, tets, name=name)
+    lo, hi = np.asarray(origin, float), np.asarray(origin, float) + np.asarray(size, float)
+    sets = {}
+    for ax, letter in enumerate("xyz"):
+        sets[f"{letter}0"] = np.flatnonzero(np.isclose(mesh.nodes[:, ax], lo[ax]))
+        sets[f"{letter}1"] = np.flatnonzero(np.isclose(mesh.nodes[:, ax], hi[ax]))
+    return mesh.with_node_sets(**sets)
 
 
 def write_mesh(mesh: Mesh, out_dir: str | Path, geometry=None) -> dict[str, Path]:

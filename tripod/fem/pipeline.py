@@ -8,6 +8,10 @@ Implicit step (SOFA's ``EulerImplicitSolver``, Rayleigh damping α, β):
 
 with T = −∂f/∂x the tangent stiffness (see ``SimConfig.tangent``), J = ∂L/∂x the cable-length
 Jacobian and μ the cable impulses (tension = −μ/h). This is ONE linear solve per step, as SOFA.
+Unlike SOFA, the matrix also holds the cables' geometric stiffness ``h² Σ_c T_c ∂²L_c/∂x²``
+(previous tension, clamped at 0): a cable at tension T stiffens its eyelet points laterally by
+~T/ℓ, and treating that explicitly is unstable on fine meshes (light nodes, k h²/m ≫ 4: the fine
+leg diverged with all three cables pulled 4 mm before this term was added).
 ``newton_iters > 1`` adds Newton corrections of nonlinear backward Euler: forces, rotations and
 cable Jacobians are re-evaluated at ``x_t + h v_k`` and the residual
 ``M(v_k − v_t) − h[f + f_ext − αMv_k − βTv_k] − Jᵀμ`` is driven to zero.
@@ -73,13 +77,14 @@ def _batched_params(params: Params, batch: int, dtype):
 class _Ops:
     """Operators of one linearisation point, for a batch (all fields (3, N, B))."""
 
-    def __init__(self, body: Body, pb, x):
+    def __init__(self, body: Body, pb, x, cable_tension=None):
         cfg = body.config
+        self.cable_tension = cable_tension  # (C, B) ≥ 0, for the cables' geometric stiffness
         self.body, self.pb, self.cfg = body, pb, cfg
         self.n = body.n_nodes
         self.h = cfg.dt
         self.m = body.mass_w[:, None] * pb["mass"][None, :]  # (N, B)
-        self.free = body.free[:, None]  # (N, 1)
+        self.free = body.free[:, :, None]  # (3, N, 1)
         xe = el.gather_elements(x, body.tets)
         F = el.grad_field(xe, body.grad_n)
         self.x = x
@@ -126,6 +131,10 @@ class _Ops:
         h, pb = self.h, self.pb
         pf = p * self.free
         ap = (1.0 + h * pb["alpha"]) * self.m * pf + h * (h + pb["beta"]) * self.tangent(pf)
+        if self.cable_tension is not None:
+            b = self.body
+            ap = ap + h * h * cab.hessian_apply(self.x, b.cable_nodes, b.cable_w, b.cable_seg,
+                                                self.cable_tension, pf, self.n)
         return ap * self.free + p * (1.0 - self.free)
 
     def precond(self, r):
@@ -179,7 +188,7 @@ def _kkt_solve(ops: _Ops, grad, rhs, c, active, iters: int):
     eye = jnp.eye(n_c, dtype=rhs.dtype)
     # P Jᵀ e_i for every active cable: (C, 3, N, B), via one batched preconditioner call.
     cols = jax.vmap(lambda e: jac_t(e[:, None] * active))(eye)  # (C, 3, N, B)
-    cols = cols * ops.free[None, None]
+    cols = cols * ops.free[None]
     pcols = jax.vmap(ops.precond)(cols)
     W = jax.vmap(jac, out_axes=1)(pcols)  # W[i, j, b] = J_i P Jᵀ_j
     W = W * active[:, None] * active[None, :] + eye[:, :, None] * (1.0 - active)[:, None, :]
@@ -259,7 +268,9 @@ def _step_core(body: Body, pb, x, v, tension, u):
     mu_acc = jnp.zeros_like(u) if n_c else jnp.zeros((0, x.shape[-1]), x.dtype)
     for k in range(cfg.newton_iters):
         x_lin = x if k == 0 else x + h * v_k
-        ops = _Ops(body, pb, x_lin)
+        # Cable geometric stiffness T ∂²L/∂x², with the latest non-negative tension estimate.
+        t_est = jnp.maximum(tension if k == 0 else -mu_acc / h, 0.0) if n_c else None
+        ops = _Ops(body, pb, x_lin, t_est)
         f = ops.elastic_force()
         m = ops.m[None]
         fext = m * pb["g"][:, None, :]
@@ -292,7 +303,7 @@ def _step_core(body: Body, pb, x, v, tension, u):
                 delta, dmu = _kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters)
                 active = active * ((-(mu_acc + dmu)) > 0).astype(c.dtype)
                 delta, dmu = _kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters)
-        v_k = (v_k + delta) * body.free[:, None]
+        v_k = (v_k + delta) * body.free[:, :, None]
         mu_acc = mu_acc + dmu
     x_new = x + h * v_k
     if mode == "force":
@@ -305,9 +316,9 @@ def _step_core(body: Body, pb, x, v, tension, u):
 def _explicit_core(body: Body, pb, x, v, u):
     cfg = body.config
     hs = cfg.dt / cfg.substeps
-    free = body.free[:, None]
+    free = body.free[:, :, None]
     m = (body.mass_w[:, None] * pb["mass"][None, :])[None]
-    inv_m = free[None] / m
+    inv_m = free / m
     n_c = body.n_cables
     target = body.cable_rest[:, None] - u
 
@@ -319,7 +330,7 @@ def _explicit_core(body: Body, pb, x, v, u):
             _, grad = cab.lengths_and_tangents(x, body.cable_nodes, body.cable_w, body.cable_seg)
             f = f - cab.jac_transpose_apply(grad, body.cable_nodes, body.cable_w, u,
                                             n_nodes=body.n_nodes)
-        v = (v + hs * inv_m * f) * free[None]
+        v = (v + hs * inv_m * f) * free
         xn = x + hs * v
         if n_c and cfg.cable_mode != "force":
             length, grad = cab.lengths_and_tangents(xn, body.cable_nodes, body.cable_w,
@@ -453,6 +464,39 @@ def rollout(body: Body, params: Params, state: State, controls, *, batched: bool
 
     chunks = controls.reshape((len(controls) // save_every, save_every) + controls.shape[1:])
     return jax.lax.scan(outer, state, chunks)
+
+
+def elastic_forces(body: Body, params: Params, x) -> jnp.ndarray:
+    """Internal elastic forces (kg·mm/s²) at positions x: (N, 3) → (N, 3), (B, N, 3) → same."""
+    xb = x if x.ndim == 3 else x[None]
+    pb = _batched_params(params, xb.shape[0], body.rest_x.dtype)
+    f = _from_internal(_Ops(body, pb, _to_internal(xb)).elastic_force())
+    return f if x.ndim == 3 else f[0]
+
+
+def kinetic_energy(body: Body, params: Params, v) -> jnp.ndarray:
+    """½ vᵀ M v (kg·mm²/s²) of one copy, v (N, 3)."""
+    return 0.5 * params.mass * jnp.sum(body.mass_w[:, None] * v * v)
+
+
+def potential_energy(body: Body, params: Params, x) -> jnp.ndarray:
+    """Elastic (corotational: ½ uᵀ K0 u in each element's rotated frame; neo-Hookean: Ψ) plus
+    gravitational energy (kg·mm²/s²) of one copy, x (N, 3)."""
+    xi = _to_internal(x[None])
+    pb = _batched_params(params, 1, body.rest_x.dtype)
+    ops = _Ops(body, pb, xi)
+    if body.config.material == "corotational":
+        fe = el.corotational_stress_product(ops.F, ops.Q, pb["lam"], pb["mu"], body.vol,
+                                            body.grad_n, subtract_identity=True)
+        # ½ Σ_e (Qᵀx − X)·K0(Qᵀx − X) = ½ Σ_e Σ_i (x_i − Q X_i)·g_i with g the elastic gradient
+        xe = el.gather_elements(xi, body.tets)
+        xr = el.matvec(ops.Q[:, :, :, None, :], el.gather_elements(
+            _to_internal(body.rest_x[None]), body.tets))
+        elastic = 0.5 * jnp.sum((xe - xr) * fe)
+    else:
+        elastic = ops._nh_energy(xi)
+    grav = -params.mass * jnp.sum(body.mass_w[:, None] * x * params.gravity)
+    return elastic + grav
 
 
 def check_finite(traj: State) -> None:

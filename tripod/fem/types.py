@@ -109,10 +109,13 @@ class SimConfig:
       newton_iters: linear solves per step; 1 is SOFA's linearised step, more are Newton
         iterations of nonlinear backward Euler (rotations and forces re-evaluated).
       cg_iters: preconditioned CG iterations per linear solve (fixed, so it jits and vmaps).
-      tangent: stiffness used in the implicit matrix: ``"element"`` is SOFA's per-element
-        corotational tangent ``Σ Q K0 Qᵀ``; ``"warped"`` rotates one shared rest stiffness by
-        per-node rotations ``R K0 Rᵀ`` (Müller et al. 2002), much cheaper. Forces are always the
-        exact per-element corotational (or neo-Hookean) forces, so equilibria are identical.
+      tangent: stiffness used in the implicit matrix: ``"element"`` (default) is SOFA's
+        per-element corotational tangent ``Σ Q K0 Qᵀ``; ``"warped"`` rotates one shared sparse
+        rest stiffness by per-node rotations ``R K0 Rᵀ`` (Müller et al. 2002), cheaper per CG
+        iteration. Forces are always the exact per-element corotational (or neo-Hookean)
+        forces, so equilibria are identical; but the warped matrix is not translation invariant
+        once node rotations differ, so a linearised step does not conserve momentum (3 % lost
+        over 30 steps of a fast-spinning block in ``tests``; Newton iterations remove it).
       preconditioner: ``"dense"`` (shared exact inverse of the rest matrix, rotated per node),
         ``"block_jacobi"`` (3×3 node blocks), ``"auto"`` (dense up to ``dense_max_dofs``).
       dense_max_dofs: size limit of the dense preconditioner.
@@ -128,7 +131,7 @@ class SimConfig:
     integrator: str = "implicit"
     newton_iters: int = 1
     cg_iters: int = 4
-    tangent: str = "warped"
+    tangent: str = "element"
     preconditioner: str = "auto"
     dense_max_dofs: int = 6000
     rotation: str = "large"
@@ -149,8 +152,6 @@ class SimConfig:
         for k in ("newton_iters", "cg_iters", "substeps"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"SimConfig.{k} must be >= 1, got {getattr(self, k)}")
-        if self.material == "neo_hookean" and self.tangent == "element":
-            pass  # element tangent of neo-Hookean is its exact Hessian (autodiff)
 
     def replace(self, **kw) -> SimConfig:
         return dataclasses.replace(self, **kw)
