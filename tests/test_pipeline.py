@@ -122,6 +122,10 @@ def _energy(body, p, s):
     return float(pl.kinetic_energy(body, p, s.v) + pl.potential_energy(body, p, s.x))
 
 
+def _at(traj, k):
+    return jax.tree_util.tree_map(lambda a: a[k], traj)
+
+
 def _spin(mesh, scale=200.0):
     c = mesh.nodes.mean(0)
     w = np.array([0.0, 0.0, 1.0]) * scale / 40.0
@@ -154,11 +158,11 @@ def test_explicit_conserves_energy_implicit_dissipates(free_block):
     s = fem.init_state(expl, v=v0)
     e0 = _energy(expl, p, s)
     _, traj = fem.rollout(expl, p, s, jnp.zeros((100, 0)), save_every=10)
-    e_expl = [_energy(expl, p, jax.tree_util.tree_map(lambda a: a[k], traj)) for k in range(10)]
+    e_expl = [_energy(expl, p, _at(traj, k)) for k in range(10)]
     assert max(abs(e / e0 - 1) for e in e_expl) < 0.01
     _, traj = fem.rollout(impl, p, fem.init_state(impl, v=v0), jnp.zeros((100, 0)),
                           save_every=10)
-    e_impl = [_energy(impl, p, jax.tree_util.tree_map(lambda a: a[k], traj)) for k in range(10)]
+    e_impl = [_energy(impl, p, _at(traj, k)) for k in range(10)]
     assert e_impl[-1] < 0.9 * e0  # backward Euler's numerical damping
     assert all(b <= a * (1 + 1e-6) for a, b in zip(e_impl, e_impl[1:], strict=False))
 
@@ -176,8 +180,8 @@ def test_stable_for_10x_softer_and_stiffer_material():
     for factor in (0.1, 10.0):
         sc = leg_scene()
         p = sc.params.replace(E=sc.params.E * factor)
-        fin, _ = jax.jit(lambda s: fem.rollout(sc.body, p, s, jnp.tile(jnp.asarray(
-            [5.0, 0.0, 0.0]), (100, 1))))(fem.init_state(sc.body))
+        controls = jnp.tile(jnp.asarray([5.0, 0.0, 0.0]), (100, 1))
+        fin, _ = jax.jit(fem.rollout)(sc.body, p, fem.init_state(sc.body), controls)
         assert bool(jnp.all(jnp.isfinite(fin.x)))
         assert float(jnp.abs(fin.v).max()) < 1.0  # settled
         assert float(fem.min_volume_ratio(sc.body, fin.x)) > 0

@@ -30,6 +30,7 @@ from tripod.fem.types import Params, SimConfig, State
 
 __all__ = [
     "Body", "Mesh", "MeshError", "Params", "SimConfig", "SimulationError", "State",
-    "check_finite", "elastic_forces", "init_state", "kinetic_energy", "load_mesh", "load_surface", "make_body", "min_volume_ratio",
+    "check_finite", "elastic_forces", "init_state", "kinetic_energy", "load_mesh",
+    "load_surface", "make_body", "min_volume_ratio",
     "potential_energy", "rollout", "step", "step_batch",
 ]

@@ -25,13 +25,13 @@ import numpy as np
 from tripod.fem.geometry import LegGeometry, TripodGeometry
 from tripod.fem.mesh import MESH_DIR, Mesh, boundary_faces
 
-#: The committed meshes: name → (kind, element size in mm, minimum points per circle).
-#: ``*_coarse`` are for RL and tests, ``leg_fine``/``tripod_fine`` for validation.
+#: The committed meshes: name → (kind, element size, minimum points per circle, leg element
+#: size) in mm. ``*_coarse`` are for RL and tests, ``leg_fine``/``tripod_fine`` for validation.
 STANDARD_MESHES = {
-    "leg_coarse": ("leg", 30.0, 6),
-    "leg_fine": ("leg", 8.0, 24),
-    "tripod_coarse": ("tripod", 55.0, 6),
-    "tripod_fine": ("tripod", 20.0, 12),
+    "leg_coarse": ("leg", 30.0, 6, None),
+    "leg_fine": ("leg", 8.0, 24, None),
+    "tripod_coarse": ("tripod", 55.0, 6, 25.0),
+    "tripod_fine": ("tripod", 20.0, 12, None),
 }
 
 
@@ -86,8 +86,12 @@ def generate_leg(geom: LegGeometry | None = None, name: str = "leg",
 
 
 def generate_tripod(geom: TripodGeometry | None = None, name: str = "tripod",
-                    circle_points: int = 12) -> Mesh:
-    """Mesh the whole robot: trefoil platform and three legs fused into one body."""
+                    circle_points: int = 12, leg_element_size: float | None = None) -> Mesh:
+    """Mesh the whole robot: trefoil platform and three legs fused into one body.
+
+    ``leg_element_size`` (mm) meshes the legs finer than the platform; a coarse leg surface
+    otherwise cuts chords deep enough that the cables (2 mm under the surface) leave the mesh.
+    """
     geom = geom or TripodGeometry()
     geom.validate()
     gmsh = _gmsh_session()
@@ -112,6 +116,27 @@ def generate_tripod(geom: TripodGeometry | None = None, name: str = "tripod",
         occ.fuse(plate_vols, legs)
         occ.removeAllDuplicates()
         occ.synchronize()
+        leg_size = min(geom.element_size, leg_element_size or geom.element_size)
+        if leg_size < geom.element_size:
+            # finer elements inside each leg (Cylinder fields), combined with Min
+            fields = []
+            for a in geom.leg_axes():
+                f = gmsh.model.mesh.field.add("Cylinder")
+                fld = gmsh.model.mesh.field
+                fld.setNumber(f, "XCenter", a[0])
+                fld.setNumber(f, "YCenter", a[1])
+                fld.setNumber(f, "ZCenter", z0 - geom.leg.length / 2)
+                fld.setNumber(f, "XAxis", 0)
+                fld.setNumber(f, "YAxis", 0)
+                fld.setNumber(f, "ZAxis", geom.leg.length + 2)
+                fld.setNumber(f, "Radius", geom.leg.radius + 1)
+                fld.setNumber(f, "VIn", leg_size)
+                fld.setNumber(f, "VOut", geom.element_size)
+                fields.append(f)
+            fmin = gmsh.model.mesh.field.add("Min")
+            gmsh.model.mesh.field.setNumbers(fmin, "FieldsList", fields)
+            gmsh.model.mesh.field.setAsBackgroundMesh(fmin)
+            gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
         nodes, tets = _mesh_volume(gmsh, geom.element_size, circle_points)
     finally:
         gmsh.finalize()
@@ -188,12 +213,13 @@ def _as_dict(geometry):
 
 def standard_mesh(name: str) -> tuple[Mesh, object]:
     """Generate one of :data:`STANDARD_MESHES` (and return its geometry)."""
-    kind, size, circle = STANDARD_MESHES[name]
+    kind, size, circle, leg_size = STANDARD_MESHES[name]
     if kind == "leg":
         geom = LegGeometry(element_size=size)
         return generate_leg(geom, name=name, circle_points=circle), geom
     geom = TripodGeometry(element_size=size)
-    return generate_tripod(geom, name=name, circle_points=circle), geom
+    return generate_tripod(geom, name=name, circle_points=circle,
+                           leg_element_size=leg_size), geom
 
 
 def main(argv=None) -> None:

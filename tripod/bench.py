@@ -1,0 +1,149 @@
+"""Throughput benchmark of the FEM step (``python -m tripod.bench``); prints and writes JSON.
+
+For each mesh, solver variant and number of copies it times ``step_batch`` under ``jit`` after a
+warm-up (compile time reported apart) and reports:
+
+* ``env_steps_per_s`` — copies × steps per second (one env-step = one 0.01 s step of one copy),
+* ``element_iterations_per_s`` — tetrahedra × CG iterations × copies per second (the hot loop),
+* ``us_per_copy_step`` and ``ns_per_element_iteration`` — cost per copy and per element.
+
+Scenes: the leg (fixed top, 3 cables) and the whole tripod (9 cables, free-falling: no floor yet).
+Random cable commands in 0..25 mm change every step. The same command runs unchanged on a GPU.
+
+Examples::
+
+    python -m tripod.bench                       # default sweep → runs/bench/bench-<host>.json
+    python -m tripod.bench --quick               # a small sweep for a smoke check
+    python -m tripod.bench --meshes tripod_coarse --copies 256 1024 --tangents element warped
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def _machine() -> dict:
+    dev = jax.devices()[0]
+    info = {"platform": dev.platform, "device": dev.device_kind, "jax": jax.__version__,
+            "host": platform.node(), "cpu": platform.processor() or platform.machine()}
+    try:
+        import os
+
+        info["cpu_count"] = os.cpu_count()
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    info["cpu"] = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return info
+
+
+def _scene(mesh_name: str, cfg):
+    from tripod import fem
+    from tripod.scenes import ANCHOR_RADIUS, LEG_MASS
+
+    mesh = fem.load_mesh(mesh_name)
+    if mesh_name.startswith("leg"):
+        params = fem.Params.create(mass=LEG_MASS, dtype=jnp.float32)
+        body = fem.make_body(mesh, fixed="leg_top", config=cfg, params=params,
+                             anchor_radius=ANCHOR_RADIUS, dtype=jnp.float32)
+    else:
+        params = fem.Params.create(dtype=jnp.float32)
+        body = fem.make_body(mesh, config=cfg, params=params, anchor_radius=ANCHOR_RADIUS,
+                             dtype=jnp.float32)
+    return body, params
+
+
+def bench_one(mesh_name: str, copies: int, tangent: str, cg_iters: int, steps: int,
+              repeats: int = 3) -> dict:
+    """Time ``steps`` jitted steps (one ``lax.scan``) for ``copies`` copies; best of repeats."""
+    from tripod import fem
+
+    cfg = fem.SimConfig(tangent=tangent, cg_iters=cg_iters)
+    body, params = _scene(mesh_name, cfg)
+    s0 = fem.init_state(body)
+    state = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (copies,) + a.shape), s0)
+    rng = np.random.default_rng(0)
+    controls = jnp.asarray(rng.uniform(0, 25, (steps, copies, body.n_cables)), jnp.float32)
+
+    @jax.jit
+    def run(state, controls):
+        def f(s, u):
+            return fem.step_batch(body, params, s, u), None
+
+        return jax.lax.scan(f, state, controls)[0]
+
+    t0 = time.perf_counter()
+    out = run(state, controls)
+    out.x.block_until_ready()
+    compile_s = time.perf_counter() - t0
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = run(state, controls)
+        out.x.block_until_ready()
+        best = min(best, time.perf_counter() - t0)
+    finite = bool(jnp.all(jnp.isfinite(out.x)))
+    per_step = best / steps
+    elem_it = body.n_tets * cg_iters * copies / per_step
+    return {
+        "mesh": mesh_name, "n_nodes": body.n_nodes, "n_tets": body.n_tets,
+        "n_cables": body.n_cables, "copies": copies, "tangent": tangent, "cg_iters": cg_iters,
+        "preconditioner": "dense" if body.dense_precond else "block_jacobi",
+        "steps_timed": steps, "compile_plus_first_run_s": round(compile_s, 3),
+        "s_per_batch_step": per_step, "env_steps_per_s": copies / per_step,
+        "element_iterations_per_s": elem_it, "us_per_copy_step": 1e6 * per_step / copies,
+        "ns_per_element_iteration": 1e9 / elem_it, "finite": finite,
+    }
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--meshes", nargs="+", default=["leg_coarse", "tripod_coarse"])
+    p.add_argument("--copies", nargs="+", type=int, default=[1, 64, 256, 1024])
+    p.add_argument("--tangents", nargs="+", default=["element", "warped"])
+    p.add_argument("--cg-iters", type=int, default=4)
+    p.add_argument("--steps", type=int, default=10, help="steps per timed run")
+    p.add_argument("--quick", action="store_true", help="1 and 64 copies, leg only")
+    p.add_argument("--out", default=None, help="JSON path (default runs/bench/bench-<dev>.json)")
+    a = p.parse_args(argv)
+    if a.quick:
+        a.meshes, a.copies, a.tangents = ["leg_coarse"], [1, 64], ["element"]
+    machine = _machine()
+    rows = []
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover
+        def tqdm(x, **_):
+            return x
+    jobs = [(m, c, t) for m in a.meshes for t in a.tangents for c in a.copies]
+    print(f"device: {machine['device']} ({machine['platform']}), cpu: {machine.get('cpu')}")
+    print(f"{'mesh':14s} {'tets':>6s} {'tangent':8s} {'copies':>6s} {'env-steps/s':>12s} "
+          f"{'Melem-it/s':>11s} {'us/copy-step':>12s} {'compile s':>9s}")
+    for mesh, copies, tangent in tqdm(jobs, desc="bench", leave=False):
+        r = bench_one(mesh, copies, tangent, a.cg_iters, a.steps)
+        rows.append(r)
+        tqdm.write(f"{mesh:14s} {r['n_tets']:6d} {tangent:8s} {copies:6d} "
+                   f"{r['env_steps_per_s']:12.0f} {r['element_iterations_per_s'] / 1e6:11.2f} "
+                   f"{r['us_per_copy_step']:12.1f} {r['compile_plus_first_run_s']:9.1f}")
+    out = Path(a.out) if a.out else Path("runs/bench") / (
+        f"bench-{machine['platform']}-{machine['device'].replace(' ', '_')}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"machine": machine, "date": time.strftime("%Y-%m-%d %H:%M"),
+                               "args": vars(a), "results": rows}, indent=1))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
