@@ -8,7 +8,9 @@ warm-up (compile time reported apart) and reports:
 * ``us_per_copy_step`` and ``ns_per_element_iteration`` — cost per copy and per element.
 
 Scenes: the leg (fixed top, 3 cables) and the whole tripod (9 cables, free-falling: no floor yet).
-Random cable commands in 0..25 mm change every step. The same command runs unchanged on a GPU.
+Random cable commands, new uniform values in 0..25 mm every step, reached at most at
+``--max-cable-speed`` (default 500 mm/s; without a limit such jumps invert elements of the free
+robot). The same command runs unchanged on a GPU.
 
 Examples::
 
@@ -65,11 +67,11 @@ def _scene(mesh_name: str, cfg):
 
 
 def bench_one(mesh_name: str, copies: int, tangent: str, cg_iters: int, steps: int,
-              repeats: int = 3) -> dict:
+              repeats: int = 3, max_cable_speed: float | None = 500.0) -> dict:
     """Time ``steps`` jitted steps (one ``lax.scan``) for ``copies`` copies; best of repeats."""
     from tripod import fem
 
-    cfg = fem.SimConfig(tangent=tangent, cg_iters=cg_iters)
+    cfg = fem.SimConfig(tangent=tangent, cg_iters=cg_iters, max_cable_speed=max_cable_speed)
     body, params = _scene(mesh_name, cfg)
     s0 = fem.init_state(body)
     state = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (copies,) + a.shape), s0)
@@ -99,6 +101,7 @@ def bench_one(mesh_name: str, copies: int, tangent: str, cg_iters: int, steps: i
     return {
         "mesh": mesh_name, "n_nodes": body.n_nodes, "n_tets": body.n_tets,
         "n_cables": body.n_cables, "copies": copies, "tangent": tangent, "cg_iters": cg_iters,
+        "max_cable_speed_mm_s": max_cable_speed,
         "preconditioner": "dense" if body.dense_precond else "block_jacobi",
         "steps_timed": steps, "compile_plus_first_run_s": round(compile_s, 3),
         "s_per_batch_step": per_step, "env_steps_per_s": copies / per_step,
@@ -115,6 +118,8 @@ def main(argv=None) -> None:
     p.add_argument("--tangents", nargs="+", default=["element", "warped"])
     p.add_argument("--cg-iters", type=int, default=4)
     p.add_argument("--steps", type=int, default=10, help="steps per timed run")
+    p.add_argument("--max-cable-speed", type=float, default=500.0,
+                   help="actuator speed limit (mm/s) for the random commands; 0 = none")
     p.add_argument("--quick", action="store_true", help="1 and 64 copies, leg only")
     p.add_argument("--out", default=None, help="JSON path (default runs/bench/bench-<dev>.json)")
     a = p.parse_args(argv)
@@ -132,7 +137,8 @@ def main(argv=None) -> None:
     print(f"{'mesh':14s} {'tets':>6s} {'tangent':8s} {'copies':>6s} {'env-steps/s':>12s} "
           f"{'Melem-it/s':>11s} {'us/copy-step':>12s} {'compile s':>9s}")
     for mesh, copies, tangent in tqdm(jobs, desc="bench", leave=False):
-        r = bench_one(mesh, copies, tangent, a.cg_iters, a.steps)
+        r = bench_one(mesh, copies, tangent, a.cg_iters, a.steps,
+                      max_cable_speed=a.max_cable_speed or None)
         rows.append(r)
         tqdm.write(f"{mesh:14s} {r['n_tets']:6d} {tangent:8s} {copies:6d} "
                    f"{r['env_steps_per_s']:12.0f} {r['element_iterations_per_s'] / 1e6:11.2f} "

@@ -43,12 +43,16 @@ class Body:
       dm_inv: (E, 3, 3) inverse rest edge matrices (1/mm).
       rest_frame: (3, 3, E) rest Gram–Schmidt frames (rows first).
       mass_w: (N,) fraction of the total mass carried by each node (sums to 1).
+      node_vol_inv: (N,) 1 / (volume attributed to each node, Σ_e∋n V_e / 4) (1/mm³).
       free: (3, N) 1.0 for free degrees of freedom, 0.0 for fixed ones (component-major).
       k_lam, k_mu: (3N, 3N) sparse BCSR rest-stiffness parts (mm), component-major dofs.
       precond: (3N, 3N) dense inverse of the nominal rest matrix (1/kg), or (3, 3, N) block
         inverses.
       cable_nodes: (C, P, K) int32; cable_w: (C, P, K) embedding weights; cable_seg: (C, P−1);
         cable_rest: (C,) rest lengths (mm).
+      cable_local: (C, P, K) cable node indices into ``cable_dof_nodes`` (static, sorted node
+        ids the cables touch); precond_cols: (3N, 3·n_cd) the columns of the dense
+        preconditioner at those nodes' dofs (empty without a dense preconditioner).
       config: static :class:`SimConfig`.
       node_set_names, cable_names: static names; node_sets: static dict name → tuple(indices).
       dense_precond: static, whether ``precond`` is dense.
@@ -61,6 +65,7 @@ class Body:
     dm_inv: jnp.ndarray
     rest_frame: jnp.ndarray
     mass_w: jnp.ndarray
+    node_vol_inv: jnp.ndarray
     free: jnp.ndarray
     k_lam: jsparse.BCSR
     k_mu: jsparse.BCSR
@@ -69,10 +74,13 @@ class Body:
     cable_w: jnp.ndarray
     cable_seg: jnp.ndarray
     cable_rest: jnp.ndarray
+    cable_local: jnp.ndarray
+    precond_cols: jnp.ndarray
     config: SimConfig = struct.field(pytree_node=False)
     cable_names: tuple = struct.field(pytree_node=False, default=())
     node_sets: dict = struct.field(pytree_node=False, default_factory=dict)
     dense_precond: bool = struct.field(pytree_node=False, default=True)
+    cable_dof_nodes: tuple = struct.field(pytree_node=False, default=())
     name: str = struct.field(pytree_node=False, default="body")
 
     @property
@@ -172,6 +180,8 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
     grad_n, vol, dm_inv = el.shape_gradients(nodes, tets)
     x = nodes[tets]
     frame = _gs_frame_np(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0])
+    node_vol = np.zeros(n)
+    np.add.at(node_vol, tets.ravel(), np.repeat(vol / 4.0, 4))
     if config.mass_mode == "uniform":
         mass_w = np.full(n, 1.0 / n)
     else:
@@ -221,6 +231,17 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         a0 = a0 * fr[:, :, None] * fr[:, None, :] + np.eye(3) * (1.0 - fr)[:, :, None]
         precond = np.linalg.inv(a0).transpose(1, 2, 0)  # (3, 3, N)
 
+    cnodes = packed["nodes"]
+    cd = np.unique(cnodes[packed["weights"] != 0]) if cnodes.size else np.zeros(0, np.int64)
+    local = np.zeros(n, np.int64)
+    local[cd] = np.arange(len(cd))
+    cable_local = local[cnodes] if cnodes.size else cnodes
+    if use_dense and len(cd):
+        dof_cols = (cd[None, :] + n * np.arange(3)[:, None]).reshape(-1)
+        precond_cols = precond[:, dof_cols]
+    else:
+        precond_cols = np.zeros((0, 0))
+
     def arr(a):
         return jnp.asarray(a, dtype=dtype)
 
@@ -233,10 +254,13 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
     return Body(
         rest_x=arr(nodes), tets=jnp.asarray(tets, jnp.int32), grad_n=arr(grad_n), vol=arr(vol),
         dm_inv=arr(dm_inv), rest_frame=arr(frame.transpose(1, 2, 0)), mass_w=arr(mass_w),
+        node_vol_inv=arr(1.0 / node_vol),
         free=arr(free3),
         k_lam=bcsr(kl), k_mu=bcsr(km), precond=arr(precond),
         cable_nodes=jnp.asarray(packed["nodes"], jnp.int32), cable_w=arr(packed["weights"]),
         cable_seg=arr(packed["seg_mask"]), cable_rest=arr(packed["rest_length"]),
+        cable_local=jnp.asarray(cable_local, jnp.int32), precond_cols=arr(precond_cols),
+        cable_dof_nodes=tuple(int(i) for i in cd),
         config=config, cable_names=names, node_sets=node_sets, dense_precond=use_dense,
         name=mesh.name)
 

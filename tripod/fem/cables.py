@@ -191,6 +191,27 @@ def hessian_apply(x, cnodes, cweights, seg_mask, weight, v, n_nodes: int):
     return jax.vmap(lambda f: jax.ops.segment_sum(f, ids, num_segments=n_nodes))(flat)
 
 
+def jac_transpose_columns(grad, cnodes, cweights, scale, n_nodes: int):
+    """Columns ``Jᵀ e_i · scale_i`` for every cable at once: (C, B) → (3, N, C, B), one scatter.
+
+    The cable axis sits between nodes and copies so that ``(3N, C·B)`` is a free reshape for the
+    shared preconditioner matmul (no transposes in the step).
+    """
+    n_c = cnodes.shape[0]
+    pf = grad * scale[None, :, None, :]  # (3, C, P, B)
+    nf = pf[:, :, :, None, :] * cweights[None, :, :, :, None]  # (3, C, P, K, B)
+    flat = nf.reshape(3, -1, nf.shape[-1])
+    ids = (cnodes * n_c + jnp.arange(n_c)[:, None, None]).reshape(-1)
+    out = jax.vmap(lambda f: jax.ops.segment_sum(f, ids, num_segments=n_c * n_nodes))(flat)
+    return out.reshape(3, n_nodes, n_c, -1)
+
+
+def jac_apply_columns(grad, cnodes, cweights, cols):
+    """J applied to every column of (3, N, M, B) → (C, M, B)."""
+    pts = jnp.sum(cols[:, cnodes] * cweights[None, :, :, :, None, None], axis=3)  # (3,C,P,M,B)
+    return jnp.sum(grad[:, :, :, None, :] * pts, axis=(0, 2))
+
+
 def jac_apply(grad, cnodes, cweights, v):
     """J v: (3, C, P, B) point gradients, v (3, N, B) → (C, B)."""
     return jnp.sum(grad * cable_points(v, cnodes, cweights), axis=(0, 2))

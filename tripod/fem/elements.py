@@ -4,8 +4,9 @@ Layout. The hot kernels work on a whole batch of copies at once, *component axes
 copy axis last*: node fields are ``(3, N, B)``, element matrices ``(3, 3, E, B)``. Gathering an
 element's nodes copies contiguous rows of ``B`` numbers, and every 3×3 product is unrolled into
 sums of products of ``(E, B)`` planes that XLA fuses into tight vector loops. (Measured on the
-2-core CI CPU: broadcast-multiply-reduce 3×3 products ran 40× slower, ``einsum`` over (e, b) batch
-dimensions 1.6× slower.) Per-copy material parameters are ``(B,)`` vectors broadcast along the
+2-core CI CPU, tripod_coarse × 256 copies: this kernel 6.0 ms per product (47 M
+element-products/s); ``einsum`` contractions 10.7 ms; the same with optimisation barriers between
+stages 11 ms; broadcast-multiply-reduce 3×3 products 40× slower.) Per-copy material parameters are ``(B,)`` vectors broadcast along the
 last axis.
 
 Corotational element (SOFA ``TetrahedronFEMForceField``, method ``"large"``). For element ``e`` with
@@ -109,8 +110,15 @@ def gather_elements(x, tets):
 
 
 def grad_field(xe, grad_n):
-    """Σ_i x_i ⊗ ∇N_i: (3, E, 4, B), (E, 4, 3) → (3, 3, E, B) (deformation gradient for x)."""
-    return jnp.einsum("ceib,eij->cjeb", xe, grad_n)
+    """Σ_i x_i ⊗ ∇N_i: (3, E, 4, B), (E, 4, 3) → (3, 3, E, B) (deformation gradient for x).
+
+    Unrolled into sums of products of (E, B) planes: XLA fuses the gather and the products into
+    one loop (an ``einsum`` here became a batched dot and ran 1.8× slower in the whole kernel).
+    """
+    g = [[grad_n[:, i, j][:, None] for j in range(3)] for i in range(4)]
+    return jnp.stack([jnp.stack([xe[c, :, 0] * g[0][j] + xe[c, :, 1] * g[1][j]
+                                 + xe[c, :, 2] * g[2][j] + xe[c, :, 3] * g[3][j]
+                                 for j in range(3)]) for c in range(3)])
 
 
 def rotations(F, xe, rest_frame, method: str = "large"):
@@ -190,11 +198,12 @@ def corotational_stress_product(G, Q, lam, mu, vol, grad_n, subtract_identity: b
     tr = L[0][0] + L[1][1] + L[2][2]
     sig = [[mu * (L[a][j] + L[j][a]) + (lam * tr if a == j else 0.0) for j in range(3)]
            for a in range(3)]
-    sig = jax.lax.optimization_barrier(jnp.stack([jnp.stack(r) for r in sig]))
     v = vol[:, None]
-    S = jnp.stack([jnp.stack([(Q[c, 0] * sig[0, j] + Q[c, 1] * sig[1, j] + Q[c, 2] * sig[2, j])
-                              * v for j in range(3)]) for c in range(3)])
-    return jnp.einsum("cjeb,eij->ceib", S, grad_n)
+    S = [[(Q[c, 0] * sig[0][j] + Q[c, 1] * sig[1][j] + Q[c, 2] * sig[2][j]) * v
+          for j in range(3)] for c in range(3)]
+    g = [[grad_n[:, i, j][:, None] for j in range(3)] for i in range(4)]
+    return jnp.stack([jnp.stack([S[c][0] * g[i][0] + S[c][1] * g[i][1] + S[c][2] * g[i][2]
+                                 for i in range(4)], axis=1) for c in range(3)])
 
 
 def scatter_nodes(fe, tets, n_nodes: int):

@@ -101,6 +101,17 @@ class _Ops:
             return -el.scatter_nodes(fe, b.tets, self.n)
         return -jax.grad(self._nh_energy)(self.x)
 
+    def force_minus_tangent(self, w):
+        """f(x) − T w (3, N, B). For the corotational element with its own tangent this is one
+        kernel call, ``−Q K0 (Qᵀ(x + w) − X)``, instead of a force and a stiffness product."""
+        if self.cfg.material == "corotational" and self.cfg.tangent == "element":
+            b, pb = self.body, self.pb
+            Fw = el.grad_field(el.gather_elements(self.x + w, b.tets), b.grad_n)
+            fe = el.corotational_stress_product(Fw, self.Q, pb["lam"], pb["mu"], b.vol,
+                                                b.grad_n, subtract_identity=True)
+            return -el.scatter_nodes(fe, b.tets, self.n)
+        return self.elastic_force() - self.tangent(w)
+
     def _nh_energy(self, x):
         b, pb = self.body, self.pb
         xe = el.gather_elements(x, b.tets)
@@ -138,26 +149,30 @@ class _Ops:
         return ap * self.free + p * (1.0 - self.free)
 
     def precond(self, r):
-        """Approximate A⁻¹ r: the shared nominal inverse rotated by node rotations."""
+        """Approximate A⁻¹ r for r (3, N, B), or (3, N, M, B) for M columns per copy: the
+        shared nominal inverse rotated by node rotations."""
         b = self.body
-        q = el.tmatvec(self.R, r)
+        R = self.R if r.ndim == 3 else self.R[:, :, :, None, :]
+        q = el.tmatvec(R, r)
         if b.dense_precond:
             z = (b.precond @ q.reshape(3 * self.n, -1)).reshape(q.shape)
         else:
-            z = el.matvec(b.precond[..., None], q)
-        return el.matvec(self.R, z)
+            pc = b.precond[..., None] if r.ndim == 3 else b.precond[..., None, None]
+            z = el.matvec(pc, q)
+        return el.matvec(R, z)
 
 
-def _node_rotations(body: Body, Q, iters: int = 3):
-    """Per-node rotations (3, 3, N, B): volume-weighted mean of adjacent element rotations,
-    re-orthonormalised by scaled Newton polar iterations."""
-    w = body.vol[:, None]
-    qe = jnp.broadcast_to((Q * w)[:, :, :, None, :], Q.shape[:3] + (4,) + Q.shape[3:])
-    flat = qe.reshape(9, -1, Q.shape[-1])
+def _node_rotations(body: Body, Q):
+    """Per-node frames (3, 3, N, B) for the preconditioner: the volume-weighted mean of the
+    adjacent element rotations. Not re-orthonormalised: ``R P0 Rᵀ`` stays symmetric positive
+    definite for any non-singular R, and for smooth motion the mean is within O(strain) of a
+    rotation, so the extra polar iterations bought no CG iterations."""
+    w = body.vol / 4.0
+    flat = (Q * w[:, None]).reshape(9, Q.shape[2], Q.shape[3])  # (9, E, B)
     ids = body.tets.reshape(-1)
-    s = jax.vmap(lambda f: jax.ops.segment_sum(f, ids, num_segments=body.n_nodes))(flat)
-    s = s.reshape(3, 3, body.n_nodes, Q.shape[-1])
-    return el.polar_rotation(s, iters=iters)
+    s = jax.vmap(lambda f: jax.ops.segment_sum(
+        jnp.repeat(f, 4, axis=0), ids, num_segments=body.n_nodes))(flat)
+    return s.reshape(3, 3, body.n_nodes, Q.shape[-1]) * body.node_vol_inv[:, None]
 
 
 def _dot(a, b):
@@ -184,13 +199,24 @@ def _kkt_solve(ops: _Ops, grad, rhs, c, active, iters: int):
     jac_t = functools.partial(cab.jac_transpose_apply, grad, body.cable_nodes, body.cable_w,
                               n_nodes=body.n_nodes)
     if n_c == 0:
-        return _pcg(ops, rhs, jnp.zeros_like(rhs), _plain_split(ops), iters), jnp.zeros_like(c)
+        delta, _ = _pcg(ops, rhs, jnp.zeros_like(rhs), _plain_split(ops), iters, None)
+        return delta, jnp.zeros_like(c)
     eye = jnp.eye(n_c, dtype=rhs.dtype)
-    # P Jᵀ e_i for every active cable: (C, 3, N, B), via one batched preconditioner call.
-    cols = jax.vmap(lambda e: jac_t(e[:, None] * active))(eye)  # (C, 3, N, B)
-    cols = cols * ops.free[None]
-    pcols = jax.vmap(ops.precond)(cols)
-    W = jax.vmap(jac, out_axes=1)(pcols)  # W[i, j, b] = J_i P Jᵀ_j
+    # Jᵀ e_i for every active cable (C, 3, N, B) in one scatter, then P Jᵀ in one batched call.
+    if body.dense_precond:
+        # Jᵀ lives on the few nodes the cables touch: use only those columns of P0.
+        cd = np.asarray(body.cable_dof_nodes)
+        cols = cab.jac_transpose_columns(grad, body.cable_local, body.cable_w, active, len(cd))
+        cols = cols * body.free[:, cd][:, :, None, None]  # (3, n_cd, C, B)
+        rc = ops.R[:, :, cd][:, :, :, None, :]
+        q = el.tmatvec(rc, cols).reshape(3 * len(cd), -1)
+        z = (body.precond_cols @ q).reshape(3, body.n_nodes, n_c, -1)
+        pcols = el.matvec(ops.R[:, :, :, None, :], z)
+    else:
+        cols = cab.jac_transpose_columns(grad, body.cable_nodes, body.cable_w, active,
+                                         body.n_nodes)
+        pcols = ops.precond(cols * ops.free[:, :, None])  # (3, N, C, B)
+    W = cab.jac_apply_columns(grad, body.cable_nodes, body.cable_w, pcols)  # J_i P Jᵀ_j
     W = W * active[:, None] * active[None, :] + eye[:, :, None] * (1.0 - active)[:, None, :]
     W = jnp.moveaxis(W, -1, 0)  # (B, C, C)
 
@@ -198,58 +224,59 @@ def _kkt_solve(ops: _Ops, grad, rhs, c, active, iters: int):
         return jnp.linalg.solve(W, y.T[..., None])[..., 0].T
 
     def combine(coef):  # Σ_j P Jᵀ_j coef_j → (3, N, B)
-        return jnp.einsum("jcnb,jb->cnb", pcols, coef)
+        return jnp.sum(pcols * coef[None, None], axis=2)
 
     def split(r):
-        """Residual with its cable-force part removed, and the projected preconditioned
-        residual: r − Jᵀ y and P r − P Jᵀ y with y = W⁻¹ J P r. Keeping r reduced avoids the
-        cancellation of the large Jᵀμ part (the residual-update variant of Gould et al.)."""
+        """Residual with its cable-force part removed, the projected preconditioned residual,
+        and the multipliers removed: r − Jᵀ y, P r − P Jᵀ y, y = W⁻¹ J P r. Keeping r reduced
+        avoids the cancellation of the large Jᵀμ part (residual update, Gould et al. 2001);
+        the removed y add up to the multipliers μ."""
         pr = ops.precond(r)
         y = w_solve(jac(pr) * active) * active
-        return r - jac_t(y) * ops.free, pr - combine(y)
+        return r - jac_t(y) * ops.free, pr - combine(y), y
 
     delta0 = combine(w_solve(c * active))
-    delta = _pcg(ops, rhs, delta0, split, iters)
+    delta, mu = _pcg(ops, rhs, delta0, split, iters, jnp.zeros_like(c))
     # Remove round-off drift off the constraint manifold (exact for the linearised constraint).
     delta = delta + combine(w_solve((c - jac(delta)) * active))
-    r = ops.system(delta) - rhs
-    mu = w_solve(jac(ops.precond(r)) * active) * active
-    return delta, mu
+    return delta, mu * active
 
 
 def _plain_split(ops: _Ops):
-    return lambda r: (r, ops.precond(r))
+    return lambda r: (r, ops.precond(r), None)
 
 
-def _pcg(ops: _Ops, rhs, x0, split, iters: int):
+def _pcg(ops: _Ops, rhs, x0, split, iters: int, y0):
     """(Projected) preconditioned CG on ``A x = rhs`` from x0 with a fixed iteration count.
 
-    ``split(r) → (r̃, z)`` returns the residual to keep and the search-direction residual
-    (plain CG: ``(r, P r)``; constrained: see :func:`_kkt_solve`).
+    ``split(r) → (r̃, z, y)`` returns the residual to keep, the search-direction residual and
+    the multipliers removed from r (plain CG: ``(r, P r, None)``; see :func:`_kkt_solve`).
+    Returns ``(x, Σ y)``.
     """
-    r, z = split(ops.system(x0) - rhs)
+    r, z, y = split(ops.system(x0) - rhs)
+    ysum = None if y0 is None else y0 + y
     d = -z
     rz = _dot(r, z)
-    rz0 = rz
-    # Stop (per copy) once the preconditioned residual has dropped by ~1/eps: past that, α is a
-    # ratio of two round-off numbers and would only add noise.
-    eps = jnp.finfo(rhs.dtype).eps
-    floor = (10.0 * eps) ** 2 * jnp.maximum(jnp.maximum(rz0, _dot(rhs, ops.precond(rhs))), _TINY)
+    # Stop (per copy) once the preconditioned residual has dropped by ~1/eps: past that, α is
+    # a ratio of two round-off numbers.
+    floor = (10.0 * jnp.finfo(rhs.dtype).eps) ** 2 * jnp.maximum(rz, _TINY)
 
     def body_fn(_, carry):
-        x, r, d, rz = carry
+        x, r, d, rz, ys = carry
         ad = ops.system(d)
         dad = _dot(d, ad)
         ok = (dad > _TINY) & (rz > floor)
         alpha = jnp.where(ok, rz / jnp.where(ok, dad, 1.0), 0.0)
         x = x + alpha * d
-        r, z = split(r + alpha * ad)
+        r, z, y = split(r + alpha * ad)
+        if ys is not None:
+            ys = ys + y
         rz_new = _dot(r, z)
         beta = jnp.where(ok, rz_new / jnp.where(ok, rz, 1.0), 0.0)
-        return x, r, jnp.where(ok, -z + beta * d, d), jnp.where(ok, rz_new, rz)
+        return x, r, jnp.where(ok, -z + beta * d, d), jnp.where(ok, rz_new, rz), ys
 
-    x, *_ = jax.lax.fori_loop(0, iters, body_fn, (x0, r, d, rz))
-    return x
+    x, *_, ysum = jax.lax.fori_loop(0, iters, body_fn, (x0, r, d, rz, ysum))
+    return x, ysum
 
 
 # ----------------------------------------------------------------------------- steps
@@ -271,7 +298,6 @@ def _step_core(body: Body, pb, x, v, tension, u):
         # Cable geometric stiffness T ∂²L/∂x², with the latest non-negative tension estimate.
         t_est = jnp.maximum(tension if k == 0 else -mu_acc / h, 0.0) if n_c else None
         ops = _Ops(body, pb, x_lin, t_est)
-        f = ops.elastic_force()
         m = ops.m[None]
         fext = m * pb["g"][:, None, :]
         length, grad = cab.lengths_and_tangents(x_lin, body.cable_nodes, body.cable_w,
@@ -279,17 +305,22 @@ def _step_core(body: Body, pb, x, v, tension, u):
         jac_t = functools.partial(cab.jac_transpose_apply, grad, body.cable_nodes, body.cable_w,
                                   n_nodes=body.n_nodes)
         jac = functools.partial(cab.jac_apply, grad, body.cable_nodes, body.cable_w)
-        if k == 0:
-            rhs = h * (f + fext - pb["alpha"] * m * v - (h + pb["beta"]) * ops.tangent(v))
+        if k == 0 and target is not None and cfg.max_cable_speed is not None:
+            reach = cfg.max_cable_speed * h
+            target = jnp.clip(target, length - reach, length + reach)
+        if k == 0:  # f(x_t) − (h + β) T v_t + f_ext − α M v_t
+            rhs = h * (ops.force_minus_tangent((h + pb["beta"]) * v) + fext
+                       - pb["alpha"] * m * v)
         else:
-            res = m * (v_k - v) - h * (f + fext - pb["alpha"] * m * v_k
-                                       - pb["beta"] * ops.tangent(v_k))
+            res = m * (v_k - v) - h * (ops.force_minus_tangent(pb["beta"] * v_k) + fext
+                                       - pb["alpha"] * m * v_k)
             rhs = -res + (jac_t(mu_acc) if n_c else 0.0)
         if mode == "force" or n_c == 0:
             if n_c:
                 rhs = rhs - h * jac_t(u)  # tension u pulls: force = −T ∂L/∂x
             rhs = rhs * ops.free
-            delta = _pcg(ops, rhs, jnp.zeros_like(rhs), _plain_split(ops), cfg.cg_iters)
+            delta, _ = _pcg(ops, rhs, jnp.zeros_like(rhs), _plain_split(ops), cfg.cg_iters,
+                            None)
             dmu = jnp.zeros_like(mu_acc)
         else:
             rhs = rhs * ops.free

@@ -125,6 +125,10 @@ class SimConfig:
         tendon), or ``"force"`` (the command is the tension, kg·mm/s²).
       mass_mode: ``"uniform"`` (SOFA UniformMass) or ``"lumped"`` (volume-weighted).
       substeps: explicit sub-steps per step.
+      max_cable_speed: actuator speed limit (mm/s) or None (SOFA: the command is reached in one
+        step). With a limit, each step's length target is clamped to within ``speed · dt`` of the
+        current length; equilibria are unchanged. A command jumping 25 mm in one 0.01 s step asks
+        for 2500 mm/s and can invert elements of a free robot.
     """
 
     dt: float = 0.01
@@ -139,6 +143,7 @@ class SimConfig:
     cable_mode: str = "two_sided"
     mass_mode: str = "uniform"
     substeps: int = 1
+    max_cable_speed: float | None = None
 
     def __post_init__(self):
         checks = dict(integrator=INTEGRATORS, tangent=TANGENTS, preconditioner=PRECONDITIONERS,
@@ -149,6 +154,9 @@ class SimConfig:
                 raise ValueError(f"SimConfig.{k}={getattr(self, k)!r}; choose one of {allowed}")
         if not (self.dt > 0 and np.isfinite(self.dt)):
             raise ValueError(f"SimConfig.dt must be positive, got {self.dt}")
+        if self.max_cable_speed is not None and not self.max_cable_speed > 0:
+            raise ValueError(f"SimConfig.max_cable_speed must be positive or None, got "
+                             f"{self.max_cable_speed}")
         for k in ("newton_iters", "cg_iters", "substeps"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"SimConfig.{k} must be >= 1, got {getattr(self, k)}")

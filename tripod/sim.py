@@ -1,0 +1,205 @@
+"""Run a scene and write its results (``python -m tripod.sim``).
+
+The default run drives the single-leg scene through a cable pattern: each cable in turn is pulled
+to ``--amplitude`` mm and released (a circling tip), then all three together. It writes a run
+folder ``runs/sim-<scene>-<time>/`` with
+
+* ``config.json``  — every setting (scene, mesh, solver config, parameters, pattern),
+* ``trajectory.npz`` — times (T,), commands (T, C), node positions (T', N, 3), tip (T, 3),
+  cable tensions (T, C), element connectivity,
+* ``summary.json`` — tip excursion, cable-length errors, wall time, steps/s,
+* ``leg.png`` — tip path and cable commands/tensions over time,
+* ``vtk/step_*.vtu`` (+ ``series.vtu.series``) — the deforming mesh for ParaView (``--vtk-every``).
+
+A recorded command sequence replaces the pattern with ``--commands FILE`` (``.npy``/``.npz``
+array ``commands`` of shape (T, C), or a CSV with one column per cable named as the cables).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def leg_pattern(steps: int, amplitude: float, dt: float) -> np.ndarray:
+    """(T, 3) shortenings (mm): pull each cable in turn (smooth bumps), then all three."""
+    t = np.arange(steps) * dt
+    period = steps * dt / 4.0
+    out = np.zeros((steps, 3))
+    for k in range(3):
+        phase = (t - k * period) / period
+        bump = np.where((phase >= 0) & (phase < 1), np.sin(np.pi * np.clip(phase, 0, 1)) ** 2, 0)
+        out[:, k] = amplitude * bump
+    phase = (t - 3 * period) / period
+    out += (amplitude * np.where(phase >= 0, np.sin(np.pi * np.clip(phase, 0, 1)) ** 2, 0)
+            )[:, None]
+    return out
+
+
+def load_commands(path: str | Path, cable_names) -> np.ndarray:
+    """Read a (T, C) command sequence from .npy/.npz/.csv; clear errors for bad files."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"command file not found: {path}")
+    if path.suffix == ".npy":
+        arr = np.load(path)
+    elif path.suffix == ".npz":
+        with np.load(path) as z:
+            if "commands" not in z:
+                raise ValueError(f"{path} has no array 'commands' (has {list(z.keys())})")
+            arr = z["commands"]
+    elif path.suffix == ".csv":
+        import csv
+
+        with open(path) as f:
+            rows = list(csv.DictReader(f))
+        missing = [c for c in cable_names if rows and c not in rows[0]]
+        if not rows or missing:
+            raise ValueError(f"{path}: needs one column per cable {list(cable_names)}; "
+                             f"missing {missing or 'all rows'}")
+        arr = np.array([[float(r[c]) for c in cable_names] for r in rows])
+    else:
+        raise ValueError(f"unsupported command file type {path.suffix!r} (.npy, .npz, .csv)")
+    arr = np.asarray(arr, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != len(cable_names):
+        raise ValueError(f"commands must be (T, {len(cable_names)}), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{path}: commands contain NaN or inf")
+    return arr
+
+
+def write_vtu_series(folder: Path, nodes_t: np.ndarray, tets: np.ndarray, times: np.ndarray):
+    """One .vtu per saved frame plus a ParaView ``.series`` index."""
+    import meshio
+
+    folder.mkdir(parents=True, exist_ok=True)
+    files = []
+    for k, (x, t) in enumerate(zip(nodes_t, times, strict=True)):
+        name = f"step_{k:05d}.vtu"
+        meshio.write(folder / name, meshio.Mesh(x, [("tetra", tets)],
+                                                point_data={"displacement": x - nodes_t[0]}))
+        files.append({"name": name, "time": float(t)})
+    (folder / "series.vtu.series").write_text(json.dumps({"file-series-version": "1.0",
+                                                          "files": files}))
+
+
+def plot_leg(path: Path, times, tip, commands, tension, cable_names):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 3, figsize=(14, 4))
+    d = tip - tip[0]
+    ax[0].plot(d[:, 0], d[:, 1])
+    ax[0].set(xlabel="tip x (mm)", ylabel="tip y (mm)", title="tip path (top view)",
+              aspect="equal")
+    for k, n in enumerate(cable_names):
+        ax[1].plot(times, commands[:, k], label=n)
+        ax[2].plot(times, tension[:, k] / 1e3, label=n)
+    ax[1].set(xlabel="time (s)", ylabel="shortening (mm)", title="cable commands")
+    ax[2].set(xlabel="time (s)", ylabel="tension (N)", title="cable tensions")
+    ax[1].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> Path:
+    from tqdm import tqdm
+
+    from tripod import fem
+    from tripod.fem import cables as cab
+    from tripod.fem import pipeline as pl
+    from tripod.scenes import leg_scene
+
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scene", default="leg", choices=["leg"], help="scene to run")
+    p.add_argument("--mesh", default="leg_coarse", help="mesh name or path")
+    p.add_argument("--steps", type=int, default=400, help="steps of 0.01 s")
+    p.add_argument("--amplitude", type=float, default=10.0, help="pattern shortening (mm)")
+    p.add_argument("--commands", help="recorded (T, C) commands (.npy/.npz/.csv)")
+    p.add_argument("--cable-mode", default="two_sided", choices=["two_sided", "pull_only"])
+    p.add_argument("--cg-iters", type=int, default=4)
+    p.add_argument("--vtk-every", type=int, default=20, help="VTU frame interval (0: none)")
+    p.add_argument("--out", default="runs", help="parent folder of the run folder")
+    a = p.parse_args(argv)
+
+    cfg = fem.SimConfig(cable_mode=a.cable_mode, cg_iters=a.cg_iters)
+    scene = leg_scene(a.mesh, config=cfg)
+    body, params = scene.body, scene.params
+    if a.commands:
+        commands = load_commands(a.commands, body.cable_names)
+    else:
+        commands = leg_pattern(a.steps, a.amplitude, cfg.dt)
+    steps = len(commands)
+    run = Path(a.out) / f"sim-{a.scene}-{time.strftime('%Y%m%d-%H%M%S')}"
+    run.mkdir(parents=True, exist_ok=True)
+    config = {"scene": a.scene, "mesh": a.mesh, "steps": steps, "amplitude_mm": a.amplitude,
+              "commands_file": a.commands, "sim_config": dataclasses.asdict(cfg),
+              "params": {k: np.asarray(v).tolist() for k, v in
+                         dataclasses.asdict(params).items()},
+              "n_nodes": body.n_nodes, "n_tets": body.n_tets, "cables": body.cable_names,
+              "device": str(jax.devices()[0])}
+    (run / "config.json").write_text(json.dumps(config, indent=1))
+    print(f"scene {a.scene}: {body.n_nodes} nodes, {body.n_tets} tets, {steps} steps "
+          f"on {jax.devices()[0].platform} → {run}")
+
+    chunk = 50
+    every = a.vtk_every if a.vtk_every > 0 else chunk
+    run_chunk = jax.jit(lambda s, u: fem.rollout(body, params, s, u, save_every=1))
+    state = fem.init_state(body)
+    xs, tens = [], []
+    cmds = jnp.asarray(commands, body.rest_x.dtype)
+    t0 = time.perf_counter()
+    with tqdm(total=steps, desc="simulating", unit="step") as bar:
+        for start in range(0, steps, chunk):
+            u = cmds[start:start + chunk]
+            if len(u) < chunk:  # pad the last chunk (same compiled shape), drop the extra
+                u = jnp.concatenate([u, jnp.repeat(u[-1:], chunk - len(u), 0)])
+            state_next, traj = run_chunk(state, u)
+            n = min(chunk, steps - start)
+            xs.append(np.asarray(traj.x[:n]))
+            tens.append(np.asarray(traj.tension[:n]))
+            state = state_next if n == chunk else jax.tree_util.tree_map(
+                lambda a, n=n: a[n - 1], traj)
+            bar.update(n)
+    wall = time.perf_counter() - t0
+    x_all = np.concatenate(xs)
+    fem.check_finite(fem.State(x=x_all, v=x_all, t=None, tension=None))
+    tension = np.concatenate(tens)
+    tip_idx = body.node_set(scene.readout)
+    tip = np.concatenate([np.asarray(body.rest_x)[tip_idx].mean(0)[None],
+                          x_all[:, tip_idx].mean(1)])[1:]
+    times = (np.arange(steps) + 1) * cfg.dt
+    length, _ = cab.lengths_and_tangents(pl._to_internal(jnp.asarray(x_all[-1:])),
+                                         body.cable_nodes, body.cable_w, body.cable_seg)
+    final_err = np.asarray(length[:, 0]) - (np.asarray(body.cable_rest) - commands[-1])
+    saved = x_all[::every]
+    np.savez_compressed(run / "trajectory.npz", times=times, commands=commands,
+                        positions=saved, positions_every=every, tip=tip, tension=tension,
+                        tets=np.asarray(body.tets), rest=np.asarray(body.rest_x))
+    if a.vtk_every > 0:
+        write_vtu_series(run / "vtk", saved, np.asarray(body.tets), times[::every])
+    plot_leg(run / "leg.png", times, tip, commands, tension, body.cable_names)
+    d = tip - np.asarray(body.rest_x)[tip_idx].mean(0)
+    summary = {"steps": steps, "wall_s_including_compile": wall, "steps_per_s": steps / wall,
+               "max_tip_lateral_mm": float(np.hypot(d[:, 0], d[:, 1]).max()),
+               "max_tip_rise_mm": float(d[:, 2].max()),
+               "final_cable_length_error_mm": final_err.tolist(),
+               "max_tension_N": float(np.abs(tension).max() / 1e3)}
+    (run / "summary.json").write_text(json.dumps(summary, indent=1))
+    print(json.dumps(summary, indent=1))
+    return run
+
+
+if __name__ == "__main__":
+    main()
