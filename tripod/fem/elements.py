@@ -6,8 +6,8 @@ element's nodes copies contiguous rows of ``B`` numbers, and every 3×3 product 
 sums of products of ``(E, B)`` planes that XLA fuses into tight vector loops. (Measured on the
 2-core CI CPU, tripod_coarse × 256 copies: this kernel 6.0 ms per product (47 M
 element-products/s); ``einsum`` contractions 10.7 ms; the same with optimisation barriers between
-stages 11 ms; broadcast-multiply-reduce 3×3 products 40× slower.) Per-copy material parameters are ``(B,)`` vectors broadcast along the
-last axis.
+stages 11 ms; broadcast-multiply-reduce 3×3 products 40× slower.) Per-copy material parameters
+are ``(B,)`` vectors broadcast along the last axis.
 
 Corotational element (SOFA ``TetrahedronFEMForceField``, method ``"large"``). For element ``e`` with
 rest positions ``X`` and current positions ``x`` the force on its nodes is::
