@@ -70,20 +70,10 @@ def test_corotational_force_matches_autodiff_oracle(cube):
     rng = np.random.default_rng(0)
     x = jnp.asarray(cube.nodes + rng.normal(scale=0.3, size=cube.nodes.shape))
     lam, mu = el.lame(p.E, p.nu)
-    k0 = (lam * body.k_lam.todense() + mu * body.k_mu.todense())
     xi = pl._to_internal(x[None])
     pb = pl._batched_params(p, 1, x.dtype)
     ops = pl._Ops(body, pb, xi)
     Q = ops.Q[..., 0]  # (3, 3, E)
-
-    def energy(xx):
-        xe = xx[body.tets]  # (E, 4, 3)
-        q = jax.lax.stop_gradient(Q)
-        loc = jnp.einsum("cae,eic->eia", q, xe) - cube.nodes[body.tets]
-        dof = (body.tets[:, :, None] + cube.n_nodes * jnp.arange(3)).reshape(-1, 12)
-        ke = k0[dof[:, :, None], dof[:, None, :]]  # (E, 12, 12) (global K0 entries)
-        # per-element K0_e from assembled parts is not separable; rebuild per element instead
-        return loc, ke
 
     # Per-element energy via element stiffness built from shape gradients (independent path).
     gn, vol = np.asarray(body.grad_n), np.asarray(body.vol)
@@ -108,7 +98,6 @@ def test_corotational_force_matches_autodiff_oracle(cube):
         u = loc.reshape(-1, 12)
         return 0.5 * jnp.einsum("ei,eij,ej->", u, ke, u)
 
-    del energy
     f_oracle = -jax.grad(energy2)(x)
     f_kernel = fem.elastic_forces(body, p, x)
     np.testing.assert_allclose(np.asarray(f_kernel), np.asarray(f_oracle),

@@ -1,0 +1,1 @@
+"""Brax environments (TripodWalk, TripodLeg, TripodTrack) — not built yet (issue #4)."""
