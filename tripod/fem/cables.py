@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tripod.fem.elements import segment_sum_planes
+
 
 def embed_points(nodes: np.ndarray, tets: np.ndarray, points: np.ndarray, tol: float = 1e-9):
     """Barycentric embedding of points (host, NumPy).
@@ -162,33 +164,44 @@ def lengths_and_tangents(x, cnodes, cweights, seg_mask):
     return length, grad
 
 
-def hessian_apply(x, cnodes, cweights, seg_mask, weight, v, n_nodes: int):
+def segment_frames(x, cnodes, cweights, seg_mask):
+    """Unit segment tangents (3, C, P−1, B) and inverse lengths (C, P−1, B) at x (3, N, B);
+    masked (padding) segments get zeros."""
+    p = cable_points(x, cnodes, cweights)
+    d = p[:, :, 1:] - p[:, :, :-1]
+    sq = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+    ok = (sq > 0) & (seg_mask[:, :, None] > 0)
+    inv_len = jnp.where(ok, jax.lax.rsqrt(jnp.where(ok, sq, 1.0)), 0.0)
+    return d * inv_len, inv_len
+
+
+def hessian_apply(segments, cnodes, cweights, weight, v, n_nodes: int):
     """Σ_c weight_c ∂²L_c/∂x² · v — the geometric stiffness of cables under tension.
 
     Each segment contributes ``(I − t tᵀ)/ℓ`` acting on the difference of its end points' v
     (positive semi-definite for non-negative weights).
 
     Args:
-      x: (3, N, B) positions; weight: (C, B) (e.g. tensions, kg·mm/s²); v: (3, N, B).
+      segments: ``(t, 1/ℓ)`` from :func:`segment_frames` at the linearisation point.
+      weight: (C, B) (e.g. tensions, kg·mm/s²); v: (3, N, B).
 
     Returns:
       (3, N, B) node vectors.
     """
-    p = cable_points(x, cnodes, cweights)
-    d = p[:, :, 1:] - p[:, :, :-1]
-    sq = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
-    ok = (sq > 0) & (seg_mask[:, :, None] > 0)
-    inv_len = jnp.where(ok, jax.lax.rsqrt(jnp.where(ok, sq, 1.0)), 0.0)
-    t = d * inv_len
+    t, inv_len = segments
     pv = cable_points(v, cnodes, cweights)
     dv = pv[:, :, 1:] - pv[:, :, :-1]
     proj = (dv - t * jnp.sum(t * dv, axis=0, keepdims=True)) * (inv_len * weight[:, None, :])
     zero = jnp.zeros_like(proj[:, :, :1])
     pf = jnp.concatenate([zero, proj], axis=2) - jnp.concatenate([proj, zero], axis=2)
-    nf = pf[:, :, :, None, :] * cweights[None, :, :, :, None]
+    return _scatter_points(pf, cnodes, cweights, n_nodes)
+
+
+def _scatter_points(pf, cnodes, cweights, n_nodes: int, ids=None):
+    """Spread point vectors (3, C, P, B) to nodes through the embedding weights."""
+    nf = pf[:, :, :, None, :] * cweights[None, :, :, :, None]  # (3, C, P, K, B)
     flat = nf.reshape(3, -1, nf.shape[-1])
-    ids = cnodes.reshape(-1)
-    return jax.vmap(lambda f: jax.ops.segment_sum(f, ids, num_segments=n_nodes))(flat)
+    return segment_sum_planes(flat, cnodes.reshape(-1) if ids is None else ids, n_nodes)
 
 
 def jac_transpose_columns(grad, cnodes, cweights, scale, n_nodes: int):
@@ -198,11 +211,8 @@ def jac_transpose_columns(grad, cnodes, cweights, scale, n_nodes: int):
     shared preconditioner matmul (no transposes in the step).
     """
     n_c = cnodes.shape[0]
-    pf = grad * scale[None, :, None, :]  # (3, C, P, B)
-    nf = pf[:, :, :, None, :] * cweights[None, :, :, :, None]  # (3, C, P, K, B)
-    flat = nf.reshape(3, -1, nf.shape[-1])
     ids = (cnodes * n_c + jnp.arange(n_c)[:, None, None]).reshape(-1)
-    out = jax.vmap(lambda f: jax.ops.segment_sum(f, ids, num_segments=n_c * n_nodes))(flat)
+    out = _scatter_points(grad * scale[None, :, None, :], cnodes, cweights, n_c * n_nodes, ids)
     return out.reshape(3, n_nodes, n_c, -1)
 
 
@@ -219,8 +229,4 @@ def jac_apply(grad, cnodes, cweights, v):
 
 def jac_transpose_apply(grad, cnodes, cweights, mu, n_nodes: int):
     """Jᵀ μ: μ (C, B) → node vectors (3, N, B)."""
-    pf = grad * mu[None, :, None, :]  # (3, C, P, B)
-    nf = pf[:, :, :, None, :] * cweights[None, :, :, :, None]  # (3, C, P, K, B)
-    flat = nf.reshape(3, -1, nf.shape[-1])
-    ids = cnodes.reshape(-1)
-    return jax.vmap(lambda f: jax.ops.segment_sum(f, ids, num_segments=n_nodes))(flat)
+    return _scatter_points(grad * mu[None, :, None, :], cnodes, cweights, n_nodes)

@@ -82,12 +82,6 @@ def gram_schmidt_frame(e1, e2):
     return jnp.stack([ex, ey, ez])
 
 
-def mm(a, b):
-    """3×3 products ``a @ b`` of component-leading (3, 3, ...) fields, unrolled (fuses)."""
-    return jnp.stack([jnp.stack([a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
-                                 for j in range(3)]) for i in range(3)])
-
-
 def mtm(a, b):
     """``aᵀ @ b`` of (3, 3, ...) fields, unrolled."""
     return jnp.stack([jnp.stack([a[0, i] * b[0, j] + a[1, i] * b[1, j] + a[2, i] * b[2, j]
@@ -206,27 +200,23 @@ def corotational_stress_product(G, Q, lam, mu, vol, grad_n, subtract_identity: b
                                  for i in range(4)], axis=1) for c in range(3)])
 
 
+def segment_sum_planes(flat, ids, n_segments: int):
+    """Sum rows of (K, M, B) planes into (K, n_segments, B) by segment ids (M,)."""
+    return jax.vmap(lambda f: jax.ops.segment_sum(f, ids, num_segments=n_segments))(flat)
+
+
 def scatter_nodes(fe, tets, n_nodes: int):
     """Sum (3, E, 4, B) element nodal vectors into (3, N, B) node vectors."""
     flat = fe.reshape(fe.shape[0], -1, fe.shape[-1])
-    ids = tets.reshape(-1)
-    return jax.vmap(lambda f: jax.ops.segment_sum(f, ids, num_segments=n_nodes))(flat)
+    return segment_sum_planes(flat, tets.reshape(-1), n_nodes)
 
 
-def neo_hookean_energy_density(F, lam, mu):
-    """Stable neo-Hookean energy density (kPa = mJ/mm³·1e3...) for one F (3, 3).
+def neo_hookean_density(F, lam, mu):
+    """Stable neo-Hookean energy density (kPa) of (3, 3, E, B) fields → (E, B).
 
     ``Ψ = μ/2 (tr FᵀF − 3) − μ (J − 1) + (λ + μ)/2 (J − 1)²``; matches linear elasticity with
     (λ, μ) to first order, finite for inverted elements.
     """
-    J = jnp.linalg.det(F)
-    return 0.5 * mu * (jnp.sum(F * F) - 3.0) - mu * (J - 1.0) + 0.5 * (lam + mu) * (J - 1.0) ** 2
-
-
-def neo_hookean_energy(x, tets, dm_inv, vol, lam, mu):
-    """Total stable neo-Hookean strain energy (kg·mm²/s²) of one copy; x (N, 3), lam/mu scalars."""
-    xe = x[tets]
-    ds = jnp.stack([xe[:, 1] - xe[:, 0], xe[:, 2] - xe[:, 0], xe[:, 3] - xe[:, 0]], axis=2)
-    F = ds @ dm_inv
-    psi = jax.vmap(neo_hookean_energy_density, in_axes=(0, None, None))(F, lam, mu)
-    return jnp.sum(psi * vol)
+    J = det3(F)
+    ic = jnp.sum(F * F, axis=(0, 1))
+    return 0.5 * mu * (ic - 3.0) - mu * (J - 1.0) + 0.5 * (lam + mu) * (J - 1.0) ** 2

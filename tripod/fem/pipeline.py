@@ -80,6 +80,9 @@ class _Ops:
     def __init__(self, body: Body, pb, x, cable_tension=None):
         cfg = body.config
         self.cable_tension = cable_tension  # (C, B) ≥ 0, for the cables' geometric stiffness
+        # segment geometry for that stiffness depends on x only: once per linearisation
+        self.cable_segments = (None if cable_tension is None else cab.segment_frames(
+            x, body.cable_nodes, body.cable_w, body.cable_seg))
         self.body, self.pb, self.cfg = body, pb, cfg
         self.n = body.n_nodes
         self.h = cfg.dt
@@ -113,14 +116,10 @@ class _Ops:
         return self.elastic_force() - self.tangent(w)
 
     def _nh_energy(self, x):
-        b, pb = self.body, self.pb
-        xe = el.gather_elements(x, b.tets)
-        F = el.grad_field(xe, b.grad_n)
-        J = el.det3(F)
-        ic = jnp.sum(F * F, axis=(0, 1))
-        lam, mu = pb["lam"], pb["mu"]
-        psi = 0.5 * mu * (ic - 3.0) - mu * (J - 1.0) + 0.5 * (lam + mu) * (J - 1.0) ** 2
-        return jnp.sum(psi * b.vol[:, None])
+        b = self.body
+        F = el.grad_field(el.gather_elements(x, b.tets), b.grad_n)
+        return jnp.sum(el.neo_hookean_density(F, self.pb["lam"], self.pb["mu"])
+                       * b.vol[:, None])
 
     # stiffness ----------------------------------------------------------------------------
     def tangent(self, p):
@@ -144,7 +143,7 @@ class _Ops:
         ap = (1.0 + h * pb["alpha"]) * self.m * pf + h * (h + pb["beta"]) * self.tangent(pf)
         if self.cable_tension is not None:
             b = self.body
-            ap = ap + h * h * cab.hessian_apply(self.x, b.cable_nodes, b.cable_w, b.cable_seg,
+            ap = ap + h * h * cab.hessian_apply(self.cable_segments, b.cable_nodes, b.cable_w,
                                                 self.cable_tension, pf, self.n)
         return ap * self.free + p * (1.0 - self.free)
 
@@ -169,9 +168,8 @@ def _node_rotations(body: Body, Q):
     rotation, so the extra polar iterations bought no CG iterations."""
     w = body.vol / 4.0
     flat = (Q * w[:, None]).reshape(9, Q.shape[2], Q.shape[3])  # (9, E, B)
-    ids = body.tets.reshape(-1)
-    s = jax.vmap(lambda f: jax.ops.segment_sum(
-        jnp.repeat(f, 4, axis=0), ids, num_segments=body.n_nodes))(flat)
+    s = el.segment_sum_planes(jnp.repeat(flat, 4, axis=1), body.tets.reshape(-1),
+                              body.n_nodes)
     return s.reshape(3, 3, body.n_nodes, Q.shape[-1]) * body.node_vol_inv[:, None]
 
 
@@ -366,19 +364,17 @@ def _explicit_core(body: Body, pb, x, v, u):
         if n_c and cfg.cable_mode != "force":
             length, grad = cab.lengths_and_tangents(xn, body.cable_nodes, body.cable_w,
                                                     body.cable_seg)
-            jt = jax.vmap(lambda e: cab.jac_transpose_apply(
-                grad, body.cable_nodes, body.cable_w, jnp.broadcast_to(e[:, None], u.shape),
-                n_nodes=body.n_nodes))(jnp.eye(n_c, dtype=x.dtype))  # (C, 3, N, B)
-            mjt = jt * inv_m[None]
-            W = jax.vmap(lambda col: cab.jac_apply(grad, body.cable_nodes, body.cable_w, col),
-                         out_axes=1)(mjt)
+            jt = cab.jac_transpose_columns(grad, body.cable_nodes, body.cable_w,
+                                           jnp.ones_like(u), body.n_nodes)  # (3, N, C, B)
+            mjt = jt * inv_m[:, :, None]
+            W = cab.jac_apply_columns(grad, body.cable_nodes, body.cable_w, mjt)
             viol = length - target
             act = jnp.ones_like(viol) if cfg.cable_mode == "two_sided" else (viol > 0).astype(
                 viol.dtype)
             eye = jnp.eye(n_c, dtype=x.dtype)[:, :, None]
             W = W * act[:, None] * act[None, :] + eye * (1 - act)[:, None, :]
             lam = jnp.linalg.solve(jnp.moveaxis(W, -1, 0), (viol * act).T[..., None])[..., 0].T
-            dx = -jnp.einsum("jcnb,jb->cnb", mjt, lam)
+            dx = -jnp.sum(mjt * lam[None, None], axis=2)
             xn = xn + dx
             v = v + dx / hs
             ten = lam / hs**2  # force M Δx / h² = −Jᵀ λ / h²  ⇒  tension λ / h²
