@@ -53,3 +53,21 @@ def test_bench_reports_consistent_rates(tmp_path):
                                row["env_steps_per_s"] * row["n_tets"] * row["cg_iters"],
                                rtol=1e-9)
     assert "device" in data["machine"]
+
+
+def test_sim_tripod_gait_writes_pose_video_frames_and_summary(tmp_path):
+    from tripod import sim
+
+    run = sim.main(["--scene", "tripod", "--steps", "60", "--vtk-every", "30",
+                    "--phase-steps", "10", "--out", str(tmp_path)])
+    for f in ("config.json", "trajectory.npz", "summary.json", "walk.png",
+              "vtk/series.vtu.series"):
+        assert (run / f).exists(), f
+    z = np.load(run / "trajectory.npz")
+    assert z["platform_position"].shape == (60, 3) and z["platform_rpy"].shape == (60, 3)
+    assert z["commands"].shape == (60, 9)
+    summary = json.loads((run / "summary.json").read_text())
+    # transient penetration while walking (a foot touching down between steps); at rest < 0.5
+    assert summary["max_penetration_mm"] < 3.0 and not summary["fell"]
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["sim_config"]["floor"]["distance"] == 5.0

@@ -52,7 +52,8 @@ def test_vmap_and_batch_equal_python_loop(leg32):
     s0 = fem.init_state(b)
     batch = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), s0)
     step_b = jax.jit(fem.step_batch)
-    p_axes = fem.Params(E=0, nu=None, mass=None, alpha=None, beta=None, gravity=None)
+    p_axes = fem.Params(E=0, nu=None, mass=None, alpha=None, beta=None, gravity=None,
+                        friction=None)
     step_v = jax.jit(jax.vmap(fem.step, in_axes=(None, p_axes, 0, 0)))
     step_1 = jax.jit(fem.step)
     sb, sv = batch, batch
@@ -227,6 +228,6 @@ def test_bad_config_and_names_raise(leg64):
 
 def test_divergence_is_reported():
     traj = fem.State(x=jnp.asarray([[[0.0, 0, 0]], [[jnp.nan, 0, 0]]]), v=jnp.zeros((2, 1, 3)),
-                     t=jnp.zeros(2), tension=jnp.zeros((2, 0)))
+                     t=jnp.zeros(2), tension=jnp.zeros((2, 0)), contact=jnp.zeros((2, 1, 3)))
     with pytest.raises(fem.SimulationError, match="step 1"):
         fem.check_finite(traj)

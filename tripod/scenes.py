@@ -1,21 +1,33 @@
-"""Ready-made physics scenes (no RL here): the single leg, and helpers to read them out.
+"""Ready-made physics scenes (no RL here): the single leg, the whole robot on the floor.
 
 The leg scene: one leg of the robot (radius 25 mm, 175 mm) hanging along −z from its fixed top
 face, with the study's three cables (23 mm off the axis, 120° apart, 17.5 → 175 mm down), the
 study's material, uniform mass and gravity. Its read-out is the tip position (mean of the
 ``leg_tip`` node set).
+
+The tripod scene: the free robot (platform z −6..44, legs to z = −181), its nine cables
+``leg{i}_c{090,210,330}``, the floor at z = −200 with SOFA's 5 mm contact distance and μ = 5,
+gravity, the study's 2 kg. It starts above the floor (as the study's does), drops and settles;
+the settled state (:attr:`Scene.settled`) is computed once per scene and is the reset state of
+every episode. Its read-out is the platform pose (:func:`tripod.pose.fit_pose` on the
+``platform`` node set).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tripod.fem import pipeline
 from tripod.fem.body import Body, make_body
-from tripod.fem.mesh import Mesh, load_mesh
-from tripod.fem.types import Params, SimConfig
+from tripod.fem.contact import Floor
+from tripod.fem.mesh import Mesh, load_mesh, surface_nodes
+from tripod.fem.types import Params, SimConfig, State
+from tripod.pose import Pose, fit_pose
 
 #: Cable-end anchor disc radius used by the scenes (mm): spreads the end load over the disc so the
 #: bending response does not depend on the element size at the anchor (see ``pack_cables``).
@@ -25,19 +37,64 @@ ANCHOR_RADIUS = 12.0
 LEG_MASS = 2.0 * 3.4361e5 / 4.159e6
 
 
+#: Study scene: floor frame at z = −200, contact distance 5 mm (the robot rests 5 mm above it).
+STUDY_FLOOR = Floor(height=-200.0, normal=(0.0, 0.0, 1.0), distance=5.0)
+
+#: Surface nodes this close to a leg's bottom (mm) form the ``feet`` set, where contact is
+#: expected and the preconditioner is made exact for it (``make_body(contact_slots=...)``).
+FEET_HEIGHT = 30.0
+
+#: Zero-command steps of the drop-and-settle that produces the reset state (2 s).
+SETTLE_STEPS = 200
+
+
 @dataclasses.dataclass(frozen=True)
 class Scene:
-    """A body, its nominal parameters and the node sets it reads out."""
+    """A body, its nominal parameters and the node sets it reads out.
+
+    Attributes:
+      body, params, mesh: the simulated body, its nominal parameters and its host mesh.
+      readout: node set whose mean is :meth:`tip` (the leg scene's tip).
+      pose_set: node set whose best-fit frame is :meth:`pose` (the tripod's platform), or None.
+      settle_steps: zero-command steps from the initial to the :attr:`settled` state (0: the
+        initial state is the settled one).
+    """
 
     body: Body
     params: Params
     mesh: Mesh
     readout: str
+    pose_set: str | None = None
+    settle_steps: int = 0
 
     def tip(self, x) -> jnp.ndarray:
         """Mean position (mm) of the read-out node set: x (N, 3) → (3,), (B, N, 3) → (B, 3)."""
         idx = self.body.node_set(self.readout)
         return jnp.mean(jnp.asarray(x)[..., idx, :], axis=-2)
+
+    def pose(self, x, v=None) -> Pose:
+        """Platform pose from positions x (..., N, 3) and velocities v (optional)."""
+        if self.pose_set is None:
+            raise ValueError("this scene has no pose node set")
+        idx = self.body.node_set(self.pose_set)
+        rest = self.body.rest_x[idx]
+        return fit_pose(rest, jnp.asarray(x)[..., idx, :],
+                        None if v is None else jnp.asarray(v)[..., idx, :])
+
+    @functools.cached_property
+    def settled(self) -> State:
+        """The state after ``settle_steps`` zero-command steps from rest (time reset to 0),
+        computed once per scene and cached on it. Raises SimulationError if it diverged."""
+        s0 = pipeline.init_state(self.body)
+        if self.settle_steps == 0:
+            return s0
+        u = jnp.zeros((self.settle_steps, self.body.n_cables), self.body.rest_x.dtype)
+        fin, _ = jax.jit(lambda s: pipeline.rollout(self.body, self.params, s, u,
+                                                    remat=False, save_every=self.settle_steps)
+                         )(s0)
+        if not bool(jnp.all(jnp.isfinite(fin.x))):
+            raise pipeline.SimulationError("the robot diverged while settling")
+        return fin.replace(t=jnp.zeros_like(fin.t))
 
 
 def leg_scene(mesh: str | Mesh = "leg_coarse", config: SimConfig | None = None,
@@ -66,3 +123,40 @@ def tip_rotation_angle(rest: np.ndarray, cur: np.ndarray) -> float:
     d = np.sign(np.linalg.det(vt.T @ u.T))
     r = vt.T @ np.diag([1, 1, d]) @ u.T
     return float(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1)))
+
+
+def feet_nodes(mesh: Mesh, height: float = FEET_HEIGHT) -> np.ndarray:
+    """Surface nodes within ``height`` mm of the mesh's lowest point (the robot's feet)."""
+    sn = surface_nodes(mesh.tets)
+    z = mesh.nodes[sn, 2]
+    return sn[z < z.min() + height]
+
+
+def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = None,
+                 params: Params | None = None, floor: Floor | None = STUDY_FLOOR,
+                 anchor_radius: float = ANCHOR_RADIUS, settle_steps: int = SETTLE_STEPS,
+                 dtype=None) -> Scene:
+    """The whole robot on the floor (see the module docstring).
+
+    Args:
+      mesh: ``tripod_coarse`` (RL), ``tripod_fine`` (validation), a path (e.g. the study's
+        ``robot_50mm.vtk``, with cables from :func:`tripod.fem.geometry.study_tripod_cables`
+        attached), or a :class:`Mesh` with ``platform`` and ``leg{i}_c…`` cables.
+      config: solver configuration; its ``floor`` is replaced by ``floor`` (default: the
+        study's floor). Pass ``floor=None`` for a free-falling robot.
+      params: physical parameters (default: the study's; μ = 5).
+      settle_steps: drop-and-settle steps for :attr:`Scene.settled`.
+    """
+    m = mesh if isinstance(mesh, Mesh) else load_mesh(mesh)
+    if "platform" not in m.node_sets:
+        raise ValueError(f"tripod mesh {m.name!r} has no 'platform' node set; it has "
+                         f"{sorted(m.node_sets)}")
+    if len(m.cables) != 9:
+        raise ValueError(f"tripod mesh {m.name!r} must carry 9 cables, got {sorted(m.cables)}")
+    m = m.with_node_sets(feet=feet_nodes(m))
+    config = (config or SimConfig()).replace(floor=floor)
+    params = params or Params.create(dtype=dtype)
+    body = make_body(m, config=config, params=params, anchor_radius=anchor_radius,
+                     contact_slots="feet" if floor is not None else None, dtype=dtype)
+    return Scene(body=body, params=params, mesh=m, readout="platform", pose_set="platform",
+                 settle_steps=settle_steps if floor is not None else 0)

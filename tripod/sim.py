@@ -13,6 +13,14 @@ folder ``runs/sim-<scene>-<time>/`` with
 
 A recorded command sequence replaces the pattern with ``--commands FILE`` (``.npy``/``.npz``
 array ``commands`` of shape (T, C), or a CSV with one column per cable named as the cables).
+
+``--scene tripod`` runs the whole robot on the floor from its settled state, driven by the
+scripted gait (:mod:`tripod.gait`, ``--direction`` in degrees, ``--amplitude``, ``--phase-steps``)
+or by ``--commands``; it writes the same files plus the platform pose over time (position,
+roll/pitch/yaw, velocities) in ``trajectory.npz`` and ``walk.png`` (a filmstrip of side
+views and the platform path seen from above). Example::
+
+    python -m tripod.sim --scene tripod --direction 90 --steps 1000
 """
 
 from __future__ import annotations
@@ -118,37 +126,55 @@ def main(argv=None) -> Path:
     from tripod import fem
     from tripod.fem import cables as cab
     from tripod.fem import pipeline as pl
-    from tripod.scenes import leg_scene
+    from tripod.gait import GaitParams, gait_commands
+    from tripod.scenes import leg_scene, tripod_scene
 
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scene", default="leg", choices=["leg"], help="scene to run")
-    p.add_argument("--mesh", default="leg_coarse", help="mesh name or path")
-    p.add_argument("--steps", type=int, default=400, help="steps of 0.01 s")
+    p.add_argument("--scene", default="leg", choices=["leg", "tripod"], help="scene to run")
+    p.add_argument("--mesh", default=None,
+                   help="mesh name or path (default leg_coarse / tripod_coarse)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="steps of 0.01 s (default 400 leg / 1000 tripod)")
     p.add_argument("--amplitude", type=float, default=10.0, help="pattern shortening (mm)")
+    p.add_argument("--direction", type=float, default=0.0, help="tripod gait direction (deg)")
+    p.add_argument("--phase-steps", type=int, default=30, help="tripod gait steps per move")
     p.add_argument("--commands", help="recorded (T, C) commands (.npy/.npz/.csv)")
     p.add_argument("--cable-mode", default="two_sided", choices=["two_sided", "pull_only"])
     p.add_argument("--cg-iters", type=int, default=4)
     p.add_argument("--vtk-every", type=int, default=20, help="VTU frame interval (0: none)")
     p.add_argument("--out", default="runs", help="parent folder of the run folder")
     a = p.parse_args(argv)
+    a.mesh = a.mesh or f"{a.scene}_coarse"
+    a.steps = a.steps or (400 if a.scene == "leg" else 1000)
+    if a.steps < 1 or a.cg_iters < 1:
+        p.error("--steps and --cg-iters must be >= 1")
 
     cfg = fem.SimConfig(cable_mode=a.cable_mode, cg_iters=a.cg_iters)
-    scene = leg_scene(a.mesh, config=cfg)
+    if a.scene == "leg":
+        scene = leg_scene(a.mesh, config=cfg)
+    else:
+        scene = tripod_scene(a.mesh, config=cfg, dtype=jnp.float32)
     body, params = scene.body, scene.params
     if a.commands:
         commands = load_commands(a.commands, body.cable_names)
-    else:
+    elif a.scene == "leg":
         commands = leg_pattern(a.steps, a.amplitude, cfg.dt)
+    else:
+        gp = GaitParams(direction_deg=a.direction, amplitude=a.amplitude,
+                        phase_steps=a.phase_steps)
+        commands = gait_commands(body.cable_names, a.steps, gp)
     steps = len(commands)
     run = Path(a.out) / f"sim-{a.scene}-{time.strftime('%Y%m%d-%H%M%S')}"
     run.mkdir(parents=True, exist_ok=True)
     config = {"scene": a.scene, "mesh": a.mesh, "steps": steps, "amplitude_mm": a.amplitude,
+              "direction_deg": a.direction, "phase_steps": a.phase_steps,
               "commands_file": a.commands, "sim_config": dataclasses.asdict(cfg),
               "params": {k: np.asarray(v).tolist() for k, v in
                          dataclasses.asdict(params).items()},
               "n_nodes": body.n_nodes, "n_tets": body.n_tets, "cables": body.cable_names,
               "device": str(jax.devices()[0])}
+    config["sim_config"] = dataclasses.asdict(body.config)
     (run / "config.json").write_text(json.dumps(config, indent=1))
     print(f"scene {a.scene}: {body.n_nodes} nodes, {body.n_tets} tets, {steps} steps "
           f"on {jax.devices()[0].platform} → {run}")
@@ -156,8 +182,8 @@ def main(argv=None) -> Path:
     chunk = 50
     every = a.vtk_every if a.vtk_every > 0 else chunk
     run_chunk = jax.jit(lambda s, u: fem.rollout(body, params, s, u, save_every=1))
-    state = fem.init_state(body)
-    xs, tens = [], []
+    state = scene.settled if a.scene == "tripod" else fem.init_state(body)
+    xs, vs, tens = [], [], []
     cmds = jnp.asarray(commands, body.rest_x.dtype)
     t0 = time.perf_counter()
     with tqdm(total=steps, desc="simulating", unit="step") as bar:
@@ -168,14 +194,19 @@ def main(argv=None) -> Path:
             state_next, traj = run_chunk(state, u)
             n = min(chunk, steps - start)
             xs.append(np.asarray(traj.x[:n]))
+            if a.scene == "tripod":
+                vs.append(np.asarray(traj.v[:n]))
             tens.append(np.asarray(traj.tension[:n]))
             state = state_next if n == chunk else jax.tree_util.tree_map(
                 lambda a, n=n: a[n - 1], traj)
             bar.update(n)
     wall = time.perf_counter() - t0
     x_all = np.concatenate(xs)
-    fem.check_finite(fem.State(x=x_all, v=x_all, t=None, tension=None))
+    fem.check_finite(fem.State(x=x_all, v=x_all, t=None, tension=None, contact=None))
     tension = np.concatenate(tens)
+    if a.scene == "tripod":
+        return _finish_tripod(run, scene, commands, x_all, np.concatenate(vs), tension, every,
+                              wall, a.vtk_every, state)
     tip_idx = body.node_set(scene.readout)
     tip = np.concatenate([np.asarray(body.rest_x)[tip_idx].mean(0)[None],
                           x_all[:, tip_idx].mean(1)])[1:]
@@ -199,6 +230,70 @@ def main(argv=None) -> Path:
     (run / "summary.json").write_text(json.dumps(summary, indent=1))
     print(json.dumps(summary, indent=1))
     return run
+
+
+def _finish_tripod(run, scene, commands, x_all, v_all, tension, every, wall, vtk_every, s0):
+    body = scene.body
+    dt = body.config.dt
+    steps = len(commands)
+    times = (np.arange(steps) + 1) * dt
+    pose = scene.pose(jnp.asarray(x_all), jnp.asarray(v_all))
+    pos, rpy = np.asarray(pose.position), np.asarray(pose.rpy)
+    p0 = np.asarray(scene.pose(scene.settled.x).position)
+    saved = x_all[::every]
+    np.savez_compressed(run / "trajectory.npz", times=times, commands=commands,
+                        positions=saved, positions_every=every, tension=tension,
+                        platform_position=pos, platform_rpy=rpy,
+                        platform_velocity=np.asarray(pose.velocity),
+                        platform_angular_velocity=np.asarray(pose.angular_velocity),
+                        tets=np.asarray(body.tets), rest=np.asarray(body.rest_x))
+    if vtk_every > 0:
+        write_vtu_series(run / "vtk", saved, np.asarray(body.tets), times[::every])
+    plot_walk(run / "walk.png", scene, saved, times[::every], pos, p0)
+    d = pos[-1] - p0
+    floor = body.config.floor
+    summary = {"steps": steps, "wall_s_including_compile": wall, "steps_per_s": steps / wall,
+               "displacement_mm": d.tolist(), "distance_mm": float(np.hypot(d[0], d[1])),
+               "heading_deg": float(np.degrees(np.arctan2(d[1], d[0]))),
+               "max_abs_roll_deg": float(np.degrees(np.abs(rpy[:, 0]).max())),
+               "max_abs_pitch_deg": float(np.degrees(np.abs(rpy[:, 1]).max())),
+               "final_yaw_deg": float(np.degrees(rpy[-1, 2])),
+               "max_penetration_mm": float(max(0.0, -float(floor.gap(x_all).min()))),
+               "fell": bool(np.degrees(np.abs(rpy[:, :2]).max()) > 40.0),
+               "max_tension_N": float(np.abs(tension).max() / 1e3)}
+    (run / "summary.json").write_text(json.dumps(summary, indent=1))
+    print(json.dumps(summary, indent=1))
+    return run
+
+
+def plot_walk(path: Path, scene, frames, frame_times, pos, p0, n_shots: int = 6):
+    """Filmstrip of side views (x–z) at evenly spaced frames, and the top-view path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tripod.fem.mesh import boundary_faces
+
+    faces = boundary_faces(np.asarray(scene.body.tets))
+    shots = np.linspace(0, len(frames) - 1, n_shots).astype(int)
+    fig = plt.figure(figsize=(3 * n_shots, 6.5))
+    for j, k in enumerate(shots):
+        ax = fig.add_subplot(2, n_shots, j + 1)
+        x = frames[k]
+        ax.triplot(x[:, 0], x[:, 2], faces, lw=0.2, color="tab:blue")
+        ax.axhline(scene.body.config.floor.level, color="k", lw=1)
+        ax.set(title=f"t = {frame_times[k]:.1f} s", xlim=(-250, 250), ylim=(-210, 80),
+               aspect="equal", xlabel="x (mm)")
+    ax = fig.add_subplot(2, 1, 2)
+    ax.plot(pos[:, 0] - p0[0], pos[:, 1] - p0[1])
+    ax.plot([0], [0], "go", label="start")
+    ax.plot([pos[-1, 0] - p0[0]], [pos[-1, 1] - p0[1]], "rs", label="end")
+    ax.set(xlabel="x (mm)", ylabel="y (mm)", title="platform path (top view)", aspect="equal")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

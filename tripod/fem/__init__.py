@@ -13,6 +13,7 @@ Public API::
 """
 
 from tripod.fem.body import Body, make_body
+from tripod.fem.contact import Floor
 from tripod.fem.mesh import Mesh, MeshError, load_mesh, load_surface
 from tripod.fem.pipeline import (
     SimulationError,
@@ -29,7 +30,7 @@ from tripod.fem.pipeline import (
 from tripod.fem.types import Params, SimConfig, State
 
 __all__ = [
-    "Body", "Mesh", "MeshError", "Params", "SimConfig", "SimulationError", "State",
+    "Body", "Floor", "Mesh", "MeshError", "Params", "SimConfig", "SimulationError", "State",
     "check_finite", "elastic_forces", "init_state", "kinetic_energy", "load_mesh",
     "load_surface", "make_body", "min_volume_ratio",
     "potential_energy", "rollout", "step", "step_batch",

@@ -27,7 +27,7 @@ from jax.experimental import sparse as jsparse
 
 from tripod.fem import cables as cab
 from tripod.fem import elements as el
-from tripod.fem.mesh import Mesh
+from tripod.fem.mesh import Mesh, surface_nodes
 from tripod.fem.types import Params, SimConfig
 
 
@@ -50,6 +50,8 @@ class Body:
         inverses.
       cable_nodes: (C, P, K) int32; cable_w: (C, P, K) embedding weights; cable_seg: (C, P−1);
         cable_rest: (C,) rest lengths (mm).
+      contact_mask: (N,) 1.0 for free nodes that can touch the floor (by default the surface
+        nodes), 0.0 elsewhere.
       cable_local: (C, P, K) cable node indices into ``cable_dof_nodes`` (static, sorted node
         ids the cables touch); precond_cols: (3N, 3·n_cd) the columns of the dense
         preconditioner at those nodes' dofs (empty without a dense preconditioner).
@@ -76,12 +78,16 @@ class Body:
     cable_rest: jnp.ndarray
     cable_local: jnp.ndarray
     precond_cols: jnp.ndarray
+    contact_mask: jnp.ndarray
+    slot_cols: jnp.ndarray
+    slot_block: jnp.ndarray
     config: SimConfig = struct.field(pytree_node=False)
     cable_names: tuple = struct.field(pytree_node=False, default=())
     node_sets: dict = struct.field(pytree_node=False, default_factory=dict)
     dense_precond: bool = struct.field(pytree_node=False, default=True)
     cable_dof_nodes: tuple = struct.field(pytree_node=False, default=())
     name: str = struct.field(pytree_node=False, default="body")
+    contact_slots: tuple = struct.field(pytree_node=False, default=())
 
     @property
     def n_nodes(self) -> int:
@@ -156,7 +162,8 @@ def _resolve_fixed(mesh: Mesh, fixed) -> np.ndarray:
 
 def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] | None = None,
               config: SimConfig | None = None, params: Params | None = None,
-              anchor_radius: float = 0.0, dtype=None) -> Body:
+              anchor_radius: float = 0.0, contact_nodes="surface", contact_slots=None,
+              precond_pinned=None, dtype=None) -> Body:
     """Build a :class:`Body` from a mesh.
 
     Args:
@@ -170,6 +177,18 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
       params: nominal parameters for the preconditioner (default: the study's).
       anchor_radius: radius (mm) of the disc each cable end is attached to; 0 attaches the end
         to one tetrahedron, as SOFA does (see :func:`tripod.fem.cables.pack_cables`).
+      contact_nodes: nodes that can touch the floor (used when ``config.floor`` is set):
+        ``"surface"`` (all boundary nodes, default) or any form ``fixed`` takes. Fixed nodes
+        never take part.
+      contact_slots: nodes (any form ``fixed`` takes) where contact is expected most of the
+        time, e.g. the feet. For contacts on these nodes the dense preconditioner is corrected
+        to the exact inverse of the constrained system (a Woodbury correction of size 3·F per
+        copy), so CG converges as fast as without contact; contacts elsewhere are still exact
+        constraints but converge more slowly. Default: none.
+      precond_pinned: nodes (any form ``fixed`` takes) the dense preconditioner treats as held
+        in place, e.g. the feet of a standing robot: the preconditioner is then the exact
+        inverse for that contact configuration (their rows become diagonal, 1/(m + h²k_ii)).
+        Physics is unchanged; only the CG convergence for that configuration improves.
       dtype: float dtype (default: JAX's default, float64 with x64 enabled).
     """
     config = config or SimConfig()
@@ -196,6 +215,12 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         idx = _resolve_fixed(mesh, spec)
         for a in axes:
             free3["xyz".index(a), idx] = 0.0
+    contact = np.zeros(n)
+    if isinstance(contact_nodes, str) and contact_nodes == "surface":
+        contact[surface_nodes(tets)] = 1.0
+    else:
+        contact[_resolve_fixed(mesh, contact_nodes)] = 1.0
+    contact *= free3.min(axis=0)
     names = tuple(sorted(mesh.cables) if cables is None else cables)
     for c in names:
         if c not in mesh.cables:
@@ -215,8 +240,13 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
     if use_dense:
         a0 = h * (h + beta) * k0.toarray()
         a0[np.diag_indices(3 * n)] += (1 + h * alpha) * m_node
-        a0 = a0 * free_dof[:, None] * free_dof[None, :]
-        a0[np.diag_indices(3 * n)] += 1.0 - free_dof
+        pin = np.ones((3, n))
+        if precond_pinned is not None:
+            pin[:, _resolve_fixed(mesh, precond_pinned)] = 0.0
+        pin = pin.reshape(-1)
+        diag = np.diag(a0).copy()
+        a0 = a0 * (free_dof * pin)[:, None] * (free_dof * pin)[None, :]
+        a0[np.diag_indices(3 * n)] += (1.0 - free_dof) + free_dof * (1.0 - pin) * diag
         precond = np.linalg.inv(a0)
         precond = 0.5 * (precond + precond.T)
     else:
@@ -241,6 +271,13 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         precond_cols = precond[:, dof_cols]
     else:
         precond_cols = np.zeros((0, 0))
+    slots = np.zeros(0, np.int64)
+    if contact_slots is not None and use_dense:
+        slots = _resolve_fixed(mesh, contact_slots)
+        slots = slots[contact[slots] > 0]
+    sdofs = (slots[None, :] + n * np.arange(3)[:, None]).reshape(-1)
+    slot_cols = precond[:, sdofs] if use_dense else np.zeros((3 * n, 0))
+    slot_block = slot_cols[sdofs].reshape(3, len(slots), 3, len(slots))
 
     def arr(a):
         return jnp.asarray(a, dtype=dtype)
@@ -260,6 +297,8 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         cable_nodes=jnp.asarray(packed["nodes"], jnp.int32), cable_w=arr(packed["weights"]),
         cable_seg=arr(packed["seg_mask"]), cable_rest=arr(packed["rest_length"]),
         cable_local=jnp.asarray(cable_local, jnp.int32), precond_cols=arr(precond_cols),
+        contact_mask=arr(contact), slot_cols=arr(slot_cols), slot_block=arr(slot_block),
+        contact_slots=tuple(int(i) for i in slots),
         cable_dof_nodes=tuple(int(i) for i in cd),
         config=config, cable_names=names, node_sets=node_sets, dense_precond=use_dense,
         name=mesh.name)

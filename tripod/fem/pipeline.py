@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tripod.fem import cables as cab
+from tripod.fem import contact as con
 from tripod.fem import elements as el
 from tripod.fem.body import Body
 from tripod.fem.types import Params, State
@@ -71,14 +72,16 @@ def _batched_params(params: Params, batch: int, dtype):
     E, nu = leaf(params.E, 0), leaf(params.nu, 0)
     lam, mu = el.lame(E, nu)
     return dict(lam=lam, mu=mu, mass=leaf(params.mass, 0), alpha=leaf(params.alpha, 0),
-                beta=leaf(params.beta, 0), g=leaf(params.gravity, 1))
+                beta=leaf(params.beta, 0), g=leaf(params.gravity, 1),
+                friction=leaf(params.friction, 0))
 
 
 class _Ops:
     """Operators of one linearisation point, for a batch (all fields (3, N, B))."""
 
-    def __init__(self, body: Body, pb, x, cable_tension=None):
+    def __init__(self, body: Body, pb, x, cable_tension=None, contact=None):
         cfg = body.config
+        self.contact = contact  # con.ContactSet or None
         self.cable_tension = cable_tension  # (C, B) ≥ 0, for the cables' geometric stiffness
         # segment geometry for that stiffness depends on x only: once per linearisation
         self.cable_segments = (None if cable_tension is None else cab.segment_frames(
@@ -94,6 +97,9 @@ class _Ops:
         self.Q = el.rotations(F, xe, body.rest_frame, cfg.rotation)
         self.F = F
         self.R = _node_rotations(body, self.Q)
+        self.slots = None
+        if contact is not None and body.contact_slots and body.dense_precond:
+            self.slots = _SlotCorrection(body, contact, self.R)
 
     # forces -------------------------------------------------------------------------------
     def elastic_force(self):
@@ -147,18 +153,87 @@ class _Ops:
                                                 self.cable_tension, pf, self.n)
         return ap * self.free + p * (1.0 - self.free)
 
+    def keep(self, p, nodes=None):
+        """Zero the constrained components (fixed dofs, contact constraints) of a node field
+        p (3, N, B) or (3, N, M, B), optionally restricted to node indices ``nodes``."""
+        free = self.body.free if nodes is None else self.body.free[:, nodes]
+        free = free[:, :, None] if p.ndim == 3 else free[:, :, None, None]
+        if self.contact is not None:
+            p = self.contact.keep(p, nodes)
+        return p * free
+
     def precond(self, r):
-        """Approximate A⁻¹ r for r (3, N, B), or (3, N, M, B) for M columns per copy: the
-        shared nominal inverse rotated by node rotations."""
+        """Approximate A⁻¹ r on the unconstrained subspace for r (3, N, B), or (3, N, M, B)
+        for M columns per copy: the shared nominal inverse rotated by node rotations, with
+        the constrained components filtered out before and after (``S P S``)."""
         b = self.body
         R = self.R if r.ndim == 3 else self.R[:, :, :, None, :]
-        q = el.tmatvec(R, r)
+        q = el.tmatvec(R, self.keep(r))
         if b.dense_precond:
             z = (b.precond @ q.reshape(3 * self.n, -1)).reshape(q.shape)
         else:
             pc = b.precond[..., None] if r.ndim == 3 else b.precond[..., None, None]
             z = el.matvec(pc, q)
-        return el.matvec(R, z)
+        return self.finish_precond(el.matvec(R, z))
+
+    def finish_precond(self, a):
+        """From ``a = P r'`` (r' already filtered) to the preconditioned vector: the Woodbury
+        correction for contacts on the slot nodes, then the filter."""
+        if self.slots is not None:
+            a = a - self.slots.correction(a, self.R)
+        return self.keep(a)
+
+
+class _SlotCorrection:
+    """Exact preconditioner for contacts on the static slot nodes (Woodbury / Schur).
+
+    With ``P ≈ A⁻¹`` and C the constrained components of the slot nodes (a per-node projector
+    Π: all three components for sticking nodes, the normal for sliding ones, none for free
+    ones), ``P − P Cᵀ (C P Cᵀ)⁻¹ C P`` restricted to the unconstrained space is exactly the
+    inverse of the constrained system when P is (Schur complement identity). The small
+    (3F × 3F) matrix ``W = Π P_ss Π + (I − Π)`` is factorised once per linearisation.
+    """
+
+    def __init__(self, body: Body, cs, R):
+        idx = np.asarray(body.contact_slots)
+        self.idx = idx
+        f = len(idx)
+        n = jnp.asarray(cs.normal, R.dtype)
+        act, stick = cs.act[idx], cs.stick[idx]  # (F, B)
+        eye = jnp.eye(3, dtype=R.dtype)[:, :, None, None]
+        nn = (n[:, None] * n[None, :])[:, :, None, None]
+        keep = (1 - stick) * (eye - nn) + (1 - act) * (1 - stick) * nn
+        self.proj = eye - keep  # (3, 3, F, B)
+        rs = R[:, :, idx]  # (3, 3, F, B)
+        self.rs = rs
+        self._cols = body.slot_cols
+        t = jnp.einsum("ackb,ckdl->akdlb", rs, body.slot_block)
+        m = jnp.einsum("akdlb,edlb->akelb", t, rs)  # R_k P0_kl R_lᵀ  (3, F, 3, F, B)
+        m = jnp.einsum("ajkb,jkelb->akelb", self.proj, m)  # Π_k M_kl Π_l (Π symmetric)
+        m = jnp.einsum("akjlb,jelb->akelb", m, self.proj)
+        # (I − Π) on the diagonal blocks: ident[a, k, e, l] = δ_kl (I − Π_k)[a, e]
+        ident = jnp.einsum("kl,aekb->akelb", jnp.eye(f, dtype=R.dtype), eye - self.proj)
+        w = (m + ident).reshape(3 * f, 3 * f, -1)
+        self.chol = jax.scipy.linalg.cho_factor(jnp.moveaxis(w, -1, 0), lower=True)
+
+    def _project(self, y):  # Π y for slot fields (3, F, B) or (3, F, M, B)
+        p = self.proj if y.ndim == 3 else self.proj[:, :, :, None, :]
+        return el.matvec(p, y)
+
+    def correction(self, a, R):
+        """``P Cᵀ (C P Cᵀ)⁻¹ C a`` for a = P r' (3, N, B) or (3, N, M, B)."""
+        f = len(self.idx)
+        ca = self._project(a[:, self.idx])
+        shp = ca.shape
+        rhs = jnp.moveaxis(ca.reshape(3 * f, -1, shp[-1]), -1, 0)  # (B, 3F, M)
+        y = jax.scipy.linalg.cho_solve(self.chol, rhs)
+        y = self._project(jnp.moveaxis(y, 0, -1).reshape(shp))
+        rs = self.rs if y.ndim == 3 else self.rs[:, :, :, None, :]
+        q = el.tmatvec(rs, y).reshape(3 * f, -1)
+        body_n = a.shape[1]
+        z = (self._cols @ q).reshape((3, body_n) + shp[2:])
+        Rb = R if a.ndim == 3 else R[:, :, :, None, :]
+        return el.matvec(Rb, z)
 
 
 def _node_rotations(body: Body, Q):
@@ -181,39 +256,44 @@ def _dot(a, b):
 # ----------------------------------------------------------------------------- KKT solve
 
 
-def _kkt_solve(ops: _Ops, grad, rhs, c, active, iters: int):
-    """Solve ``A δ = rhs + Jᵀ μ, J δ = c`` (active cable rows only) by projected PCG.
+def _kkt_solve(ops: _Ops, grad, rhs, c, active, iters: int, delta_c=None):
+    """Solve ``A δ = rhs + Jᵀ μ + p, J δ = c`` (active cable rows only), with the components
+    constrained by ``ops.keep`` prescribed to ``delta_c`` and ``p`` their reaction impulse,
+    by projected PCG.
 
     Args:
       grad: (3, C, P, B) cable point gradients defining J.
       rhs: (3, N, B); c: (C, B) constraint right-hand sides; active: (C, B) 0/1.
+      delta_c: (3, N, B) prescribed values of the constrained components (or None: 0).
 
     Returns:
-      ``(δ (3, N, B), μ (C, B))``; μ is zero on inactive rows.
+      ``(δ (3, N, B), μ (C, B), r (3, N, B))``; μ is zero on inactive rows; r is the final
+      residual ``A δ − rhs − Jᵀμ``, which on the constrained components is the reaction p.
     """
     body = ops.body
     n_c = body.n_cables
     jac = functools.partial(cab.jac_apply, grad, body.cable_nodes, body.cable_w)
     jac_t = functools.partial(cab.jac_transpose_apply, grad, body.cable_nodes, body.cable_w,
                               n_nodes=body.n_nodes)
+    x0 = jnp.zeros_like(rhs) if delta_c is None else delta_c
     if n_c == 0:
-        delta, _ = _pcg(ops, rhs, jnp.zeros_like(rhs), _plain_split(ops), iters, None)
-        return delta, jnp.zeros_like(c)
+        delta, _, r = _pcg(ops, rhs, x0, _plain_split(ops), iters, None)
+        return delta, jnp.zeros_like(c), r
     eye = jnp.eye(n_c, dtype=rhs.dtype)
     # Jᵀ e_i for every active cable (C, 3, N, B) in one scatter, then P Jᵀ in one batched call.
     if body.dense_precond:
         # Jᵀ lives on the few nodes the cables touch: use only those columns of P0.
         cd = np.asarray(body.cable_dof_nodes)
         cols = cab.jac_transpose_columns(grad, body.cable_local, body.cable_w, active, len(cd))
-        cols = cols * body.free[:, cd][:, :, None, None]  # (3, n_cd, C, B)
+        cols = ops.keep(cols, cd)  # (3, n_cd, C, B)
         rc = ops.R[:, :, cd][:, :, :, None, :]
         q = el.tmatvec(rc, cols).reshape(3 * len(cd), -1)
         z = (body.precond_cols @ q).reshape(3, body.n_nodes, n_c, -1)
-        pcols = el.matvec(ops.R[:, :, :, None, :], z)
+        pcols = ops.finish_precond(el.matvec(ops.R[:, :, :, None, :], z))
     else:
         cols = cab.jac_transpose_columns(grad, body.cable_nodes, body.cable_w, active,
                                          body.n_nodes)
-        pcols = ops.precond(cols * ops.free[:, :, None])  # (3, N, C, B)
+        pcols = ops.precond(cols)  # (3, N, C, B)
     W = cab.jac_apply_columns(grad, body.cable_nodes, body.cable_w, pcols)  # J_i P Jᵀ_j
     W = W * active[:, None] * active[None, :] + eye[:, :, None] * (1.0 - active)[:, None, :]
     W = jnp.moveaxis(W, -1, 0)  # (B, C, C)
@@ -233,11 +313,11 @@ def _kkt_solve(ops: _Ops, grad, rhs, c, active, iters: int):
         y = w_solve(jac(pr) * active) * active
         return r - jac_t(y) * ops.free, pr - combine(y), y
 
-    delta0 = combine(w_solve(c * active))
-    delta, mu = _pcg(ops, rhs, delta0, split, iters, jnp.zeros_like(c))
+    delta0 = x0 + combine(w_solve((c - (jac(x0) if delta_c is not None else 0.0)) * active))
+    delta, mu, r = _pcg(ops, rhs, delta0, split, iters, jnp.zeros_like(c))
     # Remove round-off drift off the constraint manifold (exact for the linearised constraint).
     delta = delta + combine(w_solve((c - jac(delta)) * active))
-    return delta, mu * active
+    return delta, mu * active, r
 
 
 def _plain_split(ops: _Ops):
@@ -249,7 +329,7 @@ def _pcg(ops: _Ops, rhs, x0, split, iters: int, y0):
 
     ``split(r) → (r̃, z, y)`` returns the residual to keep, the search-direction residual and
     the multipliers removed from r (plain CG: ``(r, P r, None)``; see :func:`_kkt_solve`).
-    Returns ``(x, Σ y)``.
+    Returns ``(x, Σ y, r)`` with r the final (reduced) residual.
     """
     r, z, y = split(ops.system(x0) - rhs)
     ysum = None if y0 is None else y0 + y
@@ -273,29 +353,37 @@ def _pcg(ops: _Ops, rhs, x0, split, iters: int, y0):
         beta = jnp.where(ok, rz_new / jnp.where(ok, rz, 1.0), 0.0)
         return x, r, jnp.where(ok, -z + beta * d, d), jnp.where(ok, rz_new, rz), ys
 
-    x, *_, ysum = jax.lax.fori_loop(0, iters, body_fn, (x0, r, d, rz, ysum))
-    return x, ysum
+    x, r, _, _, ysum = jax.lax.fori_loop(0, iters, body_fn, (x0, r, d, rz, ysum))
+    return x, ysum, r
 
 
 # ----------------------------------------------------------------------------- steps
 
 
-def _step_core(body: Body, pb, x, v, tension, u):
-    """One step for a batch in internal layout: x, v (3, N, B); tension, u (C, B)."""
+def _step_core(body: Body, pb, x, v, tension, u, contact_force):
+    """One step for a batch in internal layout: x, v, contact_force (3, N, B); tension, u (C, B).
+
+    Returns ``(x, v, tension, contact_force)`` of the next step.
+    """
     cfg = body.config
     if cfg.integrator == "explicit":
-        return _explicit_core(body, pb, x, v, u)
+        return _explicit_core(body, pb, x, v, u) + (contact_force,)
     h = cfg.dt
     mode = cfg.cable_mode
     n_c = body.n_cables
     target = body.cable_rest[:, None] - u if mode != "force" else None
+    cs = None
+    if cfg.floor is not None:
+        cs = con.candidates(cfg.floor, body.contact_mask, x, v, contact_force, pb["friction"],
+                            h)
     v_k = v
     mu_acc = jnp.zeros_like(u) if n_c else jnp.zeros((0, x.shape[-1]), x.dtype)
+    p_acc = jnp.zeros_like(x)
     for k in range(cfg.newton_iters):
         x_lin = x if k == 0 else x + h * v_k
         # Cable geometric stiffness T ∂²L/∂x², with the latest non-negative tension estimate.
         t_est = jnp.maximum(tension if k == 0 else -mu_acc / h, 0.0) if n_c else None
-        ops = _Ops(body, pb, x_lin, t_est)
+        ops = _Ops(body, pb, x_lin, t_est, cs)
         m = ops.m[None]
         fext = m * pb["g"][:, None, :]
         length, grad = cab.lengths_and_tangents(x_lin, body.cable_nodes, body.cable_w,
@@ -312,38 +400,47 @@ def _step_core(body: Body, pb, x, v, tension, u):
         else:
             res = m * (v_k - v) - h * (ops.force_minus_tangent(pb["beta"] * v_k) + fext
                                        - pb["alpha"] * m * v_k)
-            rhs = -res + (jac_t(mu_acc) if n_c else 0.0)
+            rhs = -res + (jac_t(mu_acc) if n_c else 0.0) + p_acc
+        # prescribed contact velocity changes (first solve only; later ones keep them)
+        delta_c = cs.delta0 * body.free[:, :, None] if (cs is not None and k == 0) else None
+        if cs is not None:
+            rhs = rhs + h * cs.friction  # kinetic friction on sliding nodes
+        rhs = rhs * ops.free
         if mode == "force" or n_c == 0:
             if n_c:
-                rhs = rhs - h * jac_t(u)  # tension u pulls: force = −T ∂L/∂x
-            rhs = rhs * ops.free
-            delta, _ = _pcg(ops, rhs, jnp.zeros_like(rhs), _plain_split(ops), cfg.cg_iters,
-                            None)
+                rhs = rhs - h * jac_t(u) * ops.free  # tension u pulls: force = −T ∂L/∂x
+            x0 = jnp.zeros_like(rhs) if delta_c is None else delta_c
+            delta, _, r = _pcg(ops, rhs, x0, _plain_split(ops), cfg.cg_iters, None)
             dmu = jnp.zeros_like(mu_acc)
         else:
-            rhs = rhs * ops.free
             c = (target - length) / h - (jac(v) if k == 0 else 0.0)
             if mode == "two_sided":
                 active = jnp.ones_like(c)
-                delta, dmu = _kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters)
+                delta, dmu, r = _kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters, delta_c)
             else:  # pull_only: two-pass active set on the sign of the tension
                 pred = length + h * jac(v_k)
                 active = ((pred > target) | (tension > 0)).astype(c.dtype)
-                delta, dmu = _kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters)
+                delta, dmu, r = _kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters, delta_c)
                 active = active * ((-(mu_acc + dmu)) > 0).astype(c.dtype)
-                delta, dmu = _kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters)
+                delta, dmu, r = _kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters, delta_c)
         v_k = (v_k + delta) * body.free[:, :, None]
         mu_acc = mu_acc + dmu
+        if cs is not None:
+            p_acc = p_acc + cs.constrained(r)
     x_new = x + h * v_k
     if mode == "force":
         new_tension = u
     else:
         new_tension = -mu_acc / h
-    return x_new, v_k, new_tension
+    if cs is not None:
+        contact_force = con.new_forces(cs, p_acc, v_k, pb["friction"], h)
+    return x_new, v_k, new_tension, contact_force
 
 
 def _explicit_core(body: Body, pb, x, v, u):
     cfg = body.config
+    if cfg.floor is not None:
+        raise NotImplementedError("floor contact needs the implicit integrator")
     hs = cfg.dt / cfg.substeps
     free = body.free[:, :, None]
     m = (body.mass_w[:, None] * pb["mass"][None, :])[None]
@@ -396,7 +493,7 @@ def init_state(body: Body, x=None, v=None) -> State:
         if a.shape != body.rest_x.shape:
             raise ValueError(f"{name} must have shape {body.rest_x.shape}, got {a.shape}")
     return State(x=x, v=v, t=jnp.zeros((), x.dtype),
-                 tension=jnp.zeros((body.n_cables,), x.dtype))
+                 tension=jnp.zeros((body.n_cables,), x.dtype), contact=jnp.zeros_like(x))
 
 
 def _is_concrete(a) -> bool:
@@ -410,7 +507,7 @@ def check_controls(body: Body, u, batch: int | None):
     if u.shape != want:
         raise ValueError(f"cable command must have shape {want} "
                          f"(cables {list(body.cable_names)}), got {u.shape}")
-    if _is_concrete(u) and not bool(jnp.all(jnp.isfinite(u))):
+    if _is_concrete(u) and not bool(np.all(np.isfinite(np.asarray(u)))):
         raise ValueError(f"cable command contains NaN or inf: {np.asarray(u)}")
     return u
 
@@ -429,7 +526,8 @@ def step_batch(body: Body, params: Params, state: State, u) -> State:
     Args:
       body: the shared :class:`Body`.
       params: :class:`Params` with scalar (shared) or (B,)-leading (per-copy) leaves.
-      state: :class:`State` with a leading batch axis: x, v (B, N, 3), t (B,), tension (B, C).
+      state: :class:`State` with a leading batch axis: x, v, contact (B, N, 3), t (B,),
+        tension (B, C).
       u: (B, C) cable commands: shortenings (mm) or tensions (kg·mm/s², force mode).
 
     Returns:
@@ -438,10 +536,10 @@ def step_batch(body: Body, params: Params, state: State, u) -> State:
     batch = state.x.shape[0]
     u = check_controls(body, u, batch)
     pb = _batched_params(params, batch, body.rest_x.dtype)
-    x, v, ten = _step_core(body, pb, _to_internal(state.x), _to_internal(state.v),
-                           state.tension.T, u.T)
+    x, v, ten, fc = _step_core(body, pb, _to_internal(state.x), _to_internal(state.v),
+                               state.tension.T, u.T, _to_internal(state.contact))
     return State(x=_from_internal(x), v=_from_internal(v), t=state.t + body.config.dt,
-                 tension=ten.T)
+                 tension=ten.T, contact=_from_internal(fc))
 
 
 def step(body: Body, params: Params, state: State, u) -> State:
@@ -471,7 +569,7 @@ def rollout(body: Body, params: Params, state: State, controls, *, batched: bool
         raise ValueError(f"controls must be (T, {'B, ' if batched else ''}C), got "
                          f"{controls.shape}")
     check_controls(body, controls[0], state.x.shape[0] if batched else None)
-    if _is_concrete(controls) and not bool(jnp.all(jnp.isfinite(controls))):
+    if _is_concrete(controls) and not bool(np.all(np.isfinite(np.asarray(controls)))):
         bad = int(np.argmax(~np.all(np.isfinite(np.asarray(controls)).reshape(
             len(controls), -1), axis=1)))
         raise ValueError(f"controls contain NaN or inf (first at step {bad})")

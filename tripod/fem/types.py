@@ -12,10 +12,13 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from tripod.fem.contact import Floor
+
 #: Study values: E = 15997.6 kPa (16 MPa), ν = 0.0822, 2 kg, g = −9810 mm/s² along z.
 STUDY_E = 15997.6155
 STUDY_NU = 0.0821706941
 STUDY_MASS = 2.0
+STUDY_FRICTION = 5.0
 GRAVITY = (0.0, 0.0, -9810.0)
 
 INTEGRATORS = ("implicit", "explicit")
@@ -38,6 +41,8 @@ class Params:
       alpha: () Rayleigh mass damping (1/s); SOFA's rayleighMass (0 in the study).
       beta: () Rayleigh stiffness damping (s); SOFA's rayleighStiffness (0 in the study).
       gravity: (3,) gravitational acceleration (mm/s²).
+      friction: () Coulomb friction coefficient μ ≥ 0 with the floor (the study's 5; unused
+        without a floor).
     """
 
     E: jnp.ndarray
@@ -46,13 +51,14 @@ class Params:
     alpha: jnp.ndarray
     beta: jnp.ndarray
     gravity: jnp.ndarray
+    friction: jnp.ndarray
 
     @classmethod
     def create(cls, E=STUDY_E, nu=STUDY_NU, mass=STUDY_MASS, alpha=0.0, beta=0.0,
-               gravity=GRAVITY, dtype=None) -> Params:
+               gravity=GRAVITY, friction=STUDY_FRICTION, dtype=None) -> Params:
         """Build parameters (study defaults), validating plain-number inputs."""
         dtype = dtype or jnp.zeros(()).dtype
-        vals = dict(E=E, nu=nu, mass=mass, alpha=alpha, beta=beta)
+        vals = dict(E=E, nu=nu, mass=mass, alpha=alpha, beta=beta, friction=friction)
         for k, v in vals.items():
             if not isinstance(v, jnp.ndarray) or not hasattr(v, "aval"):
                 _check_param(k, np.asarray(v))
@@ -63,7 +69,7 @@ class Params:
 
     def validate(self) -> Params:
         """Check concrete values (host side); raises ValueError naming the bad parameter."""
-        for k in ("E", "nu", "mass", "alpha", "beta"):
+        for k in ("E", "nu", "mass", "alpha", "beta", "friction"):
             _check_param(k, np.asarray(getattr(self, k)))
         return self
 
@@ -79,6 +85,8 @@ def _check_param(name: str, v: np.ndarray) -> None:
         raise ValueError(f"mass must be positive, got {v}")
     if name in ("alpha", "beta") and np.any(v < 0):
         raise ValueError(f"damping {name} must be non-negative, got {v}")
+    if name == "friction" and np.any(v < 0):
+        raise ValueError(f"friction coefficient must be non-negative, got {v}")
 
 
 @struct.dataclass
@@ -90,12 +98,15 @@ class State:
       v: (N, 3) node velocities (mm/s).
       t: () simulated time (s).
       tension: (C,) cable tensions from the last step (kg·mm/s²); positive pulls.
+      contact: (N, 3) floor contact forces on the nodes from the last step (kg·mm/s²); zero
+        without a floor. They also carry the friction state (stick / slide) into the next step.
     """
 
     x: jnp.ndarray
     v: jnp.ndarray
     t: jnp.ndarray
     tension: jnp.ndarray
+    contact: jnp.ndarray
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,6 +140,8 @@ class SimConfig:
         step). With a limit, each step's length target is clamped to within ``speed · dt`` of the
         current length; equilibria are unchanged. A command jumping 25 mm in one 0.01 s step asks
         for 2500 mm/s and can invert elements of a free robot.
+      floor: a :class:`~tripod.fem.contact.Floor` (unilateral contact with Coulomb friction,
+        coefficient ``Params.friction``) or None (no contact). Needs the implicit integrator.
     """
 
     dt: float = 0.01
@@ -144,6 +157,7 @@ class SimConfig:
     mass_mode: str = "uniform"
     substeps: int = 1
     max_cable_speed: float | None = None
+    floor: Floor | None = None
 
     def __post_init__(self):
         checks = dict(integrator=INTEGRATORS, tangent=TANGENTS, preconditioner=PRECONDITIONERS,
@@ -157,6 +171,11 @@ class SimConfig:
         if self.max_cable_speed is not None and not self.max_cable_speed > 0:
             raise ValueError(f"SimConfig.max_cable_speed must be positive or None, got "
                              f"{self.max_cable_speed}")
+        if self.floor is not None:
+            if not isinstance(self.floor, Floor):
+                raise ValueError(f"SimConfig.floor must be a Floor or None, got {self.floor!r}")
+            if self.integrator != "implicit":
+                raise ValueError("SimConfig.floor (contact) needs integrator='implicit'")
         for k in ("newton_iters", "cg_iters", "substeps"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"SimConfig.{k} must be >= 1, got {getattr(self, k)}")

@@ -1,0 +1,201 @@
+"""Floor contact with Coulomb friction, the tripod scene and its pose read-out."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tripod import fem
+from tripod.fem import geometry as geo
+from tripod.fem.generate import box_mesh
+from tripod.pose import fit_pose, rotation_zyx
+from tripod.scenes import tripod_scene
+
+G = 9810.0
+
+
+def _block_on_incline(theta_deg, mu, touchdown=None, cg=4):
+    """A 40×40×20 mm, 0.1 kg block resting 2 mm above a floor tilted by theta about y."""
+    th = np.deg2rad(theta_deg)
+    rot = np.array([[np.cos(th), 0, -np.sin(th)], [0, 1, 0], [np.sin(th), 0, np.cos(th)]])
+    n = rot @ [0.0, 0.0, 1.0]
+    m = box_mesh((40.0, 40.0, 20.0), (2, 2, 2), origin=(-20.0, -20.0, 0.0))
+    m = m.transformed(rotation=rot, translation=n * 7.0)
+    floor = fem.Floor(height=0.0, normal=tuple(n), distance=5.0, touchdown_slip_speed=touchdown)
+    p = fem.Params.create(mass=0.1, friction=mu)
+    b = fem.make_body(m, config=fem.SimConfig(floor=floor, cg_iters=cg), params=p,
+                      contact_slots="z0")
+    g = np.array([0.0, 0.0, -G])
+    gt = g - n * (g @ n)
+    down = gt / max(np.linalg.norm(gt), 1e-12) if theta_deg else np.array([1.0, 0, 0])
+    return b, p, n, down
+
+
+@pytest.fixture(scope="module")
+def rollout_fn():
+    return jax.jit(fem.rollout, static_argnames=("batched", "remat", "save_every"))
+
+
+@pytest.mark.parametrize("theta", [20.0, 35.0])
+def test_block_on_incline_sticks_below_and_slides_above_friction_angle(theta, rollout_fn):
+    mu = 0.5  # friction angle 26.6°
+    b, p, n, down = _block_on_incline(theta, mu)
+    _, traj = rollout_fn(b, p, fem.init_state(b), jnp.zeros((150, 0)))
+    com = np.asarray(traj.x).mean(1)
+    s = (com - com[0]) @ down
+    t = np.arange(1, 151) * 0.01
+    sel = slice(50, 150)  # after landing
+    coef = np.polyfit(t[sel], s[sel], 2)
+    accel = 2 * coef[0]
+    expected = G * (np.sin(np.deg2rad(theta)) - mu * np.cos(np.deg2rad(theta)))
+    gaps = np.asarray(traj.x[-1]) @ n - 5.0
+    assert gaps.min() > -0.5
+    if expected < 0:  # sticks: no creep after landing, not even 10 µm
+        assert abs(s[-1] - s[50]) < 0.01
+    else:
+        assert accel == pytest.approx(expected, rel=0.10)
+        # the floor carries the normal load and μ times it along the slope
+        f = np.asarray(traj.contact[-1]).sum(0)
+        assert f @ n == pytest.approx(0.1 * G * np.cos(np.deg2rad(theta)), rel=0.02)
+
+
+def test_sliding_block_stops_at_the_coulomb_distance(rollout_fn):
+    mu = 0.5
+    b, p, n, _ = _block_on_incline(0.0, mu, touchdown=50.0)
+    s0 = fem.init_state(b)
+    s0 = s0.replace(v=s0.v.at[:, 0].set(500.0))
+    _, traj = rollout_fn(b, p, s0, jnp.zeros((40, 0)))
+    com = np.asarray(traj.x).mean(1)
+    dist = com[-1, 0] - com[0, 0] + 500.0 * 0.01  # + the first (flight) step
+    assert dist == pytest.approx(500.0**2 / (2 * mu * G), rel=0.10)
+    assert np.abs(np.asarray(traj.v[-1])).max() < 1e-3  # then it sticks
+
+
+@pytest.fixture(scope="module")
+def tripod32():
+    return tripod_scene("tripod_coarse", dtype=jnp.float32)
+
+
+def test_tripod_settles_and_stands_still(tripod32, rollout_fn):
+    sc = tripod32
+    s0 = sc.settled
+    assert float(s0.t) == 0.0
+    _, traj = rollout_fn(sc.body, sc.params, s0, jnp.zeros((500, 9), jnp.float32),
+                         save_every=50)
+    p0 = np.asarray(sc.pose(s0.x).position)
+    drift = np.linalg.norm(np.asarray(sc.pose(traj.x).position) - p0, axis=-1).max()
+    assert drift < 0.1
+    gaps = sc.body.config.floor.gap(traj.x)
+    assert float(gaps.min()) > -0.5
+    # the floor carries exactly the weight, at the feet only
+    f = np.asarray(traj.contact[-1])
+    assert f.sum(0) == pytest.approx([0.0, 0.0, 2.0 * G], abs=0.01 * 2.0 * G)
+    loaded = np.flatnonzero(f[:, 2] > 0)
+    assert set(loaded) <= set(sc.body.node_set("feet"))
+    # resting 5 mm above the floor plane (SOFA's contact distance)
+    assert float(np.asarray(traj.x[-1])[:, 2].min()) == pytest.approx(-195.0, abs=0.5)
+
+
+def test_tripod_static_friction_holds_a_sideways_load(tripod32, rollout_fn):
+    sc = tripod32
+    p = sc.params.replace(gravity=jnp.asarray([0.3 * G, 0.0, -G], jnp.float32))  # tan = 0.3 < 5
+    _, traj = rollout_fn(sc.body, p, sc.settled, jnp.zeros((200, 9), jnp.float32),
+                         save_every=10)
+    tips = np.concatenate([sc.body.node_set(f"leg{i}_tip") for i in range(3)])
+    x = np.asarray(traj.x)
+    creep = np.abs(x[-1, tips, :2] - x[5, tips, :2]).max()
+    assert creep < 0.01
+    f = np.asarray(traj.contact[-1]).sum(0)
+    assert f[0] == pytest.approx(-0.3 * G * 2.0, rel=0.01)
+
+
+def test_contact_jit_vmap_and_gradient(rollout_fn):
+    jax.config.update("jax_enable_x64", True)
+    b, p, n, down = _block_on_incline(35.0, 0.5)
+    # start sliding down the slope, resting on it
+    s0 = fem.init_state(b)
+    s0 = s0.replace(x=s0.x - jnp.asarray(n) * 2.0)
+    s1 = jax.jit(fem.step)(b, p, s0, jnp.zeros(0))
+    s_e = fem.step(b, p, s0, jnp.zeros(0))
+    np.testing.assert_allclose(np.asarray(s1.x), np.asarray(s_e.x), atol=1e-9)
+    # vmap over μ == python loop
+    mus = jnp.asarray([0.3, 0.5, 0.9])
+    sb = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (3,) + a.shape), s0)
+    pb = p.replace(friction=mus)
+    _, tb = rollout_fn(b, pb, sb, jnp.zeros((30, 3, 0)), batched=True)
+    for i in range(3):
+        _, ti = rollout_fn(b, p.replace(friction=mus[i]), s0, jnp.zeros((30, 0)))
+        np.testing.assert_allclose(np.asarray(tb.x[:, i]), np.asarray(ti.x), atol=1e-7)
+
+    # d(distance slid in 50 steps)/dμ: finite, equal to central differences, and close to
+    # the rigid-block value −½ g cos θ t². (At μ = 0.5 a stick/slide switch of some node sits
+    # right at the evaluation point, a jump: the step is differentiable almost everywhere.)
+    def slid(mu):
+        fin, _ = fem.rollout(b, p.replace(friction=mu), s0, jnp.zeros((50, 0)),
+                             save_every=50)
+        return jnp.mean(fin.x, 0) @ jnp.asarray(down)
+
+    g = jax.grad(slid)(0.3)
+    eps = 1e-5
+    fd = (slid(0.3 + eps) - slid(0.3 - eps)) / (2 * eps)
+    assert np.isfinite(float(g))
+    assert float(g) == pytest.approx(float(fd), rel=1e-5)
+    rigid = -0.5 * G * np.cos(np.deg2rad(35.0)) * 0.5**2
+    assert float(g) == pytest.approx(rigid, rel=0.15)
+
+
+def test_tripod_gradient_through_50_steps_with_contact(tripod32):
+    sc = tripod32
+    u = jnp.zeros((50, 9), jnp.float32).at[:, 0].set(jnp.linspace(0, 5.0, 50))
+
+    def height(E):
+        fin, _ = fem.rollout(sc.body, sc.params.replace(E=E), sc.settled, u, save_every=50)
+        return sc.pose(fin.x).position[2]
+
+    g = jax.grad(height)(jnp.float32(sc.params.E))
+    assert np.isfinite(float(g)) and float(g) != 0.0
+
+
+def test_pose_recovers_a_known_rigid_transform():
+    rng = np.random.default_rng(0)
+    rest = rng.uniform(-100, 100, (40, 3)) * [1, 1, 0.2]  # a flat set, like the platform
+    for rpy in ([0.1, -0.2, 0.3], [0.0, 0.0, 2.5], [-0.5, 0.4, -1.0]):
+        r = rotation_zyx(*rpy)
+        t = np.array([12.0, -7.0, 3.0])
+        x = rest @ r.T + t
+        omega = np.array([0.3, -0.1, 0.7])
+        vel = np.array([5.0, 1.0, -2.0])
+        v = vel + np.cross(omega, x - x.mean(0))
+        pose = fit_pose(rest, x, v)
+        np.testing.assert_allclose(np.asarray(pose.rotation), r, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(pose.rpy), rpy, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(pose.position), rest.mean(0) @ r.T + t, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(pose.velocity), vel, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(pose.angular_velocity), omega, atol=1e-6)
+    with pytest.raises(ValueError, match="fit_pose"):
+        fit_pose(rest, x[:10])
+
+
+def test_bad_floor_config_is_rejected():
+    with pytest.raises(ValueError, match="normal"):
+        fem.Floor(normal=(0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="distance"):
+        fem.Floor(distance=-1.0)
+    with pytest.raises(ValueError, match="implicit"):
+        fem.SimConfig(floor=fem.Floor(), integrator="explicit")
+    with pytest.raises(ValueError, match="friction"):
+        fem.Params.create(friction=-1.0)
+
+
+def test_study_robot_mesh_runs_through_the_scene_builder(reference_dir, rollout_fn):
+    g = geo.TripodGeometry()
+    m = fem.load_mesh(reference_dir / "robot_50mm.vtk", geometry=g,
+                      cables=geo.study_tripod_cables(reference_dir / "string.json", g))
+    sc = tripod_scene(m, dtype=jnp.float32, settle_steps=100)
+    assert sc.body.n_nodes == 1324 and sc.body.n_cables == 9
+    s = sc.settled
+    pose = sc.pose(s.x, s.v)
+    assert np.all(np.isfinite(np.asarray(s.x)))
+    assert float(pose.position[2]) == pytest.approx(1.85, abs=1.0)  # stands like ours
+    assert np.abs(np.degrees(np.asarray(pose.rpy[:2]))).max() < 1.0
+    assert float(sc.body.config.floor.gap(s.x).min()) > -0.5

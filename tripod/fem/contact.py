@@ -1,0 +1,194 @@
+"""Unilateral floor contact with Coulomb friction, solved inside the implicit step.
+
+Design (justification in the README, "Contact"). Contact is treated as *velocity constraints
+on the contacting surface nodes inside the same projected CG solve as the elastic step* — the
+constrained-dof filter of Baraff & Witkin (1998), generalised to a floor of any normal:
+
+* a node is a contact candidate when it carried a compressive contact force in the last step,
+  or when it would cross the contact surface within this step at its current velocity
+  (predicted gap ``n·x − level + h n·v < 0``; a node resting on the surface with no load is
+  not a candidate, so nothing is glued to the floor);
+* every candidate's normal velocity is prescribed so that it ends the step exactly on the
+  contact surface, ``n·v⁺ = −gap / h`` (inelastic, no penetration at rest: the constraint is
+  exact, there is no penalty stiffness);
+* a node touching down with a tangential speed above ``Floor.touchdown_slip_speed`` (if set)
+  starts sliding; a *sticking* candidate also has its tangential velocity prescribed to zero
+  (static friction is exact: stuck feet do not creep); a *sliding* one is free tangentially and
+  receives the kinetic friction force ``μ f_n`` opposing its slip velocity (normal force of the
+  previous step, so sliding on a plane with a steady normal load is exact);
+* the constraint impulse is the CG residual on the constrained dofs, so the contact forces come
+  at no extra cost. After the step, a node whose normal force came out adhesive (≤ 0) is released;
+  a sticking node whose tangential force exceeds the cone ``μ f_n`` slides next step; a sliding
+  node whose slip reverses sticks next step.
+
+The preconditioner is made exact for contacts on a static set of "slot" nodes (the feet) by a
+Woodbury correction (see ``pipeline._SlotCorrection``): without it, 4 CG iterations left the
+contact forces so inexact that the standing robot chattered and diverged.
+
+The active set is therefore updated once per step from the previous step (a one-step lag, like
+SOFA's collision detection at the start of its step), which keeps the step one linear solve:
+cost per copy is a handful of elementwise operations over the surface nodes. The step is
+differentiable almost everywhere (the active set is piecewise constant in the state).
+
+Everything here works on the internal layout: node fields (3, N, B), node scalars (N, B).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+
+_EPS_V = 1e-6  # mm/s: slip speeds below this have no direction
+
+
+@dataclasses.dataclass(frozen=True)
+class Floor:
+    """A rigid floor plane (static configuration; hashable).
+
+    Attributes:
+      height: z of the plane where it crosses the z axis (x = y = 0), mm. The study's floor
+        frame sits at z = −200.
+      normal: (3,) outward normal (normalised here); tilt it for an incline.
+      distance: contact distance (mm): bodies rest this far above the plane (SOFA's
+        ``contactDistance``, 5 in the study).
+      touchdown_slip_speed: a node touching down faster than this tangentially (mm/s) starts
+        sliding instead of sticking. None (default): touch-down always sticks for one step,
+        an inelastic tangential stop (right inside a wide friction cone such as the study's
+        μ = 5, and stable for the rocking feet of the robot; set e.g. 50 for a low-μ block
+        landing at speed, where sticking would take more than μ times the normal impulse).
+    """
+
+    height: float = -200.0
+    normal: tuple = (0.0, 0.0, 1.0)
+    distance: float = 5.0
+    touchdown_slip_speed: float | None = None
+
+    def __post_init__(self):
+        n = np.asarray(self.normal, dtype=float)
+        if n.shape != (3,) or not np.all(np.isfinite(n)) or np.linalg.norm(n) < 1e-12:
+            raise ValueError(f"Floor.normal must be a finite non-zero 3-vector, got {self.normal}")
+        for k in ("height", "distance"):
+            if not np.isfinite(getattr(self, k)):
+                raise ValueError(f"Floor.{k} must be finite, got {getattr(self, k)}")
+        if self.distance < 0:
+            raise ValueError(f"Floor.distance must be >= 0, got {self.distance}")
+        object.__setattr__(self, "normal", tuple(float(c) for c in n / np.linalg.norm(n)))
+        object.__setattr__(self, "height", float(self.height))
+        object.__setattr__(self, "distance", float(self.distance))
+
+    @property
+    def level(self) -> float:
+        """Offset of the contact surface: contact where ``n·x = level`` (mm)."""
+        return self.normal[2] * self.height + self.distance
+
+    def gap(self, x):
+        """Signed distance (mm) of points x (..., 3) above the contact surface."""
+        return jnp.asarray(x) @ jnp.asarray(self.normal, jnp.asarray(x).dtype) - self.level
+
+
+def ndot(n, p):
+    """n · p over the leading component axis: (3, ...) → (...)."""
+    return n[0] * p[0] + n[1] * p[1] + n[2] * p[2]
+
+
+def nvec(n, s):
+    """n s: (...) → (3, ...)."""
+    return jnp.stack([n[0] * s, n[1] * s, n[2] * s])
+
+
+@dataclasses.dataclass(frozen=True)
+class ContactSet:
+    """Active set of one step (internal layout).
+
+    Attributes:
+      normal: python (3,) floor normal.
+      act: (N, B) 1.0 where the normal velocity is prescribed.
+      stick: (N, B) 1.0 where the tangential velocity is prescribed too (static friction).
+      slide: (N, B) act − stick.
+      delta0: (3, N, B) prescribed velocity change on the constrained components (0 elsewhere).
+      friction: (3, N, B) kinetic friction force on sliding nodes (kg·mm/s²).
+      fric_dir: (3, N, B) unit direction of that force (0 where none).
+    """
+
+    normal: tuple
+    act: jnp.ndarray
+    stick: jnp.ndarray
+    slide: jnp.ndarray
+    delta0: jnp.ndarray
+    friction: jnp.ndarray
+    fric_dir: jnp.ndarray
+
+    def keep(self, p, nodes=None):
+        """Remove the constrained components of a node field p (3, N, B) or (3, N, M, B)
+        (optionally restricted to node indices ``nodes``)."""
+        act, stick = self.act, self.stick
+        if nodes is not None:
+            act, stick = act[nodes], stick[nodes]
+        if p.ndim == 4:
+            act, stick = act[:, None], stick[:, None]
+        n = self.normal
+        pn = ndot(n, p)
+        pt = p - nvec(n, pn)
+        return pt * (1.0 - stick) + nvec(n, pn * (1.0 - act) * (1.0 - stick))
+
+    def constrained(self, p):
+        """The constrained part p − keep(p) (3, N, B)."""
+        return p - self.keep(p)
+
+
+def candidates(floor: Floor, mask, x, v, force, mu, h) -> ContactSet:
+    """First pass of a step: contact candidates and their friction modes from the last step.
+
+    A candidate carried a compressive force last step or would cross the contact surface at
+    its current velocity. It slides if its last force was on the friction cone (it was sliding
+    or just broke loose), with kinetic friction opposing its slip velocity; otherwise it sticks.
+
+    Args:
+      mask: (N,) 1.0 for nodes that may touch the floor (surface nodes).
+      x, v: (3, N, B) positions (mm) and velocities (mm/s) at the start of the step.
+      force: (3, N, B) contact forces of the previous step (kg·mm/s²).
+      mu: (B,) friction coefficient; h: step (s).
+    """
+    n = floor.normal
+    gap = ndot(n, x) - floor.level
+    vn = ndot(n, v)
+    fn = ndot(n, force)
+    ft = force - nvec(n, fn)
+    ftn = jnp.sqrt(ndot(ft, ft) + 1e-30)
+    was = fn > 0.0
+    mu_b = mu[None, :]
+    act = (mask[:, None] > 0) & (was | (gap + h * vn < 0.0))
+    vt = v - nvec(n, vn)
+    vtn = jnp.sqrt(ndot(vt, vt) + 1e-30)
+    moving = vtn > _EPS_V
+    if floor.touchdown_slip_speed is None:
+        touchdown_slip = jnp.zeros_like(was)
+    else:
+        touchdown_slip = ~was & (vtn > floor.touchdown_slip_speed)
+    slide = act & ((was & (ftn >= mu_b * fn * (1.0 - 1e-3))) | (mu_b <= 0.0) | touchdown_slip)
+    fric_dir = jnp.where(moving, -vt / jnp.where(moving, vtn, 1.0), ft / ftn) * slide
+    act_f, slide_f = act.astype(x.dtype), slide.astype(x.dtype)
+    stick_f = act_f - slide_f
+    delta0 = nvec(n, (-gap / h - vn) * act_f) - vt * stick_f
+    return ContactSet(normal=n, act=act_f, stick=stick_f, slide=slide_f, delta0=delta0,
+                      friction=fric_dir * (mu_b * jnp.maximum(fn, 0.0)), fric_dir=fric_dir)
+
+
+def new_forces(cs: ContactSet, impulse, v_new, mu, h):
+    """Contact forces (3, N, B) after the final pass, carrying the friction state into the next
+    step: sticking nodes store their holding force clipped to the cone (on the cone: they slide
+    next step); sliding nodes store their friction on the cone unless their slip reversed
+    (then inside it: they stick next step); released nodes store zero."""
+    n = cs.normal
+    fn = jnp.maximum(ndot(n, impulse) / h * cs.act, 0.0)
+    mu_b = mu[None, :]
+    cap = mu_b * fn
+    pt = (impulse - nvec(n, ndot(n, impulse))) / h * cs.stick
+    ptn = jnp.sqrt(ndot(pt, pt) + 1e-30)
+    ft_stick = pt * jnp.minimum(1.0, cap / ptn)
+    vt = v_new - nvec(n, ndot(n, v_new))
+    reversed_ = ndot(vt, cs.fric_dir) > 0.0
+    ft_slide = cs.fric_dir * (cap * jnp.where(reversed_, 0.5, 1.0)) * cs.slide
+    return (nvec(n, fn) + ft_stick + ft_slide) * (fn > 0)
