@@ -135,7 +135,7 @@ def feet_nodes(mesh: Mesh, height: float = FEET_HEIGHT) -> np.ndarray:
 def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = None,
                  params: Params | None = None, floor: Floor | None = STUDY_FLOOR,
                  anchor_radius: float = ANCHOR_RADIUS, settle_steps: int = SETTLE_STEPS,
-                 dtype=None) -> Scene:
+                 cable_max_outside: float = 5.0, dtype=None) -> Scene:
     """The whole robot on the floor (see the module docstring).
 
     Args:
@@ -146,6 +146,8 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
         study's floor). Pass ``floor=None`` for a free-falling robot.
       params: physical parameters (default: the study's; μ = 5).
       settle_steps: drop-and-settle steps for :attr:`Scene.settled`.
+      cable_max_outside: tolerance (mm) for cable points outside the mesh (the study's
+        faceted 50 mm mesh leaves cable points up to 13.5 mm outside; SOFA extrapolates them).
     """
     m = mesh if isinstance(mesh, Mesh) else load_mesh(mesh)
     if "platform" not in m.node_sets:
@@ -157,6 +159,7 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
     config = (config or SimConfig()).replace(floor=floor)
     params = params or Params.create(dtype=dtype)
     body = make_body(m, config=config, params=params, anchor_radius=anchor_radius,
-                     contact_slots="feet" if floor is not None else None, dtype=dtype)
+                     contact_slots="feet" if floor is not None else None,
+                     cable_max_outside=cable_max_outside, dtype=dtype)
     return Scene(body=body, params=params, mesh=m, readout="platform", pose_set="platform",
                  settle_steps=settle_steps if floor is not None else 0)

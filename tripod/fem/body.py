@@ -163,7 +163,7 @@ def _resolve_fixed(mesh: Mesh, fixed) -> np.ndarray:
 def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] | None = None,
               config: SimConfig | None = None, params: Params | None = None,
               anchor_radius: float = 0.0, contact_nodes="surface", contact_slots=None,
-              precond_pinned=None, dtype=None) -> Body:
+              precond_pinned=None, cable_max_outside: float = 5.0, dtype=None) -> Body:
     """Build a :class:`Body` from a mesh.
 
     Args:
@@ -185,6 +185,8 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         to the exact inverse of the constrained system (a Woodbury correction of size 3·F per
         copy), so CG converges as fast as without contact; contacts elsewhere are still exact
         constraints but converge more slowly. Default: none.
+      cable_max_outside: largest distance (mm) a cable point may lie outside the mesh (it is
+        then extrapolated from the nearest tetrahedron, as SOFA does); beyond, an error.
       precond_pinned: nodes (any form ``fixed`` takes) the dense preconditioner treats as held
         in place, e.g. the feet of a standing robot: the preconditioner is then the exact
         inverse for that contact configuration (their rows become diagonal, 1/(m + h²k_ii)).
@@ -226,7 +228,7 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         if c not in mesh.cables:
             raise KeyError(f"unknown cable {c!r}; this mesh has {sorted(mesh.cables)}")
     packed = cab.pack_cables(nodes, tets, {c: mesh.cables[c] for c in names},
-                             anchor_radius=anchor_radius)
+                             anchor_radius=anchor_radius, max_outside=cable_max_outside)
     kl, km = stiffness_parts(nodes, tets, grad_n, vol)
 
     # Nominal rest system matrix and its (dense or block) inverse.
