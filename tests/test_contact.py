@@ -14,17 +14,17 @@ from tripod.scenes import tripod_scene
 G = 9810.0
 
 
-def _block_on_incline(theta_deg, mu, touchdown=None, cg=4):
-    """A 40×40×20 mm, 0.1 kg block resting 2 mm above a floor tilted by theta about y."""
+def _block_on_incline(theta_deg, mu, touchdown=None, cg=4, drop=2.0):
+    """A 40×40×20 mm, 0.1 kg block ``drop`` mm above a floor tilted by theta about y."""
     th = np.deg2rad(theta_deg)
     rot = np.array([[np.cos(th), 0, -np.sin(th)], [0, 1, 0], [np.sin(th), 0, np.cos(th)]])
     n = rot @ [0.0, 0.0, 1.0]
     m = box_mesh((40.0, 40.0, 20.0), (2, 2, 2), origin=(-20.0, -20.0, 0.0))
-    m = m.transformed(rotation=rot, translation=n * 7.0)
+    m = m.transformed(rotation=rot, translation=n * (5.0 + drop))
     floor = fem.Floor(height=0.0, normal=tuple(n), distance=5.0, touchdown_slip_speed=touchdown)
     p = fem.Params.create(mass=0.1, friction=mu)
     b = fem.make_body(m, config=fem.SimConfig(floor=floor, cg_iters=cg), params=p,
-                      contact_slots="z0")
+                      contact_slots=16)
     g = np.array([0.0, 0.0, -G])
     gt = g - n * (g @ n)
     down = gt / max(np.linalg.norm(gt), 1e-12) if theta_deg else np.array([1.0, 0, 0])
@@ -59,16 +59,19 @@ def test_block_on_incline_sticks_below_and_slides_above_friction_angle(theta, ro
         assert f @ n == pytest.approx(0.1 * G * np.cos(np.deg2rad(theta)), rel=0.02)
 
 
-def test_sliding_block_stops_at_the_coulomb_distance(rollout_fn):
+def test_sliding_block_decelerates_at_mu_g_then_sticks(rollout_fn):
     mu = 0.5
-    b, p, n, _ = _block_on_incline(0.0, mu, touchdown=50.0)
+    b, p, n, _ = _block_on_incline(0.0, mu, touchdown=50.0, drop=0.0)  # sliding, no impact
     s0 = fem.init_state(b)
     s0 = s0.replace(v=s0.v.at[:, 0].set(500.0))
     _, traj = rollout_fn(b, p, s0, jnp.zeros((40, 0)))
-    com = np.asarray(traj.x).mean(1)
-    dist = com[-1, 0] - com[0, 0] + 500.0 * 0.01  # + the first (flight) step
-    assert dist == pytest.approx(500.0**2 / (2 * mu * G), rel=0.10)
-    assert np.abs(np.asarray(traj.v[-1])).max() < 1e-3  # then it sticks
+    vel = np.asarray(traj.v).mean(1)[:, 0]
+    # kinetic friction from the first step with a normal force: v drops by μ g h per step
+    decel = -np.polyfit(np.arange(1, 9) * 0.01, vel[1:9], 1)[0]
+    assert decel == pytest.approx(mu * G, rel=0.02)
+    f = np.asarray(traj.contact[5]).sum(0)
+    assert f == pytest.approx([-mu * 0.1 * G, 0.0, 0.1 * G], abs=0.01 * 0.1 * G)
+    assert np.abs(np.asarray(traj.v[-1])).max() < 0.01  # then it sticks (elastic ringing only)
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,9 @@ warm-up (compile time reported apart) and reports:
 * ``element_iterations_per_s`` — tetrahedra × CG iterations × copies per second (the hot loop),
 * ``us_per_copy_step`` and ``ns_per_element_iteration`` — cost per copy and per element.
 
-Scenes: the leg (fixed top, 3 cables) and the whole tripod (9 cables, free-falling: no floor yet).
+Scenes: the leg (fixed top, 3 cables) and the whole tripod (9 cables), free-falling or, with
+``--floor``, standing on the floor with contact and friction (the full robot scene of
+:func:`tripod.scenes.tripod_scene`, from its settled state).
 Random cable commands, new uniform values in 0..25 mm every step, reached at most at
 ``--max-cable-speed`` (default 500 mm/s; without a limit such jumps invert elements of the free
 robot). The same command runs unchanged on a GPU.
@@ -50,9 +52,14 @@ def _machine() -> dict:
     return info
 
 
-def _scene(mesh_name: str, cfg):
+def _scene(mesh_name: str, cfg, floor: bool = False):
+    """(body, params, initial state) of the benchmarked scene."""
     from tripod import fem
-    from tripod.scenes import ANCHOR_RADIUS, LEG_MASS
+    from tripod.scenes import ANCHOR_RADIUS, LEG_MASS, tripod_scene
+
+    if floor and not mesh_name.startswith("leg"):
+        sc = tripod_scene(mesh_name, config=cfg, dtype=jnp.float32)
+        return sc.body, sc.params, sc.settled
 
     mesh = fem.load_mesh(mesh_name)
     if mesh_name.startswith("leg"):
@@ -63,17 +70,17 @@ def _scene(mesh_name: str, cfg):
         params = fem.Params.create(dtype=jnp.float32)
         body = fem.make_body(mesh, config=cfg, params=params, anchor_radius=ANCHOR_RADIUS,
                              dtype=jnp.float32)
-    return body, params
+    return body, params, fem.init_state(body)
 
 
 def bench_one(mesh_name: str, copies: int, tangent: str, cg_iters: int, steps: int,
-              repeats: int = 3, max_cable_speed: float | None = 500.0) -> dict:
+              repeats: int = 3, max_cable_speed: float | None = 500.0,
+              floor: bool = False) -> dict:
     """Time ``steps`` jitted steps (one ``lax.scan``) for ``copies`` copies; best of repeats."""
     from tripod import fem
 
     cfg = fem.SimConfig(tangent=tangent, cg_iters=cg_iters, max_cable_speed=max_cable_speed)
-    body, params = _scene(mesh_name, cfg)
-    s0 = fem.init_state(body)
+    body, params, s0 = _scene(mesh_name, cfg, floor)
     state = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (copies,) + a.shape), s0)
     rng = np.random.default_rng(0)
     controls = jnp.asarray(rng.uniform(0, 25, (steps, copies, body.n_cables)), jnp.float32)
@@ -100,7 +107,8 @@ def bench_one(mesh_name: str, copies: int, tangent: str, cg_iters: int, steps: i
     elem_it = body.n_tets * cg_iters * copies / per_step
     return {
         "mesh": mesh_name, "n_nodes": body.n_nodes, "n_tets": body.n_tets,
-        "n_cables": body.n_cables, "copies": copies, "tangent": tangent, "cg_iters": cg_iters,
+        "n_cables": body.n_cables, "floor": body.config.floor is not None,
+        "contact_slots": body.contact_slots, "copies": copies, "tangent": tangent, "cg_iters": cg_iters,
         "max_cable_speed_mm_s": max_cable_speed,
         "preconditioner": "dense" if body.dense_precond else "block_jacobi",
         "steps_timed": steps, "compile_plus_first_run_s": round(compile_s, 3),
@@ -120,6 +128,8 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=10, help="steps per timed run")
     p.add_argument("--max-cable-speed", type=float, default=500.0,
                    help="actuator speed limit (mm/s) for the random commands; 0 = none")
+    p.add_argument("--floor", action="store_true",
+                   help="tripod meshes stand on the floor (contact, friction) from rest")
     p.add_argument("--quick", action="store_true", help="1 and 64 copies, leg only")
     p.add_argument("--out", default=None, help="JSON path (default runs/bench/bench-<dev>.json)")
     a = p.parse_args(argv)
@@ -138,7 +148,7 @@ def main(argv=None) -> None:
           f"{'Melem-it/s':>11s} {'us/copy-step':>12s} {'compile s':>9s}")
     for mesh, copies, tangent in tqdm(jobs, desc="bench", leave=False):
         r = bench_one(mesh, copies, tangent, a.cg_iters, a.steps,
-                      max_cable_speed=a.max_cable_speed or None)
+                      max_cable_speed=a.max_cable_speed or None, floor=a.floor)
         rows.append(r)
         tqdm.write(f"{mesh:14s} {r['n_tets']:6d} {tangent:8s} {copies:6d} "
                    f"{r['env_steps_per_s']:12.0f} {r['element_iterations_per_s'] / 1e6:11.2f} "

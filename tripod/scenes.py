@@ -40,9 +40,12 @@ LEG_MASS = 2.0 * 3.4361e5 / 4.159e6
 #: Study scene: floor frame at z = −200, contact distance 5 mm (the robot rests 5 mm above it).
 STUDY_FLOOR = Floor(height=-200.0, normal=(0.0, 0.0, 1.0), distance=5.0)
 
-#: Surface nodes this close to a leg's bottom (mm) form the ``feet`` set, where contact is
-#: expected and the preconditioner is made exact for it (``make_body(contact_slots=...)``).
-FEET_HEIGHT = 30.0
+#: Surface nodes this close to a leg's bottom (mm) form the ``feet`` set.
+FEET_HEIGHT = 15.0
+
+#: Contacts per copy the preconditioner is made exact for (``make_body(contact_slots=...)``):
+#: the standing coarse robot touches with 24 nodes.
+CONTACT_SLOTS = 32
 
 #: Zero-command steps of the drop-and-settle that produces the reset state (2 s).
 SETTLE_STEPS = 200
@@ -159,7 +162,7 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
     config = (config or SimConfig()).replace(floor=floor)
     params = params or Params.create(dtype=dtype)
     body = make_body(m, config=config, params=params, anchor_radius=anchor_radius,
-                     contact_slots="feet" if floor is not None else None,
+                     contact_slots=CONTACT_SLOTS if floor is not None else 0,
                      cable_max_outside=cable_max_outside, dtype=dtype)
     return Scene(body=body, params=params, mesh=m, readout="platform", pose_set="platform",
                  settle_steps=settle_steps if floor is not None else 0)

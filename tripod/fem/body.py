@@ -79,15 +79,13 @@ class Body:
     cable_local: jnp.ndarray
     precond_cols: jnp.ndarray
     contact_mask: jnp.ndarray
-    slot_cols: jnp.ndarray
-    slot_block: jnp.ndarray
     config: SimConfig = struct.field(pytree_node=False)
     cable_names: tuple = struct.field(pytree_node=False, default=())
     node_sets: dict = struct.field(pytree_node=False, default_factory=dict)
     dense_precond: bool = struct.field(pytree_node=False, default=True)
     cable_dof_nodes: tuple = struct.field(pytree_node=False, default=())
     name: str = struct.field(pytree_node=False, default="body")
-    contact_slots: tuple = struct.field(pytree_node=False, default=())
+    contact_slots: int = struct.field(pytree_node=False, default=0)
 
     @property
     def n_nodes(self) -> int:
@@ -162,7 +160,7 @@ def _resolve_fixed(mesh: Mesh, fixed) -> np.ndarray:
 
 def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] | None = None,
               config: SimConfig | None = None, params: Params | None = None,
-              anchor_radius: float = 0.0, contact_nodes="surface", contact_slots=None,
+              anchor_radius: float = 0.0, contact_nodes="surface", contact_slots: int = 0,
               precond_pinned=None, cable_max_outside: float = 5.0, dtype=None) -> Body:
     """Build a :class:`Body` from a mesh.
 
@@ -180,13 +178,12 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
       contact_nodes: nodes that can touch the floor (used when ``config.floor`` is set):
         ``"surface"`` (all boundary nodes, default) or any form ``fixed`` takes. Fixed nodes
         never take part.
-      contact_slots: nodes (any form ``fixed`` takes) where contact is expected most of the
-        time, e.g. the feet. For contacts on these nodes the dense preconditioner is corrected
-        to the exact inverse of the constrained system (a Woodbury correction of size 3·F per
-        copy), so CG converges as fast as without contact; contacts elsewhere are still exact
-        constraints but converge more slowly. Default: none.
-      cable_max_outside: largest distance (mm) a cable point may lie outside the mesh (it is
-        then extrapolated from the nearest tetrahedron, as SOFA does); beyond, an error.
+      contact_slots: how many contacting nodes per copy (at most) the dense preconditioner is
+        made exact for, by a Woodbury correction of size 3·F per copy (F = ``contact_slots``,
+        chosen every step among the active contacts, wherever they are). Contacts beyond F are
+        still exact constraints but CG converges slowly on them, and with a few iterations the
+        contact forces come out wrong: size F for the contacts you expect (the standing robot
+        has 24). 0: no correction.
       precond_pinned: nodes (any form ``fixed`` takes) the dense preconditioner treats as held
         in place, e.g. the feet of a standing robot: the preconditioner is then the exact
         inverse for that contact configuration (their rows become diagonal, 1/(m + h²k_ii)).
@@ -273,13 +270,11 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         precond_cols = precond[:, dof_cols]
     else:
         precond_cols = np.zeros((0, 0))
-    slots = np.zeros(0, np.int64)
-    if contact_slots is not None and use_dense:
-        slots = _resolve_fixed(mesh, contact_slots)
-        slots = slots[contact[slots] > 0]
-    sdofs = (slots[None, :] + n * np.arange(3)[:, None]).reshape(-1)
-    slot_cols = precond[:, sdofs] if use_dense else np.zeros((3 * n, 0))
-    slot_block = slot_cols[sdofs].reshape(3, len(slots), 3, len(slots))
+    if contact_slots and not use_dense:
+        raise ValueError("contact_slots needs the dense preconditioner")
+    if contact_slots < 0:
+        raise ValueError(f"contact_slots must be >= 0, got {contact_slots}")
+    contact_slots = int(min(contact_slots, int(contact.sum())))
 
     def arr(a):
         return jnp.asarray(a, dtype=dtype)
@@ -299,8 +294,7 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         cable_nodes=jnp.asarray(packed["nodes"], jnp.int32), cable_w=arr(packed["weights"]),
         cable_seg=arr(packed["seg_mask"]), cable_rest=arr(packed["rest_length"]),
         cable_local=jnp.asarray(cable_local, jnp.int32), precond_cols=arr(precond_cols),
-        contact_mask=arr(contact), slot_cols=arr(slot_cols), slot_block=arr(slot_block),
-        contact_slots=tuple(int(i) for i in slots),
+        contact_mask=arr(contact), contact_slots=contact_slots,
         cable_dof_nodes=tuple(int(i) for i in cd),
         config=config, cable_names=names, node_sets=node_sets, dense_precond=use_dense,
         name=mesh.name)

@@ -58,12 +58,22 @@ class Floor:
         an inelastic tangential stop (right inside a wide friction cone such as the study's
         μ = 5, and stable for the rocking feet of the robot; set e.g. 50 for a low-μ block
         landing at speed, where sticking would take more than μ times the normal impulse).
+      depenetration_speed: a node found below the contact surface (it crossed it within one
+        step, unpredicted) is pushed back out at most this fast (mm/s), over several steps if
+        needed, instead of in one step: a 30 mm penetration of a flipping robot pushed out in
+        one 0.01 s step inverted elements. No effect at rest (penetration 0) or on landing.
+      passes: 1 = the active set comes from the previous step only; 2 (default) = a second
+        solve in the same step adds the nodes the first one drove below the surface and
+        releases the adhesive ones (twice the CG work; a foot slammed down within one step
+        otherwise penetrates by up to its speed × h, and crushes elements when pushed out).
     """
 
     height: float = -200.0
     normal: tuple = (0.0, 0.0, 1.0)
     distance: float = 5.0
     touchdown_slip_speed: float | None = None
+    depenetration_speed: float = 200.0
+    passes: int = 2
 
     def __post_init__(self):
         n = np.asarray(self.normal, dtype=float)
@@ -74,6 +84,11 @@ class Floor:
                 raise ValueError(f"Floor.{k} must be finite, got {getattr(self, k)}")
         if self.distance < 0:
             raise ValueError(f"Floor.distance must be >= 0, got {self.distance}")
+        if self.passes not in (1, 2):
+            raise ValueError(f"Floor.passes must be 1 or 2, got {self.passes}")
+        if not self.depenetration_speed > 0:
+            raise ValueError(f"Floor.depenetration_speed must be > 0, got "
+                             f"{self.depenetration_speed}")
         object.__setattr__(self, "normal", tuple(float(c) for c in n / np.linalg.norm(n)))
         object.__setattr__(self, "height", float(self.height))
         object.__setattr__(self, "distance", float(self.distance))
@@ -171,9 +186,45 @@ def candidates(floor: Floor, mask, x, v, force, mu, h) -> ContactSet:
     fric_dir = jnp.where(moving, -vt / jnp.where(moving, vtn, 1.0), ft / ftn) * slide
     act_f, slide_f = act.astype(x.dtype), slide.astype(x.dtype)
     stick_f = act_f - slide_f
-    delta0 = nvec(n, (-gap / h - vn) * act_f) - vt * stick_f
+    vn_target = jnp.minimum(-gap / h, jnp.maximum(floor.depenetration_speed, 0.0))
+    vn_target = jnp.where(gap < 0.0, vn_target, -gap / h)
+    delta0 = nvec(n, (vn_target - vn) * act_f) - vt * stick_f
     return ContactSet(normal=n, act=act_f, stick=stick_f, slide=slide_f, delta0=delta0,
                       friction=fric_dir * (mu_b * jnp.maximum(fn, 0.0)), fric_dir=fric_dir)
+
+
+def refine(floor: Floor, cs: ContactSet, mask, x, v, v_pred, impulse, h) -> ContactSet:
+    """Second pass of a step, from the first pass's result: nodes the first pass left free
+    that would end below the contact surface (``n·(x + h v_pred) < level``, e.g. a foot slammed
+    down within the step) become sticking contacts landing on it, and constrained nodes whose
+    normal impulse came out adhesive (< 0) are released. Friction modes are kept.
+
+    Args:
+      x, v: (3, N, B) state at the start of the step; v_pred: first-pass velocities;
+      impulse: (3, N, B) first-pass constraint impulses.
+    """
+    n = cs.normal
+    gap = ndot(n, x) - floor.level
+    vn = ndot(n, v)
+    hit = (mask[:, None] > 0) & (cs.act == 0) & (gap + h * ndot(n, v_pred) < 0.0)
+    keep = (cs.act > 0) & (ndot(n, impulse) > 0.0)
+    vt = v - nvec(n, vn)
+    if floor.touchdown_slip_speed is not None:
+        hit_slide = hit & (jnp.sqrt(ndot(vt, vt) + 1e-30) > floor.touchdown_slip_speed)
+    else:
+        hit_slide = jnp.zeros_like(hit)
+    hit_f, keep_f = hit.astype(x.dtype), keep.astype(x.dtype)
+    hs_f = hit_slide.astype(x.dtype)
+    act = keep_f + hit_f
+    stick = cs.stick * keep_f + hit_f - hs_f
+    slide = cs.slide * keep_f + hs_f
+    vn_target = jnp.where(gap < 0.0, jnp.minimum(-gap / h, floor.depenetration_speed), -gap / h)
+    delta0 = nvec(n, (vn_target - vn) * act) - vt * stick
+    moving = jnp.sqrt(ndot(vt, vt) + 1e-30) > _EPS_V
+    new_dir = jnp.where(moving, -vt / jnp.sqrt(ndot(vt, vt) + 1e-30), 0.0)
+    fric_dir = cs.fric_dir * cs.slide * keep_f + new_dir * hs_f
+    return ContactSet(normal=n, act=act, stick=stick, slide=slide, delta0=delta0,
+                      friction=cs.friction * cs.slide * keep_f, fric_dir=fric_dir)
 
 
 def new_forces(cs: ContactSet, impulse, v_new, mu, h):

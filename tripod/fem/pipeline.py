@@ -35,6 +35,7 @@ public functions take and return per-copy ``(N, 3)`` states or batched ``(B, N, 
 
 from __future__ import annotations
 
+import copy
 import functools
 
 import jax
@@ -100,6 +101,15 @@ class _Ops:
         self.slots = None
         if contact is not None and body.contact_slots and body.dense_precond:
             self.slots = _SlotCorrection(body, contact, self.R)
+
+    def with_contact(self, contact):
+        """The same linearisation with another contact active set (rotations and forces are
+        not recomputed)."""
+        new = copy.copy(self)
+        new.contact = contact
+        new.slots = (_SlotCorrection(self.body, contact, self.R) if self.slots is not None
+                     else None)
+        return new
 
     # forces -------------------------------------------------------------------------------
     def elastic_force(self):
@@ -185,55 +195,67 @@ class _Ops:
 
 
 class _SlotCorrection:
-    """Exact preconditioner for contacts on the static slot nodes (Woodbury / Schur).
+    """Exact preconditioner for up to F contacts per copy (Woodbury / Schur complement).
 
-    With ``P ≈ A⁻¹`` and C the constrained components of the slot nodes (a per-node projector
-    Π: all three components for sticking nodes, the normal for sliding ones, none for free
-    ones), ``P − P Cᵀ (C P Cᵀ)⁻¹ C P`` restricted to the unconstrained space is exactly the
-    inverse of the constrained system when P is (Schur complement identity). The small
-    (3F × 3F) matrix ``W = Π P_ss Π + (I − Π)`` is factorised once per linearisation.
+    With ``P ≈ A⁻¹`` and C the constrained components of F contacting nodes (a per-node
+    projector Π: all three components for sticking nodes, the normal for sliding ones),
+    ``P − P Cᵀ (C P Cᵀ)⁻¹ C P`` on the unconstrained space is exactly the inverse of the
+    constrained system when P is (Schur complement identity). The F slots are chosen per copy
+    each step among the active contacts. ``W = T P0_ss Tᵀ + (I − Π)`` with ``T_k = Π_k R_k``
+    (P0 blocks gathered at the slot nodes) is inverted once per linearisation (Cholesky); each
+    application costs one (3F × 3F) product per copy and one extra product with the shared
+    dense P0. Layout: batch last, 3×3 block products unrolled.
     """
 
     def __init__(self, body: Body, cs, R):
-        idx = np.asarray(body.contact_slots)
+        f = body.contact_slots
+        n_nodes = body.n_nodes
+        dt = R.dtype
+        n = cs.normal
+        # slots: the active contacts first (stable order), the rest padding with Π = 0
+        idx = jnp.argsort(-cs.act, axis=0, stable=True)[:f]  # (F, B)
         self.idx = idx
-        f = len(idx)
-        n = jnp.asarray(cs.normal, R.dtype)
-        act, stick = cs.act[idx], cs.stick[idx]  # (F, B)
-        eye = jnp.eye(3, dtype=R.dtype)[:, :, None, None]
-        nn = (n[:, None] * n[None, :])[:, :, None, None]
-        keep = (1 - stick) * (eye - nn) + (1 - act) * (1 - stick) * nn
-        self.proj = eye - keep  # (3, 3, F, B)
-        rs = R[:, :, idx]  # (3, 3, F, B)
+        act = jnp.take_along_axis(cs.act, idx, 0)
+        stick = jnp.take_along_axis(cs.stick, idx, 0)
+        proj = [[stick * (1.0 if a == b else 0.0) + (act - stick) * (n[a] * n[b])
+                 for b in range(3)] for a in range(3)]
+        self.proj = jnp.stack([jnp.stack(r) for r in proj])  # (3, 3, F, B)
+        rs = jnp.take_along_axis(R, idx[None, None], 2)  # (3, 3, F, B)
         self.rs = rs
-        self._cols = body.slot_cols
-        t = jnp.einsum("ackb,ckdl->akdlb", rs, body.slot_block)
-        m = jnp.einsum("akdlb,edlb->akelb", t, rs)  # R_k P0_kl R_lᵀ  (3, F, 3, F, B)
-        m = jnp.einsum("ajkb,jkelb->akelb", self.proj, m)  # Π_k M_kl Π_l (Π symmetric)
-        m = jnp.einsum("akjlb,jelb->akelb", m, self.proj)
-        # (I − Π) on the diagonal blocks: ident[a, k, e, l] = δ_kl (I − Π_k)[a, e]
-        ident = jnp.einsum("kl,aekb->akelb", jnp.eye(f, dtype=R.dtype), eye - self.proj)
-        w = (m + ident).reshape(3 * f, 3 * f, -1)
-        self.chol = jax.scipy.linalg.cho_factor(jnp.moveaxis(w, -1, 0), lower=True)
-
-    def _project(self, y):  # Π y for slot fields (3, F, B) or (3, F, M, B)
-        p = self.proj if y.ndim == 3 else self.proj[:, :, :, None, :]
-        return el.matvec(p, y)
+        self.p0 = body.precond
+        t = el_mm(self.proj, rs)  # T = Π R  (3, 3, F, B)
+        p0r = body.precond.reshape(3, n_nodes, 3, n_nodes)
+        p0 = jax.vmap(lambda i: p0r[:, i][:, :, :, i], in_axes=1, out_axes=-1)(idx)
+        # left: (T P0)[a, k, e, l, B] = Σ_c T[a, c, k] P0[c, k, e, l]
+        left = [sum(t[a, c][:, None, None, :] * p0[c] for c in range(3)) for a in range(3)]
+        # W[a, k, b, l] = Σ_e left[a][k, e, l] T[b, e, l]
+        w = jnp.stack([jnp.stack([sum(left[a][:, e] * t[b, e][None] for e in range(3))
+                                  for b in range(3)], axis=1) for a in range(3)])
+        eye3 = jnp.eye(3, dtype=dt)[:, :, None, None]
+        diag = jnp.einsum("kl,aekb->akelb", jnp.eye(f, dtype=dt), eye3 - self.proj)
+        w = (w + diag).reshape(3 * f, 3 * f, -1)
+        chol = jax.scipy.linalg.cho_factor(jnp.moveaxis(w, -1, 0), lower=True)
+        eye = jnp.broadcast_to(jnp.eye(3 * f, dtype=dt), (w.shape[-1], 3 * f, 3 * f))
+        self.w_inv = jnp.moveaxis(jax.scipy.linalg.cho_solve(chol, eye), 0, -1)  # (3F, 3F, B)
 
     def correction(self, a, R):
         """``P Cᵀ (C P Cᵀ)⁻¹ C a`` for a = P r' (3, N, B) or (3, N, M, B)."""
-        f = len(self.idx)
-        ca = self._project(a[:, self.idx])
-        shp = ca.shape
-        rhs = jnp.moveaxis(ca.reshape(3 * f, -1, shp[-1]), -1, 0)  # (B, 3F, M)
-        y = jax.scipy.linalg.cho_solve(self.chol, rhs)
-        y = self._project(jnp.moveaxis(y, 0, -1).reshape(shp))
-        rs = self.rs if y.ndim == 3 else self.rs[:, :, :, None, :]
-        q = el.tmatvec(rs, y).reshape(3 * f, -1)
-        body_n = a.shape[1]
-        z = (self._cols @ q).reshape((3, body_n) + shp[2:])
-        Rb = R if a.ndim == 3 else R[:, :, :, None, :]
-        return el.matvec(Rb, z)
+        if a.ndim == 4:
+            return jax.vmap(lambda col: self.correction(col, R), in_axes=2, out_axes=2)(a)
+        f = self.idx.shape[0]
+        ca = el.matvec(self.proj, jnp.take_along_axis(a, self.idx[None], 1))  # (3, F, B)
+        y = jnp.sum(self.w_inv * ca.reshape(3 * f, -1)[None], axis=1).reshape(ca.shape)
+        q = el.tmatvec(self.rs, el.matvec(self.proj, y))  # Rᵀ Π y at the slot nodes
+        bidx = jnp.arange(a.shape[-1])[None, :]
+        field = jnp.zeros_like(a).at[:, self.idx, bidx].add(q)
+        z = (self.p0 @ field.reshape(a.shape[0] * a.shape[1], -1)).reshape(a.shape)
+        return el.matvec(R, z)
+
+
+def el_mm(a, b):
+    """``a @ b`` of (3, 3, ...) fields, unrolled."""
+    return jnp.stack([jnp.stack([a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
+                                 for j in range(3)]) for i in range(3)])
 
 
 def _node_rotations(body: Body, Q):
@@ -403,6 +425,7 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
             rhs = -res + (jac_t(mu_acc) if n_c else 0.0) + p_acc
         # prescribed contact velocity changes (first solve only; later ones keep them)
         delta_c = cs.delta0 * body.free[:, :, None] if (cs is not None and k == 0) else None
+        rhs0 = rhs
         if cs is not None:
             rhs = rhs + h * cs.friction  # kinetic friction on sliding nodes
         rhs = rhs * ops.free
@@ -423,6 +446,21 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
                 delta, dmu, r = _kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters, delta_c)
                 active = active * ((-(mu_acc + dmu)) > 0).astype(c.dtype)
                 delta, dmu, r = _kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters, delta_c)
+        if cs is not None and k == 0 and cfg.floor.passes == 2:
+            # second contact pass: add unpredicted hits, release adhesive contacts, re-solve
+            cs = con.refine(cfg.floor, cs, body.contact_mask, x, v, v + delta,
+                            cs.constrained(r), h)
+            ops = ops.with_contact(cs)
+            rhs2 = rhs0 + h * cs.friction
+            delta_c = cs.delta0 * body.free[:, :, None]
+            if mode == "force" or n_c == 0:
+                rhs2 = rhs2 * ops.free
+                if n_c:
+                    rhs2 = rhs2 - h * jac_t(u) * ops.free
+                delta, _, r = _pcg(ops, rhs2, delta_c, _plain_split(ops), cfg.cg_iters, None)
+            else:
+                delta, dmu, r = _kkt_solve(ops, grad, rhs2 * ops.free, c, active, cfg.cg_iters,
+                                           delta_c)
         v_k = (v_k + delta) * body.free[:, :, None]
         mu_acc = mu_acc + dmu
         if cs is not None:

@@ -1,0 +1,98 @@
+"""Soak test of the robot on the floor: many copies, random cable commands every step.
+
+Issue #3: 1,024 copies × 1,000 steps of random commands (new uniform values in 0..25 mm every
+step); no NaN or inf, no inverted element, bounded energy; report the time. Runs in chunks (a
+progress bar), checks every saved state, writes JSON::
+
+    python experiments/soak.py                                  # 1024 × 1000 (long on a CPU)
+    python experiments/soak.py --copies 64 --steps 1000 --out experiments/soak-64.json
+    python experiments/soak.py --max-cable-speed 500            # with an actuator limit
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from tripod import fem
+from tripod.scenes import tripod_scene
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--copies", type=int, default=1024)
+    p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--chunk", type=int, default=50, help="steps per compiled chunk")
+    p.add_argument("--mesh", default="tripod_coarse")
+    p.add_argument("--max-cable-speed", type=float, default=0.0, help="mm/s; 0 = none (SOFA)")
+    p.add_argument("--cg-iters", type=int, default=4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="runs/soak.json")
+    a = p.parse_args(argv)
+    if a.steps % a.chunk:
+        p.error("--steps must be a multiple of --chunk")
+    cfg = fem.SimConfig(cg_iters=a.cg_iters, max_cable_speed=a.max_cable_speed or None)
+    sc = tripod_scene(a.mesh, config=cfg, dtype=jnp.float32)
+    body, params = sc.body, sc.params
+    s = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (a.copies,) + x.shape), sc.settled)
+    key = jax.random.PRNGKey(a.seed)
+
+    @jax.jit
+    def chunk(s, key):
+        u = jax.random.uniform(key, (a.chunk, a.copies, body.n_cables), jnp.float32, 0.0, 25.0)
+
+        def f(s, u):
+            s = fem.step_batch(body, params, s, u)
+            ok = jnp.all(jnp.isfinite(s.x), axis=(1, 2))
+            det = fem.min_volume_ratio(body, s.x)
+            ke = 0.5 * params.mass * jnp.sum(body.mass_w[None, :, None] * s.v**2, axis=(1, 2))
+            return s, (ok, det, ke)
+
+        return jax.lax.scan(f, s, u)
+
+    t0 = time.perf_counter()
+    s, _ = chunk(s, key)  # compile + first chunk (repeated below, not counted twice)
+    jax.block_until_ready(s.x)
+    compile_s = time.perf_counter() - t0
+    s = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (a.copies,) + x.shape[1:]),
+                               jax.tree_util.tree_map(lambda x: x[:1], s))
+    s = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (a.copies,) + x.shape),
+                               sc.settled)
+    bad_copies = np.zeros(a.copies, bool)
+    min_det, max_ke = np.inf, 0.0
+    t0 = time.perf_counter()
+    for i in tqdm(range(a.steps // a.chunk), desc=f"soak {a.copies} copies"):
+        key, sub = jax.random.split(key)
+        s, (ok, det, ke) = chunk(s, sub)
+        ok, det, ke = np.asarray(ok), np.asarray(det), np.asarray(ke)
+        bad_copies |= ~ok.all(0)
+        min_det = min(min_det, float(np.nanmin(np.where(ok, det, np.inf))))
+        max_ke = max(max_ke, float(np.nanmax(np.where(ok, ke, 0.0))))
+    wall = time.perf_counter() - t0
+    pose = sc.pose(s.x)
+    tilt = np.degrees(np.abs(np.asarray(pose.rpy[:, :2]))).max(1)
+    res = {"machine": {"device": jax.devices()[0].device_kind, "host": platform.node()},
+           "args": vars(a), "n_nodes": body.n_nodes, "n_tets": body.n_tets,
+           "copies": a.copies, "steps": a.steps, "wall_s": wall, "compile_s": compile_s,
+           "env_steps_per_s": a.copies * a.steps / wall,
+           "copies_non_finite": int(bad_copies.sum()), "min_det_F": min_det,
+           "inverted": bool(min_det <= 0), "max_kinetic_energy_uJ": max_ke,
+           "copies_tilted_over_40deg_at_end": int((tilt > 40).sum())}
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=1))
+    print(json.dumps(res, indent=1))
+    return res
+
+
+if __name__ == "__main__":
+    main()
