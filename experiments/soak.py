@@ -63,14 +63,12 @@ def main(argv=None) -> dict:
     s, _ = chunk(s, key)  # compile + first chunk (repeated below, not counted twice)
     jax.block_until_ready(s.x)
     compile_s = time.perf_counter() - t0
-    s = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (a.copies,) + x.shape[1:]),
-                               jax.tree_util.tree_map(lambda x: x[:1], s))
     s = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (a.copies,) + x.shape),
                                sc.settled)
     bad_copies = np.zeros(a.copies, bool)
     min_det, max_ke = np.inf, 0.0
     t0 = time.perf_counter()
-    for i in tqdm(range(a.steps // a.chunk), desc=f"soak {a.copies} copies"):
+    for _ in tqdm(range(a.steps // a.chunk), desc=f"soak {a.copies} copies"):
         key, sub = jax.random.split(key)
         s, (ok, det, ke) = chunk(s, sub)
         ok, det, ke = np.asarray(ok), np.asarray(det), np.asarray(ke)

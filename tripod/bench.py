@@ -108,7 +108,8 @@ def bench_one(mesh_name: str, copies: int, tangent: str, cg_iters: int, steps: i
     return {
         "mesh": mesh_name, "n_nodes": body.n_nodes, "n_tets": body.n_tets,
         "n_cables": body.n_cables, "floor": body.config.floor is not None,
-        "contact_slots": body.contact_slots, "copies": copies, "tangent": tangent, "cg_iters": cg_iters,
+        "contact_slots": body.contact_slots, "copies": copies, "tangent": tangent,
+        "cg_iters": cg_iters,
         "max_cable_speed_mm_s": max_cable_speed,
         "preconditioner": "dense" if body.dense_precond else "block_jacobi",
         "steps_timed": steps, "compile_plus_first_run_s": round(compile_s, 3),
