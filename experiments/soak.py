@@ -6,7 +6,7 @@ progress bar), checks every saved state, writes JSON::
 
     python experiments/soak.py                                  # 1024 × 1000 (long on a CPU)
     python experiments/soak.py --copies 64 --steps 1000 --out experiments/soak-64.json
-    python experiments/soak.py --max-cable-speed 500            # with an actuator limit
+    python experiments/soak.py --max-cable-speed 0 --max-cable-tension 0   # SOFA's semantics
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from tripod import fem
-from tripod.scenes import tripod_scene
+from tripod.scenes import ROBOT_CONFIG, tripod_scene
 
 
 def main(argv=None) -> dict:
@@ -33,14 +33,20 @@ def main(argv=None) -> dict:
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--chunk", type=int, default=50, help="steps per compiled chunk")
     p.add_argument("--mesh", default="tripod_coarse")
-    p.add_argument("--max-cable-speed", type=float, default=0.0, help="mm/s; 0 = none (SOFA)")
+    p.add_argument("--max-cable-speed", type=float, default=500.0,
+                   help="mm/s; 0 = none (SOFA); default: the robot scene's")
+    p.add_argument("--max-cable-tension", type=float, default=1.0e5,
+                   help="mN; 0 = none (SOFA); default: the robot scene's")
     p.add_argument("--cg-iters", type=int, default=4)
+    p.add_argument("--newton-iters", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/soak.json")
     a = p.parse_args(argv)
     if a.steps % a.chunk:
         p.error("--steps must be a multiple of --chunk")
-    cfg = fem.SimConfig(cg_iters=a.cg_iters, max_cable_speed=a.max_cable_speed or None)
+    cfg = ROBOT_CONFIG.replace(cg_iters=a.cg_iters, max_cable_speed=a.max_cable_speed or None,
+                               max_cable_tension=a.max_cable_tension or None,
+                               newton_iters=a.newton_iters)
     sc = tripod_scene(a.mesh, config=cfg, dtype=jnp.float32)
     body, params = sc.body, sc.params
     s = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (a.copies,) + x.shape), sc.settled)

@@ -104,3 +104,20 @@ def test_embedding_reproduces_polyline(scenes):
         got = np.asarray(pts[:, i, : len(want), 0]).T
         np.testing.assert_allclose(got, want, atol=1e-8)
         assert abs(float(b.cable_rest[i]) - 157.5) < 1e-6
+
+
+def test_actuator_force_limit_holds_the_tension_at_the_limit():
+    """A cable asked for more than the actuator can pull stops at the limit: tension equals
+    the limit and the length falls short; a weaker limit leaves it shorter still."""
+    free = leg_scene()
+    full = _settle(free, [6.0, 0.0, 0.0])
+    t_full = float(full.tension[0])
+    got = {}
+    for frac in (0.5, 0.25):
+        sc = leg_scene(config=fem.SimConfig(max_cable_tension=frac * t_full))
+        fin = _settle(sc, [6.0, 0.0, 0.0])
+        assert float(fin.tension[0]) == pytest.approx(frac * t_full, rel=1e-6)
+        got[frac] = float(sc.body.cable_rest[0]) - _lengths(sc.body, fin.x)[0]
+    # shortening below the command, monotone in the limit (the cable is near-linear here)
+    assert 0.0 < got[0.25] < got[0.5] < 6.0
+    assert got[0.5] == pytest.approx(0.5 * 6.0, rel=0.1)

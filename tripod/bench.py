@@ -58,7 +58,8 @@ def _scene(mesh_name: str, cfg, floor: bool = False):
     from tripod.scenes import ANCHOR_RADIUS, LEG_MASS, tripod_scene
 
     if floor and not mesh_name.startswith("leg"):
-        sc = tripod_scene(mesh_name, config=cfg, dtype=jnp.float32)
+        sc = tripod_scene(mesh_name, config=cfg.replace(max_cable_tension=1.0e5),
+                          dtype=jnp.float32)
         return sc.body, sc.params, sc.settled
 
     mesh = fem.load_mesh(mesh_name)

@@ -50,6 +50,13 @@ CONTACT_SLOTS = 32
 #: Zero-command steps of the drop-and-settle that produces the reset state (2 s).
 SETTLE_STEPS = 200
 
+#: Solver defaults of the robot scene. Two actuator limits depart from SOFA (which reaches any
+#: command in one step with unbounded force): 500 mm/s (a 25 mm jump takes 5 steps) and 100 N.
+#: Without them, random 0..25 mm jumps every step invert elements (even with 20 CG
+#: iterations) and a single contact node can carry kN cable loads; with them, the soak runs
+#: clean (``experiments/soak.py``). Override by passing ``config``.
+ROBOT_CONFIG = SimConfig(max_cable_speed=500.0, max_cable_tension=1.0e5)
+
 
 @dataclasses.dataclass(frozen=True)
 class Scene:
@@ -145,8 +152,8 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
       mesh: ``tripod_coarse`` (RL), ``tripod_fine`` (validation), a path (e.g. the study's
         ``robot_50mm.vtk``, with cables from :func:`tripod.fem.geometry.study_tripod_cables`
         attached), or a :class:`Mesh` with ``platform`` and ``leg{i}_c…`` cables.
-      config: solver configuration; its ``floor`` is replaced by ``floor`` (default: the
-        study's floor). Pass ``floor=None`` for a free-falling robot.
+      config: solver configuration (default :data:`ROBOT_CONFIG`); its ``floor`` is replaced
+        by ``floor`` (default: the study's floor). Pass ``floor=None`` for a falling robot.
       params: physical parameters (default: the study's; μ = 5).
       settle_steps: drop-and-settle steps for :attr:`Scene.settled`.
       cable_max_outside: tolerance (mm) for cable points outside the mesh (the study's
@@ -159,7 +166,7 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
     if len(m.cables) != 9:
         raise ValueError(f"tripod mesh {m.name!r} must carry 9 cables, got {sorted(m.cables)}")
     m = m.with_node_sets(feet=feet_nodes(m))
-    config = (config or SimConfig()).replace(floor=floor)
+    config = (config or ROBOT_CONFIG).replace(floor=floor)
     params = params or Params.create(dtype=dtype)
     body = make_body(m, config=config, params=params, anchor_radius=anchor_radius,
                      contact_slots=CONTACT_SLOTS if floor is not None else 0,

@@ -127,7 +127,7 @@ def main(argv=None) -> Path:
     from tripod.fem import cables as cab
     from tripod.fem import pipeline as pl
     from tripod.gait import GaitParams, gait_commands
-    from tripod.scenes import leg_scene, tripod_scene
+    from tripod.scenes import ROBOT_CONFIG, leg_scene, tripod_scene
 
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -150,10 +150,11 @@ def main(argv=None) -> Path:
     if a.steps < 1 or a.cg_iters < 1:
         p.error("--steps and --cg-iters must be >= 1")
 
-    cfg = fem.SimConfig(cable_mode=a.cable_mode, cg_iters=a.cg_iters)
     if a.scene == "leg":
+        cfg = fem.SimConfig(cable_mode=a.cable_mode, cg_iters=a.cg_iters)
         scene = leg_scene(a.mesh, config=cfg)
     else:
+        cfg = ROBOT_CONFIG.replace(cable_mode=a.cable_mode, cg_iters=a.cg_iters)
         scene = tripod_scene(a.mesh, config=cfg, dtype=jnp.float32)
     body, params = scene.body, scene.params
     if a.commands:

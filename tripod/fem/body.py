@@ -86,6 +86,7 @@ class Body:
     cable_dof_nodes: tuple = struct.field(pytree_node=False, default=())
     name: str = struct.field(pytree_node=False, default="body")
     contact_slots: int = struct.field(pytree_node=False, default=0)
+    has_fixed: bool = struct.field(pytree_node=False, default=False)
 
     @property
     def n_nodes(self) -> int:
@@ -295,6 +296,7 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         cable_seg=arr(packed["seg_mask"]), cable_rest=arr(packed["rest_length"]),
         cable_local=jnp.asarray(cable_local, jnp.int32), precond_cols=arr(precond_cols),
         contact_mask=arr(contact), contact_slots=contact_slots,
+        has_fixed=bool((free3 < 1).any()),
         cable_dof_nodes=tuple(int(i) for i in cd),
         config=config, cable_names=names, node_sets=node_sets, dense_precond=use_dense,
         name=mesh.name)

@@ -270,6 +270,35 @@ def _node_rotations(body: Body, Q):
     return s.reshape(3, 3, body.n_nodes, Q.shape[-1]) * body.node_vol_inv[:, None]
 
 
+def _rigid_balance(ops: _Ops, delta, r):
+    """Remove the net force and torque of the unconverged CG residual ``r`` (3, N, B) on the
+    free dofs by a rigid velocity correction of ``delta``: ``δ += keep(Δv + Δω × d)`` with
+    ``M Δv = −Σ r`` and ``I Δω = −Σ d × r`` (d = x − centre of mass). A fixed iteration count
+    leaves a residual whose net force and torque are spurious external impulses: under violent
+    cable commands 4 iterations made a free-falling robot rise instead of fall. Rigid motions
+    change neither cable lengths nor (to first order) elastic forces, so the correction keeps
+    the cable constraint and restores momentum balance (exactly for translation). Applied to
+    bodies without fixed nodes, and only to copies with no active floor contact (on the floor
+    the contact impulses close the balance). Returns the corrected δ."""
+    m = ops.m  # (N, B)
+    rk = ops.keep(r)
+    x = ops.x
+    mt = jnp.sum(m, 0)  # (B,)
+    com = jnp.sum(x * m[None], 1) / mt
+    d = x - com[:, None, :]
+    force = jnp.sum(rk, 1)  # (3, B)
+    torque = jnp.sum(jnp.cross(d, rk, axis=0), 1)
+    dd = jnp.sum(d * d, 0)  # (N, B)
+    inertia = (jnp.sum(m * dd, 0)[None, None] * jnp.eye(3, dtype=x.dtype)[:, :, None]
+               - jnp.einsum("anb,cnb->acb", d * m[None], d))
+    dv = -force / mt
+    dw = -jnp.linalg.solve(jnp.moveaxis(inertia, -1, 0), torque.T[..., None])[..., 0].T
+    corr = dv[:, None, :] + jnp.cross(dw[:, None, :], d, axis=0)
+    if ops.contact is not None:  # copies touching the floor: the contacts take the balance
+        corr = corr * (jnp.sum(ops.contact.act, 0) == 0)[None, None, :]
+    return delta + corr
+
+
 def _dot(a, b):
     """Per-copy inner products of (…, B) fields → (B,)."""
     return jnp.sum(a * b, axis=tuple(range(a.ndim - 1)))
@@ -446,21 +475,39 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
                 delta, dmu, r = _kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters, delta_c)
                 active = active * ((-(mu_acc + dmu)) > 0).astype(c.dtype)
                 delta, dmu, r = _kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters, delta_c)
-        if cs is not None and k == 0 and cfg.floor.passes == 2:
-            # second contact pass: add unpredicted hits, release adhesive contacts, re-solve
-            cs = con.refine(cfg.floor, cs, body.contact_mask, x, v, v + delta,
-                            cs.constrained(r), h)
-            ops = ops.with_contact(cs)
-            rhs2 = rhs0 + h * cs.friction
-            delta_c = cs.delta0 * body.free[:, :, None]
+        contact_pass = cs is not None and k == 0 and cfg.floor.passes == 2
+        clamp_pass = (cfg.max_cable_tension is not None and k == 0 and n_c
+                      and mode != "force")
+        saturated = None
+        if contact_pass or clamp_pass:
+            # second pass: add unpredicted floor hits, release adhesive contacts, and turn
+            # cables beyond the actuator's force limit into force-controlled ones; re-solve
+            if contact_pass:
+                cs = con.refine(cfg.floor, cs, body.contact_mask, x, v, v + delta,
+                                cs.constrained(r), h)
+                ops = ops.with_contact(cs)
+                delta_c = cs.delta0 * body.free[:, :, None]
+            rhs2 = rhs0 + (h * cs.friction if cs is not None else 0.0)
             if mode == "force" or n_c == 0:
                 rhs2 = rhs2 * ops.free
                 if n_c:
                     rhs2 = rhs2 - h * jac_t(u) * ops.free
-                delta, _, r = _pcg(ops, rhs2, delta_c, _plain_split(ops), cfg.cg_iters, None)
+                x0 = jnp.zeros_like(rhs2) if delta_c is None else delta_c
+                delta, _, r = _pcg(ops, rhs2, x0, _plain_split(ops), cfg.cg_iters, None)
             else:
+                if clamp_pass:
+                    t1 = -dmu / h
+                    tmax = cfg.max_cable_tension
+                    saturated = (jnp.abs(t1) > tmax).astype(t1.dtype) * active
+                    t_fixed = jnp.clip(t1, -tmax, tmax) * saturated
+                    active = active * (1.0 - saturated)
+                    rhs2 = rhs2 - h * jac_t(t_fixed)
                 delta, dmu, r = _kkt_solve(ops, grad, rhs2 * ops.free, c, active, cfg.cg_iters,
                                            delta_c)
+                if saturated is not None:
+                    dmu = dmu - h * t_fixed  # report the limited tension as −μ/h
+        if cfg.rigid_balance and not body.has_fixed:
+            delta = _rigid_balance(ops, delta, r)
         v_k = (v_k + delta) * body.free[:, :, None]
         mu_acc = mu_acc + dmu
         if cs is not None:

@@ -142,6 +142,12 @@ class SimConfig:
         for 2500 mm/s and can invert elements of a free robot.
       floor: a :class:`~tripod.fem.contact.Floor` (unilateral contact with Coulomb friction,
         coefficient ``Params.friction``) or None (no contact). Needs the implicit integrator.
+      max_cable_tension: actuator force limit (kg·mm/s² = mN) or None (SOFA: unbounded). A
+        cable whose solved tension (pull or push) exceeds it is held at the limit instead of
+        reaching its length (a second solve in the same step), like a servo at stall torque.
+      rigid_balance: after each linear solve, remove the net force and torque of the CG
+        residual by a rigid velocity correction (momentum balance despite the fixed
+        iteration count; see ``pipeline._rigid_balance``). Bodies with fixed nodes skip it.
     """
 
     dt: float = 0.01
@@ -158,6 +164,8 @@ class SimConfig:
     substeps: int = 1
     max_cable_speed: float | None = None
     floor: Floor | None = None
+    rigid_balance: bool = True
+    max_cable_tension: float | None = None
 
     def __post_init__(self):
         checks = dict(integrator=INTEGRATORS, tangent=TANGENTS, preconditioner=PRECONDITIONERS,
@@ -168,6 +176,9 @@ class SimConfig:
                 raise ValueError(f"SimConfig.{k}={getattr(self, k)!r}; choose one of {allowed}")
         if not (self.dt > 0 and np.isfinite(self.dt)):
             raise ValueError(f"SimConfig.dt must be positive, got {self.dt}")
+        if self.max_cable_tension is not None and not self.max_cable_tension > 0:
+            raise ValueError(f"SimConfig.max_cable_tension must be positive or None, got "
+                             f"{self.max_cable_tension}")
         if self.max_cable_speed is not None and not self.max_cable_speed > 0:
             raise ValueError(f"SimConfig.max_cable_speed must be positive or None, got "
                              f"{self.max_cable_speed}")
