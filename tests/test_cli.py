@@ -59,7 +59,7 @@ def test_sim_tripod_gait_writes_pose_video_frames_and_summary(tmp_path):
     from tripod import sim
 
     run = sim.main(["--scene", "tripod", "--steps", "60", "--vtk-every", "30",
-                    "--phase-steps", "10", "--out", str(tmp_path)])
+                    "--out", str(tmp_path)])
     for f in ("config.json", "trajectory.npz", "summary.json", "walk.png",
               "vtk/series.vtu.series"):
         assert (run / f).exists(), f

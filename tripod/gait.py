@@ -1,59 +1,71 @@
 """A scripted, open-loop walking gait for the tripod (no learning).
 
-Status: this pattern moves the robot 30–45 mm in 1,000 steps in some directions without a fall,
-but it is not yet steerable and misses issue #3's 100 mm target (see the README).
+The robot is statically a tripod: no foot can be lifted quasi-statically, and with μ = 5 a loaded
+foot does not slip. The gait therefore uses the legs' own dynamics (lift–place–push):
 
-Mechanism (stick–slip with load shifting; the robot is statically a tripod, so no foot can be
-lifted quasi-statically). One cycle for a travel direction d:
+1. *Lift and place*, leg by leg (order ``leg_order``): all three cables of leg i shorten by
+   ``lift`` for ``lift_steps`` (at the actuator speed limit the leg contracts faster than the
+   platform corner can follow, so the foot comes off the floor), while the leg bends by
+   ``amplitude`` toward ``direction + 180° + bend_offset``, which swings the foot toward the
+   travel direction; then the lift is released for ``place_steps`` and the bent leg lands.
+2. *Push*: all legs straighten together over ``push_steps``. Every foot wants to move the same
+   way relative to the platform, so the feet stay stuck and the platform moves.
 
-1. *Reach*, leg by leg: optionally the other two legs first shorten all their cables by
-   ``unload`` (their side of the platform drops, the weight shifts onto them); leg i bends so
-   that its foot is pushed toward d (the shortened side of a leg is its concave side, so the
-   cables on the −d side are pulled). The lightly loaded foot i slips toward d while the loaded
-   feet hold. The other legs then lengthen back.
-2. *Push*: all three legs straighten together. Every foot wants to move the same way relative
-   to the platform, so the feet stay stuck and the platform moves toward d.
-
-:func:`gait_commands` returns the (T, 9) cable shortenings (mm) in the body's cable order,
-ramped linearly inside each phase (so the actuators never jump).
+:func:`gait_commands` returns (T, 9) cable shortenings (mm) in the body's cable order. The
+parameters for a direction come from a batched search (``experiments/gait_search.py``);
+:data:`TUNED` holds the committed results, used by :func:`tuned_gait`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import re
+from pathlib import Path
 
 import numpy as np
 
 _CABLE = re.compile(r"leg(\d)_c(\d{3})$")
+LEG_ANGLES_DEG = (0.0, 120.0, 240.0)
+GAIT_DIR = Path(__file__).resolve().parents[1] / "experiments" / "gaits"
 
 
 @dataclasses.dataclass(frozen=True)
 class GaitParams:
-    """Parameters of the scripted gait.
+    """Parameters of the scripted gait (see the module docstring).
 
     Attributes:
       direction_deg: travel direction in the floor plane (deg, 0 = +x, 90 = +y).
-      amplitude: bending shortening (mm) of the most-pulled cable of a reaching leg, ≤ 25.
-      unload: common shortening (mm) of the two supporting legs while a leg reaches.
-      phase_steps: steps per ramp (one ramp = one move of the pattern).
+      amplitude: bending shortening (mm) of the most-pulled cable of a swinging leg.
+      lift: common shortening (mm) of all cables of the swinging leg during the lift.
+      bend_offset_deg: extra rotation of the bending direction (deg).
+      lift_steps, place_steps, push_steps: durations (steps of 0.01 s).
+      leg_order: ``"lead"`` (the leg nearest the direction first), ``"trail"`` or
+        ``"fixed"`` (legs 0, 1, 2).
       max_command: actuator range (mm).
     """
 
     direction_deg: float = 0.0
-    amplitude: float = 10.0
-    unload: float = 0.0
-    phase_steps: int = 30
+    amplitude: float = 8.0
+    lift: float = 25.0
+    bend_offset_deg: float = 0.0
+    lift_steps: int = 6
+    place_steps: int = 20
+    push_steps: int = 20
+    leg_order: str = "lead"
     max_command: float = 25.0
 
     def __post_init__(self):
-        if not 0 <= self.amplitude <= self.max_command:
-            raise ValueError(f"gait amplitude must lie in 0..{self.max_command}, got "
-                             f"{self.amplitude}")
-        if not 0 <= self.unload <= self.max_command:
-            raise ValueError(f"gait unload must lie in 0..{self.max_command}, got {self.unload}")
-        if self.phase_steps < 1:
-            raise ValueError(f"gait phase_steps must be >= 1, got {self.phase_steps}")
+        for k in ("amplitude", "lift"):
+            v = getattr(self, k)
+            if not 0 <= v <= self.max_command:
+                raise ValueError(f"gait {k} must lie in 0..{self.max_command}, got {v}")
+        for k in ("lift_steps", "place_steps", "push_steps"):
+            if int(getattr(self, k)) < 1:
+                raise ValueError(f"gait {k} must be >= 1, got {getattr(self, k)}")
+        if self.leg_order not in ("lead", "trail", "fixed"):
+            raise ValueError(f"gait leg_order must be lead, trail or fixed, got "
+                             f"{self.leg_order!r}")
 
 
 def cable_layout(cable_names) -> tuple[np.ndarray, np.ndarray]:
@@ -68,42 +80,46 @@ def cable_layout(cable_names) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(legs), np.asarray(angles)
 
 
-def _bend(angles, toward: float, amplitude: float) -> np.ndarray:
-    """Shortenings of one leg's cables bending its tip toward ``toward`` (rad)."""
-    return amplitude * np.maximum(np.cos(angles - toward), 0.0)
-
-
-def cycle_keyframes(cable_names, gp: GaitParams) -> np.ndarray:
-    """Key poses (K, C) of one gait cycle, starting from and returning to all-zero."""
-    legs, ang = cable_layout(cable_names)
-    d = np.deg2rad(gp.direction_deg)
-    # pulling the cables on the −d side bends the leg so its foot is pushed toward +d
-    bend_dir = d + np.pi
-    keys = []
-    bent = np.zeros(len(legs))
-    for i in np.unique(legs):
-        own = legs == i
-        unload = np.where(own, 0.0, gp.unload)
-        if gp.unload > 0:
-            keys.append(np.maximum(bent, unload))  # shift the weight off leg i
-        bent = bent.copy()
-        bent[own] = _bend(ang[own], bend_dir, gp.amplitude)
-        keys.append(np.maximum(bent, unload))  # leg i reaches
-        if gp.unload > 0:
-            keys.append(bent.copy())  # weight back
-    keys.append(np.zeros(len(legs)))  # push: all straighten together
-    return np.clip(np.asarray(keys), 0.0, gp.max_command)
+def leg_sequence(direction_deg: float, order: str) -> list[int]:
+    """Order in which the legs swing."""
+    if order == "fixed":
+        return [0, 1, 2]
+    d = np.deg2rad(direction_deg)
+    rel = np.angle(np.exp(1j * (np.deg2rad(LEG_ANGLES_DEG) - d)))
+    k = int(np.argmin(np.abs(rel)))
+    seq = [k, (k + 1) % 3, (k + 2) % 3]
+    return seq if order == "lead" else seq[1:] + seq[:1]
 
 
 def gait_commands(cable_names, steps: int, gp: GaitParams | None = None) -> np.ndarray:
-    """(steps, C) cable shortenings (mm): the cycle repeated, linear ramps between keys."""
+    """(steps, C) cable shortenings (mm): the gait cycle repeated."""
     gp = gp or GaitParams()
-    keys = cycle_keyframes(cable_names, gp)
-    out = []
-    cur = np.zeros(keys.shape[1])
+    legs, ang = cable_layout(cable_names)
+    toward = np.deg2rad(gp.direction_deg + 180.0 + gp.bend_offset_deg)
+    bend = gp.amplitude * np.maximum(np.cos(ang - toward), 0.0)
+    out: list[np.ndarray] = []
+    cur = np.zeros(len(legs))
     while len(out) < steps:
-        for k in keys:
-            for j in range(gp.phase_steps):
-                out.append(cur + (k - cur) * (j + 1) / gp.phase_steps)
-            cur = k
-    return np.asarray(out[:steps])
+        for i in leg_sequence(gp.direction_deg, gp.leg_order):
+            own = legs == i
+            lifted = cur.copy()
+            lifted[own] = np.clip(gp.lift + bend[own], 0.0, gp.max_command)
+            out += [lifted] * int(gp.lift_steps)
+            placed = cur.copy()
+            placed[own] = bend[own]
+            out += [placed] * int(gp.place_steps)
+            cur = placed
+        for j in range(int(gp.push_steps)):
+            out.append(cur * (1.0 - (j + 1) / gp.push_steps))
+        cur = np.zeros(len(legs))
+    return np.clip(np.asarray(out[:steps]), 0.0, gp.max_command)
+
+
+def tuned_gait(direction_deg: float) -> GaitParams:
+    """The committed searched parameters for a direction (``experiments/gaits/dirNNN.json``),
+    or the defaults pointed that way if none was searched."""
+    path = GAIT_DIR / f"dir{int(round(direction_deg)) % 360:03d}.json"
+    if not path.exists():
+        return GaitParams(direction_deg=direction_deg)
+    kw = json.loads(path.read_text())["params"]
+    return GaitParams(**{**kw, "direction_deg": direction_deg})

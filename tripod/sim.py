@@ -15,8 +15,8 @@ A recorded command sequence replaces the pattern with ``--commands FILE`` (``.np
 array ``commands`` of shape (T, C), or a CSV with one column per cable named as the cables).
 
 ``--scene tripod`` runs the whole robot on the floor from its settled state, driven by the
-scripted gait (:mod:`tripod.gait`, ``--direction`` in degrees, ``--amplitude``, ``--phase-steps``)
-or by ``--commands``; it writes the same files plus the platform pose over time (position,
+scripted gait (:mod:`tripod.gait`, its tuned parameters for ``--direction`` in degrees) or by
+``--commands``; it writes the same files plus the platform pose over time (position,
 roll/pitch/yaw, velocities) in ``trajectory.npz`` and ``walk.png`` (a filmstrip of side
 views and the platform path seen from above). Example::
 
@@ -126,7 +126,7 @@ def main(argv=None) -> Path:
     from tripod import fem
     from tripod.fem import cables as cab
     from tripod.fem import pipeline as pl
-    from tripod.gait import GaitParams, gait_commands
+    from tripod.gait import gait_commands, tuned_gait
     from tripod.scenes import ROBOT_CONFIG, leg_scene, tripod_scene
 
     p = argparse.ArgumentParser(description=__doc__,
@@ -136,9 +136,10 @@ def main(argv=None) -> Path:
                    help="mesh name or path (default leg_coarse / tripod_coarse)")
     p.add_argument("--steps", type=int, default=None,
                    help="steps of 0.01 s (default 400 leg / 1000 tripod)")
-    p.add_argument("--amplitude", type=float, default=10.0, help="pattern shortening (mm)")
+    p.add_argument("--amplitude", type=float, default=None,
+                   help="leg pattern shortening (mm, default 10); tripod: gait bend amplitude "
+                        "(default: the tuned gait's)")
     p.add_argument("--direction", type=float, default=0.0, help="tripod gait direction (deg)")
-    p.add_argument("--phase-steps", type=int, default=30, help="tripod gait steps per move")
     p.add_argument("--commands", help="recorded (T, C) commands (.npy/.npz/.csv)")
     p.add_argument("--cable-mode", default="two_sided", choices=["two_sided", "pull_only"])
     p.add_argument("--cg-iters", type=int, default=4)
@@ -160,16 +161,19 @@ def main(argv=None) -> Path:
     if a.commands:
         commands = load_commands(a.commands, body.cable_names)
     elif a.scene == "leg":
+        a.amplitude = 10.0 if a.amplitude is None else a.amplitude
         commands = leg_pattern(a.steps, a.amplitude, cfg.dt)
     else:
-        gp = GaitParams(direction_deg=a.direction, amplitude=a.amplitude,
-                        phase_steps=a.phase_steps)
+        gp = tuned_gait(a.direction)
+        if a.amplitude is not None:
+            gp = dataclasses.replace(gp, amplitude=a.amplitude)
         commands = gait_commands(body.cable_names, a.steps, gp)
     steps = len(commands)
     run = Path(a.out) / f"sim-{a.scene}-{time.strftime('%Y%m%d-%H%M%S')}"
     run.mkdir(parents=True, exist_ok=True)
     config = {"scene": a.scene, "mesh": a.mesh, "steps": steps, "amplitude_mm": a.amplitude,
-              "direction_deg": a.direction, "phase_steps": a.phase_steps,
+              "direction_deg": a.direction,
+              "gait": dataclasses.asdict(gp) if a.scene == "tripod" and not a.commands else None,
               "commands_file": a.commands, "sim_config": dataclasses.asdict(cfg),
               "params": {k: np.asarray(v).tolist() for k, v in
                          dataclasses.asdict(params).items()},

@@ -1,0 +1,95 @@
+"""Batched cross-entropy search of the scripted gait's parameters for one travel direction.
+
+Every generation simulates ``--pop`` gait candidates at once (one robot copy each, the full
+contact scene) for ``--steps`` steps and keeps the best fifth. Score: distance travelled along
+the direction, minus the sideways drift, with a large penalty when |roll| or |pitch| passes
+35°. Writes the best parameters (a :class:`tripod.gait.GaitParams`) to JSON::
+
+    python experiments/gait_search.py --direction 90 --out experiments/gaits/dir090.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tripod import fem
+from tripod.gait import GaitParams, gait_commands
+from tripod.scenes import tripod_scene
+
+#: searched parameters and their ranges
+SPACE = {"amplitude": (2.0, 15.0), "lift": (0.0, 25.0), "bend_offset_deg": (-180.0, 180.0),
+         "lift_steps": (1.0, 10.0), "place_steps": (5.0, 30.0), "push_steps": (5.0, 40.0),
+         "order": (0.0, 3.0)}
+
+
+def to_params(direction, z) -> GaitParams:
+    kw = dict(zip(SPACE, z, strict=True))
+    return GaitParams(direction_deg=direction, amplitude=float(kw["amplitude"]),
+                      lift=float(kw["lift"]), bend_offset_deg=float(kw["bend_offset_deg"]),
+                      lift_steps=int(round(kw["lift_steps"])),
+                      place_steps=int(round(kw["place_steps"])),
+                      push_steps=int(round(kw["push_steps"])),
+                      leg_order=("lead", "trail", "fixed")[min(int(kw["order"]), 2)])
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--direction", type=float, default=0.0)
+    p.add_argument("--pop", type=int, default=40)
+    p.add_argument("--generations", type=int, default=5)
+    p.add_argument("--steps", type=int, default=400)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="runs/gait_search.json")
+    a = p.parse_args(argv)
+    sc = tripod_scene(dtype=jnp.float32)
+    body, s0 = sc.body, sc.settled
+    p0 = np.asarray(sc.pose(s0.x).position)
+    d = np.deg2rad(a.direction)
+    fwd, side = np.array([np.cos(d), np.sin(d)]), np.array([-np.sin(d), np.cos(d)])
+    lo, hi = (np.array([v[i] for v in SPACE.values()]) for i in (0, 1))
+    rng = np.random.default_rng(a.seed)
+    mean, std = (lo + hi) / 2, (hi - lo) / 3
+    sb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (a.pop,) + x.shape), s0)
+    run = jax.jit(lambda s, u: fem.rollout(body, sc.params, s, u, batched=True,
+                                           save_every=10))
+    best = (-np.inf, None)
+    history = []
+    for g in range(a.generations):
+        t0 = time.perf_counter()
+        z = np.clip(mean + std * rng.standard_normal((a.pop, len(SPACE))), lo, hi)
+        gps = [to_params(a.direction, zi) for zi in z]
+        u = np.stack([gait_commands(body.cable_names, a.steps, gp) for gp in gps], 1)
+        _, traj = run(sb, jnp.asarray(u, jnp.float32))
+        pose = sc.pose(traj.x)
+        pos = np.asarray(pose.position)[:, :, :2] - p0[:2]
+        tilt = np.degrees(np.abs(np.asarray(pose.rpy)[:, :, :2])).max(axis=(0, 2))
+        score = pos[-1] @ fwd - 0.5 * np.abs(pos[-1] @ side) - 1000.0 * (tilt > 35.0)
+        score = np.where(np.isfinite(score), score, -1e9)
+        elite = z[np.argsort(score)[-max(2, a.pop // 5):]]
+        mean, std = elite.mean(0), np.maximum(elite.std(0), 0.05 * (hi - lo))
+        i = int(np.argmax(score))
+        if score[i] > best[0]:
+            best = (float(score[i]), gps[i])
+        history.append({"generation": g, "best": float(score[i]), "median": float(np.median(
+            score)), "s": time.perf_counter() - t0})
+        print(f"gen {g}: best {score[i]:7.1f} median {np.median(score):7.1f} "
+              f"({time.perf_counter() - t0:.0f} s)", flush=True)
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"direction_deg": a.direction, "score": best[0],
+                               "steps": a.steps, "params": dataclasses.asdict(best[1]),
+                               "history": history}, indent=1))
+    print(f"best {best[0]:.1f}: {best[1]} → {out}")
+
+
+if __name__ == "__main__":
+    main()
