@@ -162,7 +162,7 @@ def _resolve_fixed(mesh: Mesh, fixed) -> np.ndarray:
 def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] | None = None,
               config: SimConfig | None = None, params: Params | None = None,
               anchor_radius: float = 0.0, contact_nodes="surface", contact_slots: int = 0,
-              precond_pinned=None, cable_max_outside: float = 5.0, dtype=None) -> Body:
+              cable_max_outside: float = 5.0, dtype=None) -> Body:
     """Build a :class:`Body` from a mesh.
 
     Args:
@@ -185,10 +185,6 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         still exact constraints but CG converges slowly on them, and with a few iterations the
         contact forces come out wrong: size F for the contacts you expect (the standing robot
         has 24). 0: no correction.
-      precond_pinned: nodes (any form ``fixed`` takes) the dense preconditioner treats as held
-        in place, e.g. the feet of a standing robot: the preconditioner is then the exact
-        inverse for that contact configuration (their rows become diagonal, 1/(m + h²k_ii)).
-        Physics is unchanged; only the CG convergence for that configuration improves.
       dtype: float dtype (default: JAX's default, float64 with x64 enabled).
     """
     config = config or SimConfig()
@@ -240,13 +236,8 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
     if use_dense:
         a0 = h * (h + beta) * k0.toarray()
         a0[np.diag_indices(3 * n)] += (1 + h * alpha) * m_node
-        pin = np.ones((3, n))
-        if precond_pinned is not None:
-            pin[:, _resolve_fixed(mesh, precond_pinned)] = 0.0
-        pin = pin.reshape(-1)
-        diag = np.diag(a0).copy()
-        a0 = a0 * (free_dof * pin)[:, None] * (free_dof * pin)[None, :]
-        a0[np.diag_indices(3 * n)] += (1.0 - free_dof) + free_dof * (1.0 - pin) * diag
+        a0 = a0 * free_dof[:, None] * free_dof[None, :]
+        a0[np.diag_indices(3 * n)] += 1.0 - free_dof
         precond = np.linalg.inv(a0)
         precond = 0.5 * (precond + precond.T)
     else:

@@ -88,6 +88,12 @@ def mtm(a, b):
                                  for j in range(3)]) for i in range(3)])
 
 
+def mm(a, b):
+    """``a @ b`` of (3, 3, ...) fields, unrolled."""
+    return jnp.stack([jnp.stack([a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
+                                 for j in range(3)]) for i in range(3)])
+
+
 def matvec(a, v):
     """``a @ v`` for (3, 3, ...) matrices and (3, ...) vectors."""
     return jnp.stack([a[i, 0] * v[0] + a[i, 1] * v[1] + a[i, 2] * v[2] for i in range(3)])

@@ -223,7 +223,7 @@ class _SlotCorrection:
         rs = jnp.take_along_axis(R, idx[None, None], 2)  # (3, 3, F, B)
         self.rs = rs
         self.p0 = body.precond
-        t = el_mm(self.proj, rs)  # T = Π R  (3, 3, F, B)
+        t = el.mm(self.proj, rs)  # T = Π R  (3, 3, F, B)
         p0r = body.precond.reshape(3, n_nodes, 3, n_nodes)
         p0 = jax.vmap(lambda i: p0r[:, i][:, :, :, i], in_axes=1, out_axes=-1)(idx)
         # left: (T P0)[a, k, e, l, B] = Σ_c T[a, c, k] P0[c, k, e, l]
@@ -250,12 +250,6 @@ class _SlotCorrection:
         field = jnp.zeros_like(a).at[:, self.idx, bidx].add(q)
         z = (self.p0 @ field.reshape(a.shape[0] * a.shape[1], -1)).reshape(a.shape)
         return el.matvec(R, z)
-
-
-def el_mm(a, b):
-    """``a @ b`` of (3, 3, ...) fields, unrolled."""
-    return jnp.stack([jnp.stack([a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
-                                 for j in range(3)]) for i in range(3)])
 
 
 def _node_rotations(body: Body, Q):
