@@ -153,6 +153,27 @@ class ContactSet:
         return p - self.keep(p)
 
 
+def _kinematics(floor: Floor, x, v):
+    """Gap (N, B), normal speed (N, B), tangential velocity (3, N, B) and its norm (N, B)."""
+    n = floor.normal
+    vn = ndot(n, v)
+    vt = v - nvec(n, vn)
+    return ndot(n, x) - floor.level, vn, vt, jnp.sqrt(ndot(vt, vt) + 1e-30)
+
+
+def _normal_target(floor: Floor, gap, h):
+    """Normal velocity that lands a constrained node on the surface at the end of the step;
+    below it, the push-out is capped at ``depenetration_speed``."""
+    return jnp.where(gap < 0.0, jnp.minimum(-gap / h, floor.depenetration_speed), -gap / h)
+
+
+def _touchdown_slip(floor: Floor, new, vtn):
+    """Newly touching nodes fast enough tangentially to start sliding (see ``Floor``)."""
+    if floor.touchdown_slip_speed is None:
+        return jnp.zeros_like(new)
+    return new & (vtn > floor.touchdown_slip_speed)
+
+
 def candidates(floor: Floor, mask, x, v, force, mu, h) -> ContactSet:
     """First pass of a step: contact candidates and their friction modes from the last step.
 
@@ -167,28 +188,20 @@ def candidates(floor: Floor, mask, x, v, force, mu, h) -> ContactSet:
       mu: (B,) friction coefficient; h: step (s).
     """
     n = floor.normal
-    gap = ndot(n, x) - floor.level
-    vn = ndot(n, v)
+    gap, vn, vt, vtn = _kinematics(floor, x, v)
     fn = ndot(n, force)
     ft = force - nvec(n, fn)
     ftn = jnp.sqrt(ndot(ft, ft) + 1e-30)
     was = fn > 0.0
     mu_b = mu[None, :]
     act = (mask[:, None] > 0) & (was | (gap + h * vn < 0.0))
-    vt = v - nvec(n, vn)
-    vtn = jnp.sqrt(ndot(vt, vt) + 1e-30)
     moving = vtn > _EPS_V
-    if floor.touchdown_slip_speed is None:
-        touchdown_slip = jnp.zeros_like(was)
-    else:
-        touchdown_slip = ~was & (vtn > floor.touchdown_slip_speed)
-    slide = act & ((was & (ftn >= mu_b * fn * (1.0 - 1e-3))) | (mu_b <= 0.0) | touchdown_slip)
+    slide = act & ((was & (ftn >= mu_b * fn * (1.0 - 1e-3))) | (mu_b <= 0.0)
+                   | _touchdown_slip(floor, ~was, vtn))
     fric_dir = jnp.where(moving, -vt / jnp.where(moving, vtn, 1.0), ft / ftn) * slide
     act_f, slide_f = act.astype(x.dtype), slide.astype(x.dtype)
     stick_f = act_f - slide_f
-    vn_target = jnp.minimum(-gap / h, jnp.maximum(floor.depenetration_speed, 0.0))
-    vn_target = jnp.where(gap < 0.0, vn_target, -gap / h)
-    delta0 = nvec(n, (vn_target - vn) * act_f) - vt * stick_f
+    delta0 = nvec(n, (_normal_target(floor, gap, h) - vn) * act_f) - vt * stick_f
     return ContactSet(normal=n, act=act_f, stick=stick_f, slide=slide_f, delta0=delta0,
                       friction=fric_dir * (mu_b * jnp.maximum(fn, 0.0)), fric_dir=fric_dir)
 
@@ -204,24 +217,17 @@ def refine(floor: Floor, cs: ContactSet, mask, x, v, v_pred, impulse, h) -> Cont
       impulse: (3, N, B) first-pass constraint impulses.
     """
     n = cs.normal
-    gap = ndot(n, x) - floor.level
-    vn = ndot(n, v)
+    gap, vn, vt, vtn = _kinematics(floor, x, v)
     hit = (mask[:, None] > 0) & (cs.act == 0) & (gap + h * ndot(n, v_pred) < 0.0)
     keep = (cs.act > 0) & (ndot(n, impulse) > 0.0)
-    vt = v - nvec(n, vn)
-    if floor.touchdown_slip_speed is not None:
-        hit_slide = hit & (jnp.sqrt(ndot(vt, vt) + 1e-30) > floor.touchdown_slip_speed)
-    else:
-        hit_slide = jnp.zeros_like(hit)
+    hit_slide = _touchdown_slip(floor, hit, vtn)
     hit_f, keep_f = hit.astype(x.dtype), keep.astype(x.dtype)
     hs_f = hit_slide.astype(x.dtype)
     act = keep_f + hit_f
     stick = cs.stick * keep_f + hit_f - hs_f
     slide = cs.slide * keep_f + hs_f
-    vn_target = jnp.where(gap < 0.0, jnp.minimum(-gap / h, floor.depenetration_speed), -gap / h)
-    delta0 = nvec(n, (vn_target - vn) * act) - vt * stick
-    moving = jnp.sqrt(ndot(vt, vt) + 1e-30) > _EPS_V
-    new_dir = jnp.where(moving, -vt / jnp.sqrt(ndot(vt, vt) + 1e-30), 0.0)
+    delta0 = nvec(n, (_normal_target(floor, gap, h) - vn) * act) - vt * stick
+    new_dir = jnp.where(vtn > _EPS_V, -vt / vtn, 0.0)
     fric_dir = cs.fric_dir * cs.slide * keep_f + new_dir * hs_f
     return ContactSet(normal=n, act=act, stick=stick, slide=slide, delta0=delta0,
                       friction=cs.friction * cs.slide * keep_f, fric_dir=fric_dir)

@@ -365,6 +365,16 @@ def _kkt_solve(ops: _Ops, grad, rhs, c, active, iters: int, delta_c=None):
     return delta, mu * active, r
 
 
+def _plain_solve(ops: _Ops, rhs, delta_c, cable_force, iters: int):
+    """PCG without cable constraints (no cables, or commanded tensions ``cable_force`` = h Jᵀu
+    on the right-hand side); constrained components start at ``delta_c``. → (δ, r)."""
+    if cable_force is not None:
+        rhs = rhs - cable_force * ops.free
+    x0 = jnp.zeros_like(rhs) if delta_c is None else delta_c
+    delta, _, r = _pcg(ops, rhs, x0, _plain_split(ops), iters, None)
+    return delta, r
+
+
 def _plain_split(ops: _Ops):
     return lambda r: (r, ops.precond(r), None)
 
@@ -452,11 +462,10 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
         if cs is not None:
             rhs = rhs + h * cs.friction  # kinetic friction on sliding nodes
         rhs = rhs * ops.free
+        # commanded tensions u pull: force = −T ∂L/∂x (force mode)
+        cable_force = h * jac_t(u) if (mode == "force" and n_c) else None
         if mode == "force" or n_c == 0:
-            if n_c:
-                rhs = rhs - h * jac_t(u) * ops.free  # tension u pulls: force = −T ∂L/∂x
-            x0 = jnp.zeros_like(rhs) if delta_c is None else delta_c
-            delta, _, r = _pcg(ops, rhs, x0, _plain_split(ops), cfg.cg_iters, None)
+            delta, r = _plain_solve(ops, rhs, delta_c, cable_force, cfg.cg_iters)
             dmu = jnp.zeros_like(mu_acc)
         else:
             c = (target - length) / h - (jac(v) if k == 0 else 0.0)
@@ -483,11 +492,8 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
                 delta_c = cs.delta0 * body.free[:, :, None]
             rhs2 = rhs0 + (h * cs.friction if cs is not None else 0.0)
             if mode == "force" or n_c == 0:
-                rhs2 = rhs2 * ops.free
-                if n_c:
-                    rhs2 = rhs2 - h * jac_t(u) * ops.free
-                x0 = jnp.zeros_like(rhs2) if delta_c is None else delta_c
-                delta, _, r = _pcg(ops, rhs2, x0, _plain_split(ops), cfg.cg_iters, None)
+                delta, r = _plain_solve(ops, rhs2 * ops.free, delta_c, cable_force,
+                                        cfg.cg_iters)
             else:
                 if clamp_pass:
                     t1 = -dmu / h
