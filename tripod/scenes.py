@@ -95,6 +95,10 @@ class Scene:
     def settled(self) -> State:
         """The state after ``settle_steps`` zero-command steps from rest (time reset to 0),
         computed once per scene and cached on it. Raises SimulationError if it diverged."""
+        with jax.ensure_compile_time_eval():  # concrete even when first used under a trace
+            return self._settle()
+
+    def _settle(self) -> State:
         s0 = pipeline.init_state(self.body)
         if self.settle_steps == 0:
             return s0
