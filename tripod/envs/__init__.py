@@ -1,1 +1,43 @@
-"""Brax environments (TripodWalk, TripodLeg, TripodTrack) — not built yet (issue #4)."""
+"""Brax environments of the robot and their registry.
+
+``make(name, **overrides)`` builds a registered env from its locked default config with
+overrides (unknown keys or bad values raise ``ValueError``); ``ENVS`` lists the names.
+Brax is imported only when an env module is loaded (no import-time side effects here).
+"""
+
+from __future__ import annotations
+
+import importlib
+
+#: name → (module, env class, config class)
+_REGISTRY = {
+    "TripodWalk": ("tripod.envs.walk", "TripodWalk", "WalkConfig"),
+    "TripodTrack": ("tripod.envs.walk", "TripodTrack", "TrackConfig"),
+    "TripodLeg": ("tripod.envs.leg", "TripodLeg", "LegConfig"),
+}
+ENVS = tuple(_REGISTRY)
+
+
+def _lookup(name: str):
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown env {name!r}; registered: {list(ENVS)}")
+    mod, cls, cfg = _REGISTRY[name]
+    m = importlib.import_module(mod)
+    return getattr(m, cls), getattr(m, cfg)
+
+
+def default_config(name: str):
+    """The locked default config of an env."""
+    return _lookup(name)[1]()
+
+
+def make_config(name: str, overrides: dict | None = None):
+    from tripod.envs.base import apply_overrides
+
+    return apply_overrides(default_config(name), overrides)
+
+
+def make(name: str, overrides: dict | None = None, **kw):
+    """Build env ``name`` with config overrides (dict and/or keywords)."""
+    cls, _ = _lookup(name)
+    return cls(make_config(name, {**(overrides or {}), **kw}))

@@ -725,3 +725,32 @@ def min_volume_ratio(body: Body, x) -> jnp.ndarray:
     F = el.grad_field(el.gather_elements(xi, body.tets), body.grad_n)
     r = el.det3(F).min(axis=0)
     return r if x.ndim == 3 else r[0]
+
+
+def batching_step(body: Body):
+    """``step(params, state, u)`` for one copy whose ``vmap`` runs :func:`step_batch`.
+
+    Environments are written for one robot and batched with ``jax.vmap``; a plain ``vmap`` of
+    :func:`step` adds the batch axis in front of the kernel's copy-minor layout (measured 2.5×
+    slower on this CPU). This wrapper's custom batching rule hands the whole batch to the
+    batched kernel instead (unbatched leaves are broadcast; parameters may be shared or
+    per-copy). Forward only (no custom derivative rule): differentiate :func:`step` or
+    :func:`rollout` directly.
+    """
+
+    @jax.custom_batching.custom_vmap
+    def one(params, state, u):
+        return step(body, params, state, u)
+
+    @one.def_vmap
+    def _rule(axis_size, in_batched, params, state, u):
+        p_b, s_b, u_b = in_batched
+        state = jax.tree_util.tree_map(
+            lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + a.shape), state, s_b)
+        u = u if u_b else jnp.broadcast_to(u, (axis_size,) + u.shape)
+        params = jax.tree_util.tree_map(
+            lambda a, b: a if b else a, params, p_b)
+        out = step_batch(body, params, state, u)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return one

@@ -1,0 +1,183 @@
+"""Brax environments: shapes, reward terms, termination edges, goal resampling, bad input."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tripod import envs
+from tripod.envs.base import wrap_for_training
+from tripod.pose import Pose
+from tripod.train.compat import device_put_replicated, patch_jax
+
+
+@pytest.fixture(scope="module")
+def walk():
+    return envs.make("TripodWalk")
+
+
+@pytest.fixture(scope="module")
+def leg():
+    return envs.make("TripodLeg", n_targets=16)
+
+
+def _check_state(env, s):
+    assert s.obs.shape == (env.observation_size,) and s.obs.dtype == jnp.float32
+    assert s.done.dtype == jnp.float32 and s.reward.dtype == jnp.float32
+    assert s.done.shape == () and s.reward.shape == ()
+
+
+def test_leg_env_shapes_jit_eager_and_vmap_loop(leg):
+    s0 = leg.reset(jax.random.PRNGKey(1))
+    _check_state(leg, s0)
+    a = jnp.array([0.3, -0.5, 0.9], jnp.float32)
+    s1 = leg.step(s0, a)
+    _check_state(leg, s1)
+    assert set(s0.metrics) == set(s1.metrics)
+    s1j = jax.jit(leg.step)(s0, a)
+    np.testing.assert_allclose(s1j.obs, s1.obs, rtol=1e-5, atol=1e-4)
+    keys = jax.random.split(jax.random.PRNGKey(2), 3)
+    acts = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (3, 3)), jnp.float32)
+    sb = jax.jit(jax.vmap(leg.step))(jax.vmap(leg.reset)(keys), acts)
+    for i in range(3):
+        si = leg.step(leg.reset(keys[i]), acts[i])
+        np.testing.assert_allclose(sb.obs[i], si.obs, rtol=1e-5, atol=1e-3)
+        assert float(sb.reward[i]) == pytest.approx(float(si.reward), rel=1e-4, abs=1e-4)
+    # the reward is −d/10 with d the tip–target distance
+    d = float(s1.metrics["distance"])
+    assert float(s1.reward) == pytest.approx(-d / 10.0, rel=1e-6)
+
+
+def test_walk_reward_terms_match_a_hand_computation(walk):
+    pose = Pose(position=jnp.array([10.0, 20.0, 0.0]), rotation=jnp.eye(3),
+                rpy=jnp.deg2rad(jnp.array([5.0, -3.0, 30.0])),
+                velocity=jnp.array([30.0, -40.0, 7.0]), angular_velocity=jnp.zeros(3))
+    goal = jnp.array([50.0, -60.0])
+    terms, d = walk._reward_terms(pose, goal)
+    dist = math.hypot(40.0, 80.0)
+    assert float(d) == pytest.approx(dist, rel=1e-6)
+    assert float(terms["reward_distance"]) == pytest.approx(
+        20.0 * (1 - math.log(1 + dist) / math.log(21.0)), rel=1e-5)
+    assert float(terms["reward_roll"]) == pytest.approx(-5.0, rel=1e-5)
+    assert float(terms["reward_pitch"]) == pytest.approx(-3.0, rel=1e-5)
+    assert float(terms["reward_velocity"]) == pytest.approx(30.0 + 40.0, rel=1e-6)
+    # within the success radius the distance term is positive, 20 at the goal
+    terms0, _ = walk._reward_terms(pose, pose.position[:2])
+    assert float(terms0["reward_distance"]) == pytest.approx(20.0)
+
+
+def test_walk_shapes_termination_and_nan_guards(walk):
+    s0 = walk.reset(jax.random.PRNGKey(0))
+    _check_state(walk, s0)
+    assert s0.obs.shape == (8,)
+    step = jax.jit(walk.step)
+    a = jnp.zeros(9, jnp.float32)
+    s1 = step(s0, a)
+    assert set(s0.metrics) == set(s1.metrics)
+    assert float(s1.done) == 0.0
+    # the observation is the study's: pose and goal
+    np.testing.assert_allclose(s1.obs[6:8], s0.info["goal"])
+    # success: goal at the robot → done, success
+    here = walk.pose(s0.pipeline_state).position[:2]
+    s_goal = s0.replace(info=dict(s0.info, goal=here + jnp.array([5.0, 0.0])))
+    r = step(s_goal, a)
+    assert float(r.done) == 1.0 and float(r.metrics["success"]) == 1.0
+    # failure edges: 40° of roll or pitch, 40 mm of height drop
+    z0 = walk._z0
+
+    def pose(roll=0.0, pitch=0.0, dz=0.0):
+        return Pose(position=jnp.array([0.0, 0.0, z0 + dz]), rotation=jnp.eye(3),
+                    rpy=jnp.deg2rad(jnp.array([roll, pitch, 0.0])), velocity=jnp.zeros(3),
+                    angular_velocity=jnp.zeros(3))
+
+    assert not bool(walk.fell(pose(39.9, -39.9, -39.9)))
+    assert bool(walk.fell(pose(roll=-40.1))) and bool(walk.fell(pose(pitch=40.1)))
+    assert bool(walk.fell(pose(dz=-40.1)))
+    # a robot held 150 mm up and tilted 46° about x: done, fell, not success
+    x0 = s0.pipeline_state.x
+    c = x0.mean(0)
+    rot = jnp.array([[1, 0, 0], [0, math.cos(0.8), -math.sin(0.8)],
+                     [0, math.sin(0.8), math.cos(0.8)]], jnp.float32)
+    x_t = (x0 - c) @ rot.T + c + jnp.array([0.0, 0.0, 150.0], jnp.float32)
+    tilted = s0.replace(pipeline_state=s0.pipeline_state.replace(
+        x=x_t, contact=jnp.zeros_like(x0)))
+    r = step(tilted, a)
+    assert float(r.done) == 1.0 and float(r.metrics["fell"]) == 1.0
+    assert float(r.metrics["success"]) == 0.0
+    # a NaN action is rejected (no NaN anywhere) and a diverged state ends the episode cleanly
+    r = step(s0, jnp.full(9, jnp.nan, jnp.float32))
+    assert bool(jnp.all(jnp.isfinite(r.obs))) and bool(jnp.isfinite(r.reward))
+    bad = s0.replace(pipeline_state=s0.pipeline_state.replace(
+        x=s0.pipeline_state.x.at[3, 0].set(jnp.nan)))
+    r = step(bad, a)
+    assert float(r.done) == 1.0 and bool(jnp.all(jnp.isfinite(r.obs)))
+    assert bool(jnp.all(jnp.isfinite(r.pipeline_state.x)))
+
+
+def test_goals_follow_the_study_distribution_and_are_redrawn_on_reset(walk):
+    g = np.asarray(jax.vmap(walk.sample_goal)(jax.random.split(jax.random.PRNGKey(0), 2000)))
+    rel = np.abs(g - np.asarray(walk._xy0))
+    assert rel.min() > 40.0 and rel.max() < 100.0
+    assert (g[:, 0] > walk._xy0[0]).mean() == pytest.approx(0.5, abs=0.05)
+    assert (g[:, 1] > walk._xy0[1]).mean() == pytest.approx(0.5, abs=0.05)
+    # through the training wrappers: an episode of 3 steps ends (truncation) and the reset
+    # draws new goals (Brax's own AutoResetWrapper would replay the first ones)
+    w = wrap_for_training(walk, episode_length=3)
+    s = jax.jit(w.reset)(jax.random.split(jax.random.PRNGKey(5), 4))
+    first = np.asarray(s.info["goal"])
+    step = jax.jit(w.step)
+    a = jnp.zeros((4, 9), jnp.float32)
+    for _ in range(3):
+        s = step(s, a)
+    assert np.all(np.asarray(s.done) == 1.0) and np.all(np.asarray(s.info["truncation"]) == 1)
+    second = np.asarray(s.info["goal"])
+    assert np.all(np.abs(second - first) > 1e-3)
+    np.testing.assert_allclose(s.obs[:, 6:8], second)
+    # and the physics restarted from the settled state
+    np.testing.assert_allclose(np.asarray(s.pipeline_state.x[0]),
+                               np.asarray(walk._s0.x), atol=1e-5)
+    s = step(s, a)
+    assert np.all(np.asarray(s.info["steps"]) == 1)
+
+
+def test_track_env_advances_waypoints(walk):
+    xy0 = tuple(float(v) for v in walk._xy0)
+    track = envs.make("TripodTrack", waypoints=((0.0, 0.0), (60.0, 0.0)))
+    s = track.reset(jax.random.PRNGKey(0))
+    assert int(s.info["waypoint"]) == 0
+    np.testing.assert_allclose(s.obs[6:8], xy0, atol=1e-4)
+    s = jax.jit(track.step)(s, jnp.zeros(9, jnp.float32))
+    assert int(s.info["waypoint"]) == 1  # the first waypoint is where the robot stands
+    np.testing.assert_allclose(s.obs[6:8], np.add(xy0, (60.0, 0.0)), atol=1e-4)
+    assert float(s.done) == 0.0
+
+
+def test_registry_and_bad_config():
+    assert set(envs.ENVS) == {"TripodWalk", "TripodTrack", "TripodLeg"}
+    with pytest.raises(ValueError, match="unknown env"):
+        envs.make("TripodRun")
+    with pytest.raises(ValueError, match="unknown WalkConfig keys"):
+        envs.make_config("TripodWalk", {"goal_radius": 3})
+    with pytest.raises(ValueError, match="cannot parse"):
+        envs.make_config("TripodWalk", {"d_max": "abc"})
+    with pytest.raises(ValueError, match="must be a number"):
+        envs.make_config("TripodWalk", {"d_max": [1, 2]})
+    with pytest.raises(ValueError, match="goal_min < goal_max"):
+        envs.make_config("TripodWalk", {"goal_min": 120.0})
+    cfg = envs.make_config("TripodWalk", {"success_bonus": "1000", "obs_velocity": "true"})
+    assert cfg.success_bonus == 1000.0 and cfg.obs_velocity is True
+
+
+def test_compat_device_put_replicated_matches_the_removed_jax_function():
+    patch_jax()
+    assert jax.device_put_replicated is not None
+    devs = jax.local_devices()
+    tree = {"a": jnp.arange(3.0), "b": jnp.float32(2.0)}
+    rep = device_put_replicated(tree, devs)
+    assert rep["a"].shape == (len(devs), 3) and rep["b"].shape == (len(devs),)
+    out = jax.pmap(lambda t: t["a"] * t["b"], axis_name="i")(rep)
+    np.testing.assert_allclose(np.asarray(out)[0], [0.0, 2.0, 4.0])
+    with pytest.raises(ValueError, match="at least one device"):
+        device_put_replicated(tree, [])

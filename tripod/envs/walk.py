@@ -1,0 +1,326 @@
+"""TripodWalk (the study's goal-reaching task) and TripodTrack (waypoint following).
+
+One env = one robot on the floor (:func:`tripod.scenes.tripod_scene`), written for a single copy
+and batched by ``jax.vmap`` (the physics step's batching rule hands the batch to the batched FEM
+kernel, :func:`tripod.fem.pipeline.batching_step`). Constant mesh data lives on the env object;
+``State.pipeline_state`` is the per-copy FEM :class:`~tripod.fem.types.State`.
+
+Observation (study): platform pose (x, y, z mm; roll, pitch, yaw rad) and goal (x_g, y_g mm),
+optionally followed by the platform velocity (mm/s) and angular velocity (rad/s), the goal in
+the robot's frame (mm), and the previous action. Action: 9 values in [−1, 1] →
+shortenings in [0, ``max_shortening``] mm (``action_mode="absolute"``) or increments of
+``delta_scale`` mm per control step (``"delta"``). Reward (the paper's equation, named terms with
+scales): ``20·(1 − ln(1+d)/ln(1+d_max)) − |roll°| − |pitch°| + v_x·sign(x_g−x) + v_y·sign(y_g−y)``
+(+ an optional success bonus). Terminates when the planar distance < ``success_radius``; ends
+(as failure) when the platform drops ``max_height_drop`` mm, |roll| or |pitch| >
+``max_tilt_deg``, or the state is not finite; the episode length (1,000) is Brax's
+``EpisodeWrapper``'s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.base import Env, State
+
+from tripod.fem import pipeline
+from tripod.fem.types import Params
+
+
+@dataclasses.dataclass(frozen=True)
+class WalkConfig:
+    """Locked defaults of TripodWalk (override with :func:`tripod.envs.make`).
+
+    Attributes:
+      mesh: robot mesh (``tripod_coarse``); cg_iters: CG iterations per physics step.
+      control_steps: physics steps (0.01 s) per action.
+      action_mode: ``absolute`` or ``delta``; max_shortening: mm; delta_scale: mm per step.
+      goal_min, goal_max: goal coordinates uniform in goal_min < |x_g|, |y_g| < goal_max (mm).
+      success_radius: planar distance that ends an episode as a success (mm).
+      d_max: distance scale of the reward's log term (mm).
+      w_distance, w_roll, w_pitch, w_velocity: reward term scales; success_bonus: reward
+        added on success (the study's code used 1000).
+      max_height_drop (mm), max_tilt_deg: failure limits.
+      obs_velocity, obs_goal_relative, obs_prev_action: optional observation extras.
+      friction, E, nu: physical parameters (None: the study's); params_file: a sysid
+        ``params.json`` overriding them.
+    """
+
+    mesh: str = "tripod_coarse"
+    cg_iters: int = 4
+    control_steps: int = 1
+    action_mode: str = "absolute"
+    max_shortening: float = 25.0
+    delta_scale: float = 2.5
+    goal_min: float = 40.0
+    goal_max: float = 100.0
+    success_radius: float = 20.0
+    d_max: float = 20.0
+    w_distance: float = 1.0
+    w_roll: float = 1.0
+    w_pitch: float = 1.0
+    w_velocity: float = 1.0
+    success_bonus: float = 0.0
+    max_height_drop: float = 40.0
+    max_tilt_deg: float = 40.0
+    obs_velocity: bool = False
+    obs_goal_relative: bool = False
+    obs_prev_action: bool = False
+    friction: float | None = None
+    E: float | None = None
+    nu: float | None = None
+    params_file: str | None = None
+
+    def __post_init__(self):
+        if self.action_mode not in ("absolute", "delta"):
+            raise ValueError(f"action_mode must be 'absolute' or 'delta', got "
+                             f"{self.action_mode!r}")
+        if not 0 <= self.goal_min < self.goal_max:
+            raise ValueError(f"need 0 <= goal_min < goal_max, got {self.goal_min}, "
+                             f"{self.goal_max}")
+        for k in ("control_steps", "cg_iters"):
+            if int(getattr(self, k)) < 1:
+                raise ValueError(f"{k} must be >= 1, got {getattr(self, k)}")
+        for k in ("max_shortening", "success_radius", "d_max", "max_tilt_deg",
+                  "max_height_drop", "delta_scale"):
+            if not getattr(self, k) > 0:
+                raise ValueError(f"{k} must be positive, got {getattr(self, k)}")
+
+
+def _scene(mesh: str, cg_iters: int):
+    from tripod.scenes import ROBOT_CONFIG, tripod_scene
+
+    return tripod_scene(mesh, config=ROBOT_CONFIG.replace(cg_iters=cg_iters),
+                        dtype=jnp.float32)
+
+
+class TripodWalk(Env):
+    """Walk the robot's platform to a planar goal (the study's task; see the module)."""
+
+    name = "TripodWalk"
+
+    def __init__(self, config: WalkConfig | None = None, scene=None):
+        self.config = config = config or WalkConfig()
+        self.scene = scene or _scene(config.mesh, config.cg_iters)
+        p = self.scene.params
+        if config.params_file:
+            from tripod.train.sysid import load_params
+
+            p = load_params(config.params_file, p)
+        for k in ("friction", "E", "nu"):
+            if getattr(config, k) is not None:
+                p = p.replace(**{k: jnp.asarray(getattr(config, k), jnp.float32)})
+        Params.validate(p)
+        self.params = p
+        self._step = pipeline.batching_step(self.scene.body)
+        s0 = self.scene.settled
+        self._s0 = s0
+        pose0 = self.scene.pose(s0.x)
+        self._z0 = float(pose0.position[2])
+        self._xy0 = np.asarray(pose0.position[:2])
+        self._n_cables = self.scene.body.n_cables
+
+    # -- sizes
+    @property
+    def observation_size(self) -> int:
+        c = self.config
+        return 8 + 6 * c.obs_velocity + 2 * c.obs_goal_relative + self.action_size * \
+            c.obs_prev_action
+
+    @property
+    def action_size(self) -> int:
+        return self._n_cables
+
+    @property
+    def backend(self) -> str:
+        return "tripod-fem"
+
+    # -- goals
+    def sample_goal(self, rng) -> jnp.ndarray:
+        """(2,) goal (mm): goal_min < |x_g|, |y_g| < goal_max with random signs, relative to
+        the settled start (the origin of the study's floor)."""
+        c = self.config
+        k1, k2 = jax.random.split(rng)
+        mag = jax.random.uniform(k1, (2,), minval=c.goal_min, maxval=c.goal_max)
+        sign = jnp.where(jax.random.bernoulli(k2, 0.5, (2,)), 1.0, -1.0)
+        return (mag * sign + jnp.asarray(self._xy0, jnp.float32)).astype(jnp.float32)
+
+    def _goal_info(self, rng) -> dict:
+        return {"goal": self.sample_goal(rng)}
+
+    def current_goal(self, info) -> jnp.ndarray:
+        return info["goal"]
+
+    # -- API
+    def reset(self, rng: jax.Array) -> State:
+        rng, kg = jax.random.split(rng)
+        info = self._goal_info(kg)
+        info["prev_action"] = jnp.zeros(self.action_size, jnp.float32)
+        info["command"] = jnp.zeros(self.action_size, jnp.float32)
+        info["rng"] = rng
+        ps = self._s0
+        obs, pose = self._observe(ps, info)
+        zero = jnp.zeros((), jnp.float32)
+        metrics = {k: zero for k in self.metric_names()}
+        metrics["distance"] = self._distance(pose, self.current_goal(info))
+        return State(pipeline_state=ps, obs=obs, reward=zero, done=zero, metrics=metrics,
+                     info=info)
+
+    def metric_names(self):
+        return ("reward", "reward_distance", "reward_roll", "reward_pitch", "reward_velocity",
+                "reward_success", "distance", "success", "fell")
+
+    def commands(self, action, info) -> jnp.ndarray:
+        """Cable shortenings (C,) mm for an action in [−1, 1] (clipped)."""
+        c = self.config
+        a = jnp.clip(action, -1.0, 1.0)
+        if c.action_mode == "absolute":
+            return (a + 1.0) * (0.5 * c.max_shortening)
+        return jnp.clip(info["command"] + c.delta_scale * a, 0.0, c.max_shortening)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        c = self.config
+        action = jnp.where(jnp.isfinite(action), action, 0.0)  # a NaN action is a no-op
+        u = self.commands(action, state.info)
+
+        def sub(s, _):
+            return self._step(self.params, s, u), None
+
+        ps, _ = jax.lax.scan(sub, state.pipeline_state, None, length=c.control_steps)
+        info = dict(state.info)
+        info["prev_action"] = jnp.clip(action, -1.0, 1.0).astype(jnp.float32)
+        info["command"] = u.astype(jnp.float32)
+        info = self._advance_goal(info, ps)
+        obs, pose = self._observe(ps, info)
+        finite = jnp.all(jnp.isfinite(ps.x)) & jnp.all(jnp.isfinite(obs))
+        goal = self.current_goal(info)
+        terms, dist = self._reward_terms(pose, goal)
+        success = self._success(info, dist)
+        fell = self.fell(pose) | ~finite
+        terms["reward_success"] = c.success_bonus * success.astype(jnp.float32)
+        reward = sum(terms.values())
+        reward = jnp.where(finite, reward, 0.0)
+        obs = jnp.where(finite, obs, 0.0)
+        # a diverged copy is replaced by its reset state (the auto-reset also redraws it)
+        ps = jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), ps, self._s0)
+        done = (success | fell).astype(jnp.float32)
+        metrics = {k: jnp.where(finite, v, 0.0).astype(jnp.float32) for k, v in terms.items()}
+        metrics.update(distance=jnp.where(finite, dist, 0.0), success=success.astype(
+            jnp.float32), fell=fell.astype(jnp.float32), reward=reward.astype(jnp.float32))
+        return state.replace(pipeline_state=ps, obs=obs.astype(jnp.float32),
+                             reward=reward.astype(jnp.float32), done=done, metrics=metrics,
+                             info=info)
+
+    # -- pieces
+    def fell(self, pose):
+        """Failure: |roll| or |pitch| beyond ``max_tilt_deg`` or the platform more than
+        ``max_height_drop`` mm below its settled height."""
+        c = self.config
+        tilt = jnp.rad2deg(jnp.maximum(jnp.abs(pose.rpy[0]), jnp.abs(pose.rpy[1])))
+        return (tilt > c.max_tilt_deg) | (self._z0 - pose.position[2] > c.max_height_drop)
+
+    def _advance_goal(self, info, ps):
+        return info
+
+    def _success(self, info, dist):
+        return dist < self.config.success_radius
+
+    def pose(self, ps):
+        return self.scene.pose(ps.x, ps.v)
+
+    def _observe(self, ps, info):
+        c = self.config
+        pose = self.pose(ps)
+        goal = self.current_goal(info)
+        parts = [pose.position, pose.rpy, goal]
+        if c.obs_velocity:
+            parts += [pose.velocity, pose.angular_velocity]
+        if c.obs_goal_relative:
+            yaw = pose.rpy[2]
+            d = goal - pose.position[:2]
+            cy, sy = jnp.cos(yaw), jnp.sin(yaw)
+            parts.append(jnp.stack([cy * d[0] + sy * d[1], -sy * d[0] + cy * d[1]]))
+        if c.obs_prev_action:
+            parts.append(info["prev_action"])
+        return jnp.concatenate(parts).astype(jnp.float32), pose
+
+    @staticmethod
+    def _distance(pose, goal):
+        return jnp.linalg.norm(pose.position[:2] - goal).astype(jnp.float32)
+
+    def _reward_terms(self, pose, goal):
+        """Named reward terms (the paper's equation) and the planar distance (mm)."""
+        c = self.config
+        d = self._distance(pose, goal)
+        roll, pitch = jnp.rad2deg(pose.rpy[0]), jnp.rad2deg(pose.rpy[1])
+        vx, vy = pose.velocity[0], pose.velocity[1]
+        x, y = pose.position[0], pose.position[1]
+        terms = {
+            "reward_distance": c.w_distance * 20.0 * (1.0 - jnp.log1p(d) / math.log1p(c.d_max)),
+            "reward_roll": -c.w_roll * jnp.abs(roll),
+            "reward_pitch": -c.w_pitch * jnp.abs(pitch),
+            "reward_velocity": c.w_velocity * (vx * jnp.sign(goal[0] - x)
+                                               + vy * jnp.sign(goal[1] - y)),
+        }
+        return {k: v.astype(jnp.float32) for k, v in terms.items()}, d
+
+
+def quarter_circle(radius: float = 100.0, spacing: float = 20.0) -> np.ndarray:
+    """(K, 2) waypoints (mm) on a quarter circle from the start (0, 0) to (r, r), centred at
+    (r, 0), every ``spacing`` mm of arc (the study's path test)."""
+    n = max(int(round(0.5 * math.pi * radius / spacing)), 1)
+    th = np.linspace(math.pi, math.pi / 2, n + 1)[1:]
+    return np.stack([radius + radius * np.cos(th), radius * np.sin(th)], 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackConfig(WalkConfig):
+    """TripodTrack: WalkConfig plus the path.
+
+    Attributes:
+      waypoints: ((x, y), …) mm relative to the start; empty = :func:`quarter_circle` of
+        ``radius`` and ``spacing``.
+      reach_radius: distance (mm) at which the current waypoint counts as reached and the next
+        one becomes the goal; the episode succeeds at the last one.
+    """
+
+    waypoints: tuple = ()
+    radius: float = 100.0
+    spacing: float = 20.0
+    reach_radius: float = 20.0
+
+
+class TripodTrack(TripodWalk):
+    """Follow a sequence of waypoints: the current one is the observed goal."""
+
+    name = "TripodTrack"
+
+    def __init__(self, config: TrackConfig | None = None, scene=None):
+        config = config or TrackConfig()
+        super().__init__(config, scene)
+        wp = np.asarray(config.waypoints, float) if len(config.waypoints) else \
+            quarter_circle(config.radius, config.spacing)
+        if wp.ndim != 2 or wp.shape[1] != 2 or len(wp) == 0:
+            raise ValueError(f"waypoints must be (K, 2), got {wp.shape}")
+        self.waypoints = jnp.asarray(wp + self._xy0, jnp.float32)
+
+    def _goal_info(self, rng) -> dict:
+        return {"waypoint": jnp.zeros((), jnp.int32)}
+
+    def current_goal(self, info):
+        return self.waypoints[jnp.minimum(info["waypoint"], len(self.waypoints) - 1)]
+
+    def _advance_goal(self, info, ps):
+        pose = self.pose(ps)
+        d = self._distance(pose, self.current_goal(info))
+        last = len(self.waypoints) - 1
+        reached = (d < self.config.reach_radius) & (info["waypoint"] < last)
+        info["waypoint"] = info["waypoint"] + reached.astype(jnp.int32)
+        return info
+
+    def _success(self, info, dist):
+        return (info["waypoint"] == len(self.waypoints) - 1) & (dist < self.config.reach_radius)

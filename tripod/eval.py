@@ -1,0 +1,276 @@
+"""Evaluate a trained policy (``python -m tripod.eval [RUN_OR_CHECKPOINT]``).
+
+The study's protocol on TripodWalk: ``--goals`` (50) random goals from a seed, every episode
+from the settled start at the origin, deterministic policy; reported: success rate, mean steps
+(to success, or to the episode's end or fall), mean closest planar distance. Written:
+``eval.json`` and ``goals_map.png`` (goals, each episode's closest position, green success /
+red failure, a line joining each pair). Path following (TripodTrack): a quarter circle
+(``--radius``, ``--spacing``) or ``--waypoints FILE`` ((K, 2) mm, .npy/.csv/.json); reported:
+mean and max deviation from the path and steps taken; ``path.json`` + ``path.png``.
+TripodLeg runs report the mean final tip distance over targets.
+
+Without an argument it evaluates the policy shipped in ``policies/tripod_walk``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+SHIPPED = Path(__file__).resolve().parents[1] / "policies" / "tripod_walk"
+
+
+def _rollout_batch(env, policy, states, max_steps: int, chunk: int = 50, progress=True,
+                   desc="eval"):
+    """Step a batch of env states with a deterministic policy until all are done or
+    ``max_steps``; returns per-step (T, B) metrics and (T, B, 3) platform/tip positions."""
+    from tqdm.auto import tqdm
+
+    key = jax.random.PRNGKey(0)
+
+    def one(s, _):
+        a, _ = policy(s.obs, key)
+        ns = jax.vmap(env.step)(s, a)
+        # done envs stay frozen (the protocol stops an episode at its end)
+        ns = jax.tree_util.tree_map(
+            lambda new, old: jnp.where(
+                jnp.reshape(s.done, s.done.shape + (1,) * (new.ndim - 1)) > 0, old, new),
+            ns, s)
+        pos = _position(env, ns)
+        return ns, (ns.metrics, ns.done, pos)
+
+    run = jax.jit(lambda s: jax.lax.scan(one, s, None, length=chunk))
+    outs = []
+    bar = tqdm(total=max_steps, desc=desc, disable=not progress, leave=False)
+    s = states
+    for _ in range(-(-max_steps // chunk)):
+        s, o = run(s)
+        outs.append(jax.tree_util.tree_map(np.asarray, o))
+        bar.update(chunk)
+        if bool(np.all(np.asarray(s.done) > 0)):
+            break
+    bar.close()
+    metrics = {k: np.concatenate([o[0][k] for o in outs])[:max_steps] for k in outs[0][0]}
+    done = np.concatenate([o[1] for o in outs])[:max_steps]
+    pos = np.concatenate([o[2] for o in outs])[:max_steps]
+    return metrics, done, pos
+
+
+def _position(env, states):
+    if hasattr(env, "pose"):
+        return jax.vmap(lambda ps: env.pose(ps).position)(states.pipeline_state)
+    return jax.vmap(lambda ps: env.scene.tip(ps.x) - env._tip0)(states.pipeline_state)
+
+
+def evaluate_goals(env, policy, n_goals: int = 50, seed: int = 0, max_steps: int = 1000,
+                   progress: bool = True) -> dict:
+    """The study's protocol on a TripodWalk env (see the module docstring)."""
+    keys = jax.random.split(jax.random.PRNGKey(seed), n_goals)
+    s0 = jax.jit(jax.vmap(env.reset))(keys)
+    goals = np.asarray(s0.info["goal"])
+    t0 = time.perf_counter()
+    m, done, pos = _rollout_batch(env, policy, s0, max_steps, progress=progress,
+                                  desc="goals")
+    wall = time.perf_counter() - t0
+    T = len(done)
+    success = m["success"].max(0) > 0
+    ended = done.max(0) > 0
+    first = np.where(ended, np.argmax(done > 0, axis=0) + 1, T)
+    dist = np.where(np.arange(T)[:, None] < first[None], m["distance"], np.inf)
+    closest_t = np.argmin(dist, axis=0)
+    closest = dist[closest_t, np.arange(n_goals)]
+    closest_pos = pos[closest_t, np.arange(n_goals), :2]
+    fell = m["fell"].max(0) > 0
+    return dict(n_goals=n_goals, seed=seed, max_steps=max_steps,
+                success_rate=float(success.mean()), mean_steps=float(first.mean()),
+                mean_closest_distance_mm=float(closest.mean()),
+                fell_rate=float(fell.mean()), wall_seconds=round(wall, 1),
+                env_steps_per_second=round(float(first.sum()) / max(wall, 1e-9), 1),
+                episodes=[dict(goal=goals[i].tolist(), success=bool(success[i]),
+                               steps=int(first[i]), closest_mm=float(closest[i]),
+                               closest_position=closest_pos[i].tolist(), fell=bool(fell[i]))
+                          for i in range(n_goals)])
+
+
+def plot_goals(path: Path, res: dict, origin=(0.0, 0.0)) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 5.5))
+    for e in res["episodes"]:
+        g, c = np.asarray(e["goal"]), np.asarray(e["closest_position"])
+        col = "tab:green" if e["success"] else "tab:red"
+        ax.plot([g[0], c[0]], [g[1], c[1]], "-", color=col, lw=0.8, alpha=0.7)
+        ax.plot(*g, "x", color=col, ms=6)
+        ax.plot(*c, "o", color=col, ms=4, mfc="none")
+    ax.plot(*origin, "k*", ms=10, label="start")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+    ax.set_title(f"{res['n_goals']} goals: success {100 * res['success_rate']:.0f} %, "
+                 f"mean steps {res['mean_steps']:.0f}, closest "
+                 f"{res['mean_closest_distance_mm']:.1f} mm", fontsize=9)
+    ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _path_deviation(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
+    """Distance (mm) of each point (T, 2) to a polyline (K, 2)."""
+    a, b = polyline[:-1], polyline[1:]
+    ab = b - a
+    t = np.clip(np.einsum("tkd,kd->tk", points[:, None] - a[None], ab)
+                / np.maximum((ab * ab).sum(1), 1e-12), 0, 1)
+    proj = a[None] + t[..., None] * ab[None]
+    return np.linalg.norm(points[:, None] - proj, axis=-1).min(1)
+
+
+def evaluate_path(track_env, policy, max_steps: int = 2000, progress: bool = True) -> dict:
+    """Follow the TripodTrack env's waypoints from the settled start; deviation from the path
+    (start → waypoints polyline) over the steps taken."""
+    s0 = jax.jit(jax.vmap(track_env.reset))(jax.random.split(jax.random.PRNGKey(0), 1))
+    m, done, pos = _rollout_batch(track_env, policy, s0, max_steps, progress=progress,
+                                  desc="path")
+    T = len(done)
+    end = int(np.argmax(done[:, 0] > 0) + 1) if done[:, 0].max() > 0 else T
+    xy = pos[:end, 0, :2]
+    wp = np.asarray(track_env.waypoints)
+    poly = np.concatenate([np.asarray(track_env._xy0)[None], wp])
+    dev = _path_deviation(xy, poly)
+    reached = bool(m["success"][:end, 0].max() > 0)
+    return dict(waypoints=wp.tolist(), steps=end, completed=reached,
+                mean_deviation_mm=float(dev.mean()), max_deviation_mm=float(dev.max()),
+                final_distance_to_end_mm=float(np.linalg.norm(xy[-1] - wp[-1])),
+                path=xy[::5].tolist())
+
+
+def plot_path(path: Path, res: dict, origin) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 5))
+    wp = np.concatenate([np.asarray(origin)[None], np.asarray(res["waypoints"])])
+    ax.plot(wp[:, 0], wp[:, 1], "k--o", ms=3, label="path")
+    xy = np.asarray(res["path"])
+    ax.plot(xy[:, 0], xy[:, 1], "-", color="tab:blue", label="robot")
+    ax.set_aspect("equal")
+    ax.set_title(f"mean dev {res['mean_deviation_mm']:.1f} mm, max "
+                 f"{res['max_deviation_mm']:.1f} mm, {res['steps']} steps", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def evaluate_leg(env, policy, n: int = 32, seed: int = 0, steps: int = 50,
+                 progress: bool = True) -> dict:
+    keys = jax.random.split(jax.random.PRNGKey(seed), n)
+    s0 = jax.jit(jax.vmap(env.reset))(keys)
+    m, _, _ = _rollout_batch(env, policy, s0, steps, chunk=steps, progress=progress,
+                             desc="leg")
+    return dict(n_targets=n, steps=steps, mean_final_distance_mm=float(m["distance"][-1].mean()),
+                mean_reward=float(sum(m[k] for k in m if k.startswith("reward_")).mean()))
+
+
+def load_waypoints(path: str | Path) -> np.ndarray:
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"waypoint file not found: {path}")
+    if path.suffix == ".npy":
+        wp = np.load(path)
+    elif path.suffix == ".json":
+        wp = np.asarray(json.loads(path.read_text()), float)
+    else:
+        wp = np.loadtxt(path, delimiter=",", ndmin=2)
+    if wp.ndim != 2 or wp.shape[1] != 2:
+        raise ValueError(f"waypoints must be (K, 2), got {wp.shape} from {path}")
+    return wp
+
+
+def evaluate_run(run_or_ckpt: str | Path = SHIPPED, out: str | Path | None = None,
+                 n_goals: int = 50, seed: int = 0, max_steps: int = 1000,
+                 path_steps: int = 2000, radius: float = 100.0, spacing: float = 20.0,
+                 waypoints=None, progress: bool = True, path: bool = True) -> dict:
+    """Evaluate a run (or checkpoint) and write ``eval.json`` (+ PNGs) into ``out`` (default:
+    the run folder)."""
+    from tripod import envs
+    from tripod.train.ppo import latest_checkpoint, load_policy
+
+    ckpt = latest_checkpoint(run_or_ckpt)
+    policy, rc = load_policy(ckpt)
+    run = Path(run_or_ckpt)
+    out = Path(out) if out is not None else (run if run.is_dir() and (run / "config.json")
+                                             .exists() else ckpt.parent)
+    out.mkdir(parents=True, exist_ok=True)
+    name = rc["env"]
+    env_cfg = envs.make_config(name, rc["env_config"])
+    env = envs.make(name, rc["env_config"])
+    policy = jax.jit(policy)
+    res = dict(env=name, checkpoint=str(ckpt), device=str(jax.devices()[0].device_kind))
+    if name == "TripodLeg":
+        res.update(evaluate_leg(env, policy, progress=progress))
+    else:
+        res["goals"] = evaluate_goals(env, policy, n_goals, seed, max_steps, progress)
+        plot_goals(out / "goals_map.png", res["goals"], tuple(np.asarray(env._xy0)))
+        if path:
+            over = {k: v for k, v in rc["env_config"].items()
+                    if k in {f for f in env_cfg.__dataclass_fields__}}
+            over.update(radius=radius, spacing=spacing,
+                        waypoints=() if waypoints is None else
+                        tuple(map(tuple, np.asarray(waypoints, float).tolist())))
+            track = envs.make("TripodTrack", over)
+            res["path"] = evaluate_path(track, policy, path_steps, progress)
+            plot_path(out / "path.png", res["path"], tuple(np.asarray(env._xy0)))
+    (out / "eval.json").write_text(json.dumps(res, indent=1))
+    return res
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m tripod.eval", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("run", nargs="?", default=str(SHIPPED), help="run folder or checkpoint")
+    p.add_argument("--out", default=None, help="output folder (default: runs/eval-<time>)")
+    p.add_argument("--goals", type=int, default=50)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-steps", type=int, default=1000)
+    p.add_argument("--path-steps", type=int, default=2000)
+    p.add_argument("--radius", type=float, default=100.0)
+    p.add_argument("--spacing", type=float, default=20.0)
+    p.add_argument("--waypoints", default=None, help="(K, 2) waypoint file (mm)")
+    p.add_argument("--no-path", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+    out = a.out or f"runs/eval-{time.strftime('%Y%m%d-%H%M%S')}"
+    try:
+        wp = load_waypoints(a.waypoints) if a.waypoints else None
+        res = evaluate_run(a.run, out, a.goals, a.seed, a.max_steps, a.path_steps, a.radius,
+                           a.spacing, wp, progress=not a.no_progress, path=not a.no_path)
+    except (FileNotFoundError, ValueError) as err:
+        raise SystemExit(f"error: {err}") from None
+    if "goals" in res:
+        g = res["goals"]
+        print(f"success {100 * g['success_rate']:.0f} % of {g['n_goals']}, mean steps "
+              f"{g['mean_steps']:.0f}, mean closest {g['mean_closest_distance_mm']:.1f} mm")
+    if "path" in res:
+        q = res["path"]
+        print(f"path: mean deviation {q['mean_deviation_mm']:.1f} mm, max "
+              f"{q['max_deviation_mm']:.1f} mm, {q['steps']} steps")
+    if "mean_final_distance_mm" in res:
+        print(f"leg: mean final distance {res['mean_final_distance_mm']:.2f} mm")
+    print(f"→ {out}/eval.json")
+    return res
+
+
+if __name__ == "__main__":
+    main()
