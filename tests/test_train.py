@@ -41,6 +41,12 @@ def test_ppo_smoke_on_the_leg_improves_reward_and_writes_the_run(tmp_path):
                                   np.asarray(pol_ckpt(obs, k)[0]))
     res = json.loads((run / "eval.json").read_text())
     assert res["mean_final_distance_mm"] < 40.0
+    # --resume starts from the trained parameters: its first eval is the trained policy's
+    run2 = ppo.train("smoke", ppo_overrides={"num_timesteps": 2000}, out=tmp_path,
+                     run_name="resumed", resume=run, progress=False, evaluate=False)
+    rows2 = [json.loads(line) for line in (run2 / "metrics.jsonl").read_text().splitlines()]
+    assert rows2[0]["eval/episode_reward"] > first + 0.3 * abs(first)
+    assert json.loads((run2 / "config.json").read_text())["resumed_from"].endswith("final")
 
 
 def test_checkpoint_save_load_gives_identical_actions(tmp_path):

@@ -40,7 +40,7 @@ class PPOConfig:
     max_grad_norm: float = 1.0
     normalize_observations: bool = True
     num_evals: int = 3
-    num_eval_envs: int = 32
+    num_eval_envs: int = 16
     deterministic_eval: bool = True
     policy_hidden: tuple = (64, 64)
     value_hidden: tuple = (128, 128)
