@@ -748,8 +748,9 @@ def batching_step(body: Body):
         state = jax.tree_util.tree_map(
             lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + a.shape), state, s_b)
         u = u if u_b else jnp.broadcast_to(u, (axis_size,) + u.shape)
-        params = jax.tree_util.tree_map(
-            lambda a, b: a if b else a, params, p_b)
+        # params: batched leaves carry a leading (B,) axis, unbatched ones are shared — the
+        # two layouts step_batch accepts; nothing to do
+        del p_b
         out = step_batch(body, params, state, u)
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
