@@ -144,3 +144,16 @@ def test_cli_generate_fit_writes_run_folder_and_loadable_params(tmp_path):
         sysid.load_params(tmp_path / "bad.json")
     with pytest.raises(SystemExit):
         cli.main(["fit", str(data), "--fit", "E", "--optimizer", "newton"])
+
+
+@pytest.mark.parametrize("optimizer", ["adam", "lbfgs"])
+def test_optax_optimizers_reduce_the_loss(optimizer):
+    """The optax alternatives to the default LM (reverse-mode gradients through the rollout)."""
+    exp = sysid.generate("leg", "static", dict(E=9000.0), rows=3, seed=0)
+    model = sysid.build_model(exp)
+    cfg = sysid.FitConfig(fit=("E",), init=dict(E=12000.0), starts=2, max_iters=4,
+                          check_every=4, optimizer=optimizer, learning_rate=0.1)
+    res = sysid.fit(model, cfg, progress=False)
+    assert res.history.shape == (4, 2)
+    assert res.loss < 0.5 * res.history[0, 0]
+    assert abs(res.values["E"] - 9000.0) < abs(12000.0 - 9000.0)
