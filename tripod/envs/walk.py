@@ -163,7 +163,8 @@ class TripodWalk(Env):
         info["command"] = jnp.zeros(self.action_size, jnp.float32)
         info["rng"] = rng
         ps = self._s0
-        obs, pose = self._observe(ps, info)
+        pose = self.pose(ps)
+        obs = self._observe(pose, info)
         zero = jnp.zeros((), jnp.float32)
         metrics = {k: zero for k in self.metric_names()}
         metrics["distance"] = self._distance(pose, self.current_goal(info))
@@ -194,8 +195,9 @@ class TripodWalk(Env):
         info = dict(state.info)
         info["prev_action"] = jnp.clip(action, -1.0, 1.0).astype(jnp.float32)
         info["command"] = u.astype(jnp.float32)
-        info = self._advance_goal(info, ps)
-        obs, pose = self._observe(ps, info)
+        pose = self.pose(ps)  # once per step: goal advance, observation and reward share it
+        info = self._advance_goal(info, pose)
+        obs = self._observe(pose, info)
         finite = jnp.all(jnp.isfinite(ps.x)) & jnp.all(jnp.isfinite(obs))
         goal = self.current_goal(info)
         terms, dist = self._reward_terms(pose, goal)
@@ -223,7 +225,7 @@ class TripodWalk(Env):
         tilt = jnp.rad2deg(jnp.maximum(jnp.abs(pose.rpy[0]), jnp.abs(pose.rpy[1])))
         return (tilt > c.max_tilt_deg) | (self._z0 - pose.position[2] > c.max_height_drop)
 
-    def _advance_goal(self, info, ps):
+    def _advance_goal(self, info, pose):
         return info
 
     def _success(self, info, dist):
@@ -232,9 +234,8 @@ class TripodWalk(Env):
     def pose(self, ps):
         return self.scene.pose(ps.x, ps.v)
 
-    def _observe(self, ps, info):
+    def _observe(self, pose, info):
         c = self.config
-        pose = self.pose(ps)
         goal = self.current_goal(info)
         parts = [pose.position, pose.rpy, goal]
         if c.obs_velocity:
@@ -246,7 +247,7 @@ class TripodWalk(Env):
             parts.append(jnp.stack([cy * d[0] + sy * d[1], -sy * d[0] + cy * d[1]]))
         if c.obs_prev_action:
             parts.append(info["prev_action"])
-        return jnp.concatenate(parts).astype(jnp.float32), pose
+        return jnp.concatenate(parts).astype(jnp.float32)
 
     @staticmethod
     def _distance(pose, goal):
@@ -314,8 +315,7 @@ class TripodTrack(TripodWalk):
     def current_goal(self, info):
         return self.waypoints[jnp.minimum(info["waypoint"], len(self.waypoints) - 1)]
 
-    def _advance_goal(self, info, ps):
-        pose = self.pose(ps)
+    def _advance_goal(self, info, pose):
         d = self._distance(pose, self.current_goal(info))
         last = len(self.waypoints) - 1
         reached = (d < self.config.reach_radius) & (info["waypoint"] < last)
