@@ -181,3 +181,54 @@ def test_compat_device_put_replicated_matches_the_removed_jax_function():
     np.testing.assert_allclose(np.asarray(out)[0], [0.0, 2.0, 4.0])
     with pytest.raises(ValueError, match="at least one device"):
         device_put_replicated(tree, [])
+
+
+def test_domain_randomisation_and_traced_hyperparameters(leg):
+    """Per-copy physical parameters are pytree leaves drawn at reset; reward scales and
+    spreads can be traced values (what batched sweeps vary); bad values raise."""
+    keys = jax.random.split(jax.random.PRNGKey(3), 64)
+    E0, nu0 = float(leg.params.E), float(leg.params.nu)
+    s = jax.vmap(lambda k: leg.reset(k))(keys)
+    assert np.all(np.asarray(s.info["params"].E) == np.float32(E0))  # spread 0: exact
+    hyper = {"randomize_E": jnp.float32(0.2), "randomize_nu": 0.1, "w_distance": 2.0}
+    s = jax.jit(jax.vmap(lambda k, h: leg.reset(k, h), in_axes=(0, None)))(keys, hyper)
+    E = np.asarray(s.info["params"].E)
+    assert np.all((E >= 0.8 * E0 - 1e-3) & (E <= 1.2 * E0 + 1e-3))
+    assert E.std() > 0.05 * E0 and len(np.unique(E)) == len(E)  # about U(±20 %): std 11.5 %
+    nu = np.asarray(s.info["params"].nu)
+    assert np.all(np.abs(nu / nu0 - 1) <= 0.1 + 1e-5) and nu.std() > 0.02 * nu0
+    # the step uses each copy's parameters: the same command bends soft and stiff legs alike
+    # under displacement cables, but their tensions scale with E
+    a = jnp.full((64, 3), 0.5, jnp.float32)
+    s1 = jax.jit(jax.vmap(leg.step))(s, a)
+    ten = np.asarray(s1.pipeline_state.tension).max(axis=1)
+    assert np.corrcoef(ten, E)[0, 1] > 0.9
+    # traced reward scale: w_distance = 2 doubles the distance term
+    np.testing.assert_allclose(np.asarray(s1.metrics["reward_distance"]),
+                               -2.0 * np.asarray(s1.metrics["distance"]) / 10.0, rtol=1e-5)
+    with pytest.raises(ValueError, match="cannot be set per reset"):
+        leg.reset(keys[0], {"mesh": 1.0})
+    with pytest.raises(ValueError, match="randomize_E must lie in"):
+        envs.make_config("TripodWalk", {"randomize_E": 1.0})
+
+
+def test_nested_vmap_of_the_physics_step_merges_the_copy_axes(leg):
+    """vmap over configurations of vmap over env copies runs the batched kernel on all K·B
+    copies at once, with per-configuration parameters, and equals K separate batches."""
+    from tripod.fem import pipeline
+
+    body, s0 = leg.scene.body, leg.scene.settled
+    K, B = 3, 4
+    st = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (K, B) + a.shape), s0)
+    u = jax.random.uniform(jax.random.PRNGKey(0), (K, B, 3), jnp.float32, 0.0, 10.0)
+    Es = leg.params.E * jnp.asarray([0.8, 1.0, 1.2], jnp.float32)
+    one = pipeline.batching_step(body)
+    axes = jax.tree_util.tree_map(lambda _: None, leg.params).replace(E=0)
+    f = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0)), in_axes=(axes, 0, 0)))
+    out = f(leg.params.replace(E=Es), st, u)
+    for k in range(K):
+        ref = pipeline.step_batch(body, leg.params.replace(E=Es[k]),
+                                  jax.tree_util.tree_map(lambda a: a[k], st), u[k])
+        np.testing.assert_allclose(out.x[k], ref.x, atol=1e-3)
+        np.testing.assert_allclose(out.tension[k], ref.tension, rtol=1e-3, atol=1e-2)
+    assert float(jnp.max(jnp.abs(out.x - st.x))) > 1.0  # it moved

@@ -20,6 +20,45 @@ from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
 #: info keys owned by the wrappers (never replaced by a reset's values)
 _EPISODE_KEYS = ("steps", "truncation", "episode_done", "episode_metrics", "reset_rng")
 
+#: config field → :class:`~tripod.fem.types.Params` field randomised at every reset as
+#: ``p · (1 + s·U(−1, 1))`` for a spread s in [0, 1) (domain randomisation)
+RANDOMIZE = {"randomize_E": "E", "randomize_nu": "nu", "randomize_friction": "friction"}
+
+
+def check_spreads(cfg) -> None:
+    """Raise ValueError unless every ``randomize_*`` field of ``cfg`` lies in [0, 1)."""
+    for k in RANDOMIZE:
+        if hasattr(cfg, k) and not 0.0 <= getattr(cfg, k) < 1.0:
+            raise ValueError(f"{type(cfg).__name__}.{k} must lie in [0, 1), got "
+                             f"{getattr(cfg, k)}")
+
+
+def hyper_values(cfg, keys, hyper: dict | None = None) -> dict:
+    """float32 values of the env's traceable config fields ``keys``: ``hyper[k]`` (a number
+    or a traced array, e.g. a swept hyperparameter) where given, else the config's value."""
+    hyper = hyper or {}
+    unknown = sorted(set(hyper) - set(keys))
+    if unknown:
+        raise ValueError(f"{type(cfg).__name__}: {unknown} cannot be set per reset; "
+                         f"traceable keys: {list(keys)}")
+    return {k: jnp.asarray(hyper[k] if k in hyper else getattr(cfg, k), jnp.float32)
+            for k in keys}
+
+
+def randomize_params(params, rng: jax.Array, h: dict):
+    """Draw one copy's physical parameters: each ``RANDOMIZE`` field present in ``h`` is
+    scaled by ``1 + s·U(−1, 1)`` (ν kept below 0.49). A spread of 0 returns the value exactly."""
+    keys = jax.random.split(rng, len(RANDOMIZE))
+    new = {}
+    for key, (ck, field) in zip(keys, RANDOMIZE.items(), strict=True):
+        if ck in h:
+            u = jax.random.uniform(key, (), jnp.float32, -1.0, 1.0)
+            new[field] = (getattr(params, field) * (1.0 + h[ck] * u)).astype(
+                getattr(params, field).dtype)
+    if "nu" in new:
+        new["nu"] = jnp.minimum(new["nu"], 0.49).astype(params.nu.dtype)
+    return params.replace(**new)
+
 
 def apply_overrides(cfg, overrides: dict | None):
     """``dataclasses.replace`` with a clear error for unknown keys and wrong types.

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from brax.envs.base import Env, State
 
+from tripod.envs.base import check_spreads, hyper_values, randomize_params
 from tripod.fem import pipeline
 
 
@@ -28,6 +29,8 @@ class LegConfig:
       mesh: leg mesh; cg_iters: CG iterations; max_cable_speed: actuator limit (mm/s).
       max_shortening: mm; n_targets: size of the reachable-target table; target_seed: its seed.
       w_distance: reward scale; success_radius: mm; success_bonus: reward within it.
+      randomize_E, randomize_nu: domain randomisation spreads s in [0, 1): every reset draws
+        the copy's E and ν as ``p · (1 + s·U(−1, 1))`` (0: the study's values).
     """
 
     mesh: str = "leg_coarse"
@@ -39,8 +42,11 @@ class LegConfig:
     w_distance: float = 1.0
     success_radius: float = 3.0
     success_bonus: float = 0.0
+    randomize_E: float = 0.0
+    randomize_nu: float = 0.0
 
     def __post_init__(self):
+        check_spreads(self)
         if self.n_targets < 1 or self.cg_iters < 1:
             raise ValueError("n_targets and cg_iters must be >= 1")
         if not self.max_shortening > 0:
@@ -51,6 +57,9 @@ class TripodLeg(Env):
     """Reach a tip target with the single leg (see the module docstring)."""
 
     name = "TripodLeg"
+    #: config fields ``reset(rng, hyper)`` accepts as (traced) values: reward scales and
+    #: randomisation spreads (what batched sweeps vary per configuration)
+    HYPER_KEYS = ("w_distance", "success_bonus", "randomize_E", "randomize_nu")
 
     def __init__(self, config: LegConfig | None = None, scene=None):
         from tripod.fem.types import SimConfig
@@ -97,10 +106,16 @@ class TripodLeg(Env):
     def metric_names(self):
         return ("reward", "reward_distance", "reward_success", "distance", "success")
 
-    def reset(self, rng):
+    def reset(self, rng, hyper: dict | None = None):
+        """New episode: a random reachable target; the copy's physical parameters (drawn when
+        randomised) and reward scales go to ``info["params"]`` / ``info["scales"]``.
+        ``hyper`` overrides ``HYPER_KEYS`` config values (numbers or traced arrays)."""
         rng, k = jax.random.split(rng)
         target = self.targets[jax.random.randint(k, (), 0, self.targets.shape[0])]
-        info = {"target": target, "command": jnp.zeros(3, jnp.float32), "rng": rng}
+        h = hyper_values(self.config, self.HYPER_KEYS, hyper)
+        info = {"target": target, "command": jnp.zeros(3, jnp.float32), "rng": rng,
+                "params": randomize_params(self.params, jax.random.fold_in(k, 1), h),
+                "scales": {n: h[n] for n in ("w_distance", "success_bonus")}}
         obs = self._observe(self._s0, info)
         zero = jnp.zeros((), jnp.float32)
         metrics = {k: zero for k in self.metric_names()}
@@ -118,14 +133,15 @@ class TripodLeg(Env):
         c = self.config
         action = jnp.where(jnp.isfinite(action), action, 0.0)
         u = (jnp.clip(action, -1.0, 1.0) + 1.0) * (0.5 * c.max_shortening)
-        ps = self._step(self.params, state.pipeline_state, u)
+        ps = self._step(state.info["params"], state.pipeline_state, u)
         info = dict(state.info, command=u.astype(jnp.float32))
         finite = jnp.all(jnp.isfinite(ps.x))
         ps = jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), ps, self._s0)
         d = jnp.linalg.norm(self.scene.tip(ps.x) - self._tip0 - info["target"])
         success = d < c.success_radius
-        terms = {"reward_distance": -c.w_distance * d / 10.0,
-                 "reward_success": c.success_bonus * success.astype(jnp.float32)}
+        sc = state.info["scales"]
+        terms = {"reward_distance": -sc["w_distance"] * d / 10.0,
+                 "reward_success": sc["success_bonus"] * success.astype(jnp.float32)}
         reward = jnp.where(finite, sum(terms.values()), 0.0).astype(jnp.float32)
         metrics = {k: v.astype(jnp.float32) for k, v in terms.items()}
         metrics.update(distance=d.astype(jnp.float32), success=success.astype(jnp.float32),

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from brax.envs.base import Env, State
 
+from tripod.envs.base import check_spreads, hyper_values, randomize_params
 from tripod.fem import pipeline
 from tripod.fem.types import Params
 
@@ -48,6 +49,8 @@ class WalkConfig:
       obs_velocity, obs_goal_relative, obs_prev_action: optional observation extras.
       friction, E, nu: physical parameters (None: the study's); params_file: a sysid
         ``params.json`` overriding them.
+      randomize_E, randomize_nu, randomize_friction: domain randomisation spreads s in
+        [0, 1): every reset draws the copy's parameter as ``p · (1 + s·U(−1, 1))``.
     """
 
     mesh: str = "tripod_coarse"
@@ -74,8 +77,12 @@ class WalkConfig:
     E: float | None = None
     nu: float | None = None
     params_file: str | None = None
+    randomize_E: float = 0.0
+    randomize_nu: float = 0.0
+    randomize_friction: float = 0.0
 
     def __post_init__(self):
+        check_spreads(self)
         if self.action_mode not in ("absolute", "delta"):
             raise ValueError(f"action_mode must be 'absolute' or 'delta', got "
                              f"{self.action_mode!r}")
@@ -102,6 +109,10 @@ class TripodWalk(Env):
     """Walk the robot's platform to a planar goal (the study's task; see the module)."""
 
     name = "TripodWalk"
+    #: reward-term scales (read from ``info["scales"]`` each step)
+    SCALE_KEYS = ("w_distance", "w_roll", "w_pitch", "w_velocity", "success_bonus")
+    #: config fields ``reset(rng, hyper)`` accepts as (traced) values (batched sweeps)
+    HYPER_KEYS = SCALE_KEYS + ("randomize_E", "randomize_nu", "randomize_friction")
 
     def __init__(self, config: WalkConfig | None = None, scene=None):
         self.config = config = config or WalkConfig()
@@ -156,9 +167,15 @@ class TripodWalk(Env):
         return info["goal"]
 
     # -- API
-    def reset(self, rng: jax.Array) -> State:
+    def reset(self, rng: jax.Array, hyper: dict | None = None) -> State:
+        """New episode from the settled start with a new goal. The copy's physical parameters
+        (drawn when randomised) and reward scales go to ``info["params"]`` and
+        ``info["scales"]``; ``hyper`` overrides ``HYPER_KEYS`` values (numbers or traced)."""
         rng, kg = jax.random.split(rng)
         info = self._goal_info(kg)
+        h = hyper_values(self.config, self.HYPER_KEYS, hyper)
+        info["params"] = randomize_params(self.params, jax.random.fold_in(kg, 1), h)
+        info["scales"] = {k: h[k] for k in self.SCALE_KEYS}
         info["prev_action"] = jnp.zeros(self.action_size, jnp.float32)
         info["command"] = jnp.zeros(self.action_size, jnp.float32)
         info["rng"] = rng
@@ -188,8 +205,10 @@ class TripodWalk(Env):
         action = jnp.where(jnp.isfinite(action), action, 0.0)  # a NaN action is a no-op
         u = self.commands(action, state.info)
 
+        params = state.info["params"]
+
         def sub(s, _):
-            return self._step(self.params, s, u), None
+            return self._step(params, s, u), None
 
         ps, _ = jax.lax.scan(sub, state.pipeline_state, None, length=c.control_steps)
         info = dict(state.info)
@@ -200,10 +219,10 @@ class TripodWalk(Env):
         obs = self._observe(pose, info)
         finite = jnp.all(jnp.isfinite(ps.x)) & jnp.all(jnp.isfinite(obs))
         goal = self.current_goal(info)
-        terms, dist = self._reward_terms(pose, goal)
+        terms, dist = self._reward_terms(pose, goal, info["scales"])
         success = self._success(info, dist)
         fell = self.fell(pose) | ~finite
-        terms["reward_success"] = c.success_bonus * success.astype(jnp.float32)
+        terms["reward_success"] = info["scales"]["success_bonus"] * success.astype(jnp.float32)
         reward = sum(terms.values())
         reward = jnp.where(finite, reward, 0.0)
         obs = jnp.where(finite, obs, 0.0)
@@ -253,19 +272,22 @@ class TripodWalk(Env):
     def _distance(pose, goal):
         return jnp.linalg.norm(pose.position[:2] - goal).astype(jnp.float32)
 
-    def _reward_terms(self, pose, goal):
-        """Named reward terms (the paper's equation) and the planar distance (mm)."""
+    def _reward_terms(self, pose, goal, scales: dict | None = None):
+        """Named reward terms (the paper's equation) and the planar distance (mm); ``scales``
+        (``SCALE_KEYS`` → value) default to the config's."""
         c = self.config
+        w = scales or {k: getattr(c, k) for k in self.SCALE_KEYS}
         d = self._distance(pose, goal)
         roll, pitch = jnp.rad2deg(pose.rpy[0]), jnp.rad2deg(pose.rpy[1])
         vx, vy = pose.velocity[0], pose.velocity[1]
         x, y = pose.position[0], pose.position[1]
         terms = {
-            "reward_distance": c.w_distance * 20.0 * (1.0 - jnp.log1p(d) / math.log1p(c.d_max)),
-            "reward_roll": -c.w_roll * jnp.abs(roll),
-            "reward_pitch": -c.w_pitch * jnp.abs(pitch),
-            "reward_velocity": c.w_velocity * (vx * jnp.sign(goal[0] - x)
-                                               + vy * jnp.sign(goal[1] - y)),
+            "reward_distance": w["w_distance"] * 20.0 * (1.0 - jnp.log1p(d)
+                                                         / math.log1p(c.d_max)),
+            "reward_roll": -w["w_roll"] * jnp.abs(roll),
+            "reward_pitch": -w["w_pitch"] * jnp.abs(pitch),
+            "reward_velocity": w["w_velocity"] * (vx * jnp.sign(goal[0] - x)
+                                                  + vy * jnp.sign(goal[1] - y)),
         }
         return {k: v.astype(jnp.float32) for k, v in terms.items()}, d
 

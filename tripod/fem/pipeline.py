@@ -734,9 +734,36 @@ def batching_step(body: Body):
     :func:`step` adds the batch axis in front of the kernel's copy-minor layout (measured 2.5×
     slower on this CPU). This wrapper's custom batching rule hands the whole batch to the
     batched kernel instead (unbatched leaves are broadcast; parameters may be shared or
-    per-copy). Forward only (no custom derivative rule): differentiate :func:`step` or
-    :func:`rollout` directly.
+    per-copy). Nested ``vmap`` (e.g. env copies inside a ``vmap`` over sweep configurations)
+    merges the axes, so the kernel sees all K·B copies as one batch. Forward only (no custom
+    derivative rule): differentiate :func:`step` or :func:`rollout` directly.
     """
+
+    def _full(axis_size, tree, batched):
+        return jax.tree_util.tree_map(
+            lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)),
+            tree, batched)
+
+    @jax.custom_batching.custom_vmap
+    def many(params, state, u):
+        # state and u carry a leading copy axis (B,); every params leaf too
+        return step_batch(body, params, state, u)
+
+    @many.def_vmap
+    def _many_rule(axis_size, in_batched, params, state, u):
+        # an outer vmap of K over B copies: run the K·B copies as one batch
+        p_b, s_b, u_b = in_batched
+        params, state = _full(axis_size, params, p_b), _full(axis_size, state, s_b)
+        u = u if u_b else jnp.broadcast_to(u, (axis_size,) + u.shape)
+        k, b = u.shape[:2]
+
+        def flat(a):
+            return a.reshape((k * b,) + a.shape[2:])
+
+        out = many(jax.tree_util.tree_map(flat, params), jax.tree_util.tree_map(flat, state),
+                   flat(u))
+        out = jax.tree_util.tree_map(lambda a: a.reshape((k, b) + a.shape[1:]), out)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
 
     @jax.custom_batching.custom_vmap
     def one(params, state, u):
@@ -745,13 +772,11 @@ def batching_step(body: Body):
     @one.def_vmap
     def _rule(axis_size, in_batched, params, state, u):
         p_b, s_b, u_b = in_batched
-        state = jax.tree_util.tree_map(
-            lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + a.shape), state, s_b)
+        state = _full(axis_size, state, s_b)
         u = u if u_b else jnp.broadcast_to(u, (axis_size,) + u.shape)
-        # params: batched leaves carry a leading (B,) axis, unbatched ones are shared — the
-        # two layouts step_batch accepts; nothing to do
-        del p_b
-        out = step_batch(body, params, state, u)
+        # every parameter leaf gets the copy axis (step_batch broadcasts shared ones the same
+        # way), so an outer vmap can merge its axis with this one in ``many``'s rule
+        out = many(_full(axis_size, params, p_b), state, u)
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
     return one

@@ -7,6 +7,7 @@ Examples::
     python -m tripod.train --preset gpu                      # long GPU run
     python -m tripod.train --env-set success_bonus=1000 --ppo-set learning_rate=1e-4
     python -m tripod.train --resume runs/train-TripodWalk-…  # restore its latest parameters
+    python -m tripod.train --config runs/sweep-…/best_config.json   # a sweep's best config
 """
 
 from __future__ import annotations
@@ -25,12 +26,32 @@ def _pairs(items, flag):
     return out
 
 
+def _read_config(path, env_override):
+    """(env, env overrides, PPO overrides, preset) from a config JSON."""
+    import json
+    from pathlib import Path
+
+    p = Path(path)
+    if not p.is_file():
+        raise SystemExit(f"error: --config {p} not found")
+    try:
+        rc = json.loads(p.read_text())
+    except json.JSONDecodeError as err:
+        raise SystemExit(f"error: --config {p} is not valid JSON: {err}") from None
+    if not isinstance(rc, dict) or "ppo" not in rc or not isinstance(rc["ppo"], dict):
+        raise SystemExit(f"error: --config {p} needs a 'ppo' mapping (and 'env', "
+                         f"'env_config')")
+    env = env_override or rc.get("env")
+    env_cfg = dict(rc.get("env_config") or {}) if env == rc.get("env") else {}
+    return env, env_cfg, dict(rc["ppo"]), rc.get("preset")
+
+
 def main(argv=None):
     from tripod.train.ppo import PRESETS, train
 
     p = argparse.ArgumentParser(prog="python -m tripod.train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", default="cpu", choices=list(PRESETS),
+    p.add_argument("--preset", default=None, choices=list(PRESETS),
                    help="; ".join(f"{k}: {v[3]}" for k, v in PRESETS.items()))
     p.add_argument("--env", default=None, help="env name (default: the preset's)")
     p.add_argument("--env-set", nargs="*", help="env config overrides KEY=VALUE")
@@ -42,14 +63,22 @@ def main(argv=None):
     p.add_argument("--name", default=None, help="run folder name")
     p.add_argument("--no-eval", action="store_true", help="skip the final evaluation")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--config", default=None,
+                   help="JSON with env, env_config, ppo (a run's config.json or a sweep's "
+                        "best_config.json); --env-set/--ppo-set still apply on top")
     a = p.parse_args(argv)
-    ppo = _pairs(a.ppo_set, "--ppo-set")
+    env_name, env_set, ppo, preset = a.env, {}, {}, a.preset
+    if a.config:
+        env_name, env_set, ppo, cfg_preset = _read_config(a.config, a.env)
+        preset = preset or cfg_preset
+    env_set.update(_pairs(a.env_set, "--env-set"))
+    ppo.update(_pairs(a.ppo_set, "--ppo-set"))
     if a.steps is not None:
         ppo["num_timesteps"] = a.steps
     if a.seed is not None:
         ppo["seed"] = a.seed
     try:
-        run = train(a.preset, a.env, _pairs(a.env_set, "--env-set"), ppo, out=a.out,
+        run = train(preset or "cpu", env_name, env_set, ppo, out=a.out,
                     resume=a.resume, progress=not a.no_progress, run_name=a.name,
                     evaluate=not a.no_eval)
     except (ValueError, FileNotFoundError, FileExistsError) as err:
