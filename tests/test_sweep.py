@@ -133,7 +133,7 @@ def test_two_jax_distributed_processes_share_a_sweep(tiny_run, tmp_path):
     assert [r["process"] for r in rows] == [0, 1, 0, 1]
     for a, b in zip(_rows(run), rows, strict=True):
         assert a["final/eval/episode_reward"] == pytest.approx(b["final/eval/episode_reward"],
-                                                               rel=5e-3)
+                                                               rel=1e-3)
     assert (out / "best" / "final").is_dir() and (out / "curves.png").is_file()
 
 
