@@ -6,6 +6,12 @@ the direction, minus the sideways drift, with a large penalty when |roll| or |pi
 35°. Writes the best parameters (a :class:`tripod.gait.GaitParams`) to JSON::
 
     python experiments/gait_search.py --direction 90 --out experiments/gaits/dir090.json
+
+Several directions search together in one batch (``--pop`` robots each), optionally warm-started
+from the committed gaits and scored over the full 1,000 steps the check uses::
+
+    python experiments/gait_search.py --direction 0 90 180 270 --steps 1000 --warm \
+        --out-dir experiments/gaits
 """
 
 from __future__ import annotations
@@ -21,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tripod import fem
-from tripod.gait import GaitParams, gait_commands
+from tripod.gait import GaitParams, gait_commands, tuned_gait
 from tripod.scenes import tripod_scene
 
 #: searched parameters and their ranges
@@ -40,16 +46,87 @@ def to_params(direction, z) -> GaitParams:
                       leg_order=("lead", "trail", "fixed")[min(int(kw["order"]), 2)])
 
 
+def to_vector(gp: GaitParams) -> np.ndarray:
+    order = {"lead": 0.5, "trail": 1.5, "fixed": 2.5}[gp.leg_order]
+    return np.array([gp.amplitude, gp.lift, gp.bend_offset_deg, gp.lift_steps,
+                     gp.place_steps, gp.push_steps, order], float)
+
+
+def search_many(directions, pop=24, generations=6, steps=1000, seed=0, warm=False):
+    """CEM for several directions in one batch (``pop`` robots per direction per generation).
+    Returns, per direction, (best score, best GaitParams, history)."""
+    sc = tripod_scene(dtype=jnp.float32)
+    body, s0 = sc.body, sc.settled
+    p0 = np.asarray(sc.pose(s0.x).position)
+    nd = len(directions)
+    lo, hi = (np.array([v[i] for v in SPACE.values()]) for i in (0, 1))
+    rng = np.random.default_rng(seed)
+    mean = np.stack([to_vector(tuned_gait(d)) if warm else (lo + hi) / 2 for d in directions])
+    std = np.tile((hi - lo) / (6 if warm else 3), (nd, 1))
+    sb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (nd * pop,) + x.shape), s0)
+    run = jax.jit(lambda s, u: fem.rollout(body, sc.params, s, u, batched=True,
+                                           save_every=10))
+    best = [(-np.inf, None) for _ in directions]
+    history = [[] for _ in directions]
+    for g in range(generations):
+        t0 = time.perf_counter()
+        z = np.clip(mean[:, None] + std[:, None] * rng.standard_normal((nd, pop, len(SPACE))),
+                    lo, hi)
+        if g == 0 and warm:
+            z[:, 0] = mean  # keep the committed gait in the first generation
+        gps = [[to_params(d, zi) for zi in z[j]] for j, d in enumerate(directions)]
+        u = np.stack([gait_commands(body.cable_names, steps, gp) for row in gps for gp in row],
+                     1)
+        _, traj = run(sb, jnp.asarray(u, jnp.float32))
+        pose = sc.pose(traj.x)
+        pos = (np.asarray(pose.position)[:, :, :2] - p0[:2]).reshape(-1, nd, pop, 2)
+        tilt = np.degrees(np.abs(np.asarray(pose.rpy)[:, :, :2])).max(axis=(0, 2)).reshape(
+            nd, pop)
+        for j, d in enumerate(directions):
+            r = np.deg2rad(d)
+            fwd, side = np.array([np.cos(r), np.sin(r)]), np.array([-np.sin(r), np.cos(r)])
+            score = pos[-1, j] @ fwd - 0.5 * np.abs(pos[-1, j] @ side) - 1000.0 * (
+                tilt[j] > 35.0)
+            score = np.where(np.isfinite(score), score, -1e9)
+            elite = z[j][np.argsort(score)[-max(2, pop // 5):]]
+            mean[j] = elite.mean(0)
+            std[j] = np.maximum(elite.std(0), 0.05 * (hi - lo))
+            i = int(np.argmax(score))
+            if score[i] > best[j][0]:
+                best[j] = (float(score[i]), gps[j][i])
+            history[j].append({"generation": g, "best": float(score[i]),
+                               "median": float(np.median(score)),
+                               "s": time.perf_counter() - t0})
+            print(f"dir {d:5.0f} gen {g}: best {score[i]:7.1f} (so far {best[j][0]:7.1f}) "
+                  f"median {np.median(score):7.1f} ({time.perf_counter() - t0:.0f} s)",
+                  flush=True)
+    return [(b[0], b[1], h) for b, h in zip(best, history, strict=True)]
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--direction", type=float, default=0.0)
+    p.add_argument("--direction", type=float, nargs="+", default=[0.0])
+    p.add_argument("--warm", action="store_true", help="start from the committed gaits")
+    p.add_argument("--out-dir", default=None, help="write dirNNN.json per direction here")
     p.add_argument("--pop", type=int, default=40)
     p.add_argument("--generations", type=int, default=5)
     p.add_argument("--steps", type=int, default=400)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/gait_search.json")
     a = p.parse_args(argv)
+    if len(a.direction) > 1 or a.out_dir or a.warm:
+        res = search_many(a.direction, a.pop, a.generations, a.steps, a.seed, a.warm)
+        out_dir = Path(a.out_dir or "runs")
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for d, (score, gp, hist) in zip(a.direction, res, strict=True):
+            f = out_dir / f"dir{int(round(d)) % 360:03d}.json"
+            f.write_text(json.dumps({"direction_deg": d, "score": score, "steps": a.steps,
+                                     "params": dataclasses.asdict(gp), "history": hist},
+                                    indent=1))
+            print(f"dir {d}: best {score:.1f}: {gp} → {f}")
+        return
+    a.direction = a.direction[0]
     sc = tripod_scene(dtype=jnp.float32)
     body, s0 = sc.body, sc.settled
     p0 = np.asarray(sc.pose(s0.x).position)

@@ -166,3 +166,18 @@ def test_sweep_cli_reports_bad_input(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([str(path), "--dry-run"])
     assert "unknown hyperparameter 'nope'" in capsys.readouterr().err
+
+
+def test_example_sweep_files_parse_and_expand():
+    from pathlib import Path
+
+    files = sorted(f for f in (Path(__file__).parents[1] / "experiments" / "sweeps").iterdir()
+                   if f.suffix in (".yaml", ".json") and not f.name.startswith("bench-"))
+    assert {f.name for f in files} >= {"leg_lr_entropy.yaml", "leg_random.json",
+                                       "walk_rewards.yaml"}
+    for f in files:
+        spec = sweep.load_spec(f)
+        configs = sweep.expand(spec)
+        assert configs and sweep.groups(spec, configs)
+    walk = sweep.load_spec(files[[f.name for f in files].index("walk_rewards.yaml")])
+    assert len(sweep.groups(walk, sweep.expand(walk))) == 1  # all vmapped: one compile
