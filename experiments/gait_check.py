@@ -21,27 +21,49 @@ from tripod.gait import gait_commands, tuned_gait
 from tripod.scenes import tripod_scene
 
 
-def walk(directions=(0.0, 90.0, 180.0, 270.0), steps: int = 1000, mesh="tripod_coarse"):
-    """Per direction: along (mm), side (mm), max tilt (deg), finite, gait parameters."""
+def walk(directions=(0.0, 90.0, 180.0, 270.0), steps: int = 1000, mesh="tripod_coarse",
+         robust: int = 1, spread: float = 0.1, gait_dir=None):
+    """Per direction: along (mm), side (mm), max tilt (deg), finite, gait parameters.
+
+    With ``robust`` = R > 1 every gait also runs on R copies whose friction μ is spread
+    evenly over ±``spread``/2 around the study's (the stick–slip motion is chaotic, so one
+    run's distance is one sample); ``along_mm`` etc. are then the nominal copy's and
+    ``robust`` holds the min / mean / max over the R copies.
+    """
     sc = tripod_scene(mesh, dtype=jnp.float32)
     body, s0 = sc.body, sc.settled
-    gps = [tuned_gait(d) for d in directions]
+    gps = [tuned_gait(d, gait_dir) for d in directions]
+    nd = len(gps)
     u = np.stack([gait_commands(body.cable_names, steps, g) for g in gps], 1)
-    sb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (len(gps),) + x.shape), s0)
-    _, traj = jax.jit(lambda s, u: fem.rollout(body, sc.params, s, u, batched=True,
+    scale = np.ones(1) if robust <= 1 else np.concatenate(
+        [[1.0], 1.0 + spread * (np.linspace(0, 1, robust - 1) - 0.5)])
+    nr = len(scale)
+    u = np.repeat(u, nr, axis=1)  # (T, nd·nr): direction-major
+    mu = jnp.asarray(np.tile(scale, nd) * float(sc.params.friction), jnp.float32)
+    params = sc.params.replace(friction=mu)
+    sb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (nd * nr,) + x.shape), s0)
+    _, traj = jax.jit(lambda s, u: fem.rollout(body, params, s, u, batched=True,
                                                save_every=10))(sb, jnp.asarray(u, jnp.float32))
     pose = sc.pose(traj.x)
     p0 = np.asarray(sc.pose(s0.x).position)
-    pos = np.asarray(pose.position) - p0
-    tilt = np.degrees(np.abs(np.asarray(pose.rpy)[:, :, :2])).max(axis=(0, 2))
+    pos = (np.asarray(pose.position) - p0).reshape(-1, nd, nr, 3)
+    tilt = np.degrees(np.abs(np.asarray(pose.rpy)[:, :, :2])).max(axis=(0, 2)).reshape(nd, nr)
     out = []
     for j, d in enumerate(directions):
         r = np.deg2rad(d)
-        along = float(pos[-1, j, 0] * np.cos(r) + pos[-1, j, 1] * np.sin(r))
-        side = float(-pos[-1, j, 0] * np.sin(r) + pos[-1, j, 1] * np.cos(r))
-        out.append({"direction_deg": d, "along_mm": along, "side_mm": side,
-                    "max_tilt_deg": float(tilt[j]), "finite": bool(np.isfinite(pos).all()),
-                    "gait": dataclasses.asdict(gps[j])})
+        along = pos[-1, j, :, 0] * np.cos(r) + pos[-1, j, :, 1] * np.sin(r)
+        side = -pos[-1, j, :, 0] * np.sin(r) + pos[-1, j, :, 1] * np.cos(r)
+        res = {"direction_deg": d, "along_mm": float(along[0]), "side_mm": float(side[0]),
+               "max_tilt_deg": float(tilt[j, 0]), "finite": bool(np.isfinite(pos).all()),
+               "gait": dataclasses.asdict(gps[j])}
+        if nr > 1:
+            res["robust"] = {"copies": nr, "friction_scale": scale.tolist(),
+                             "along_mm": {"min": float(along.min()), "mean": float(along.mean()),
+                                          "max": float(along.max())},
+                             "side_abs_mm_max": float(np.abs(side).max()),
+                             "max_tilt_deg": float(tilt[j].max()),
+                             "fell": int((tilt[j] > 40.0).sum())}
+        out.append(res)
     return out
 
 
@@ -50,16 +72,25 @@ def main(argv=None):
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--out", default="runs/gait_check.json")
+    p.add_argument("--robust", type=int, default=1,
+                   help="also run R copies per gait with friction spread ±5 %%")
+    p.add_argument("--gait-dir", default=None, help="gait JSON folder (default: committed)")
     a = p.parse_args(argv)
     t0 = time.perf_counter()
-    res = walk(steps=a.steps)
+    res = walk(steps=a.steps, robust=a.robust, gait_dir=a.gait_dir)
     for r in res:
         print(f"{r['direction_deg']:5.0f}°: along {r['along_mm']:7.1f} mm, side "
               f"{r['side_mm']:7.1f} mm, max tilt {r['max_tilt_deg']:5.1f}°")
+        if "robust" in r:
+            q = r["robust"]
+            print(f"       {q['copies']} copies (μ ±5 %): along min {q['along_mm']['min']:.1f} "
+                  f"mean {q['along_mm']['mean']:.1f} max {q['along_mm']['max']:.1f} mm, "
+                  f"|side| ≤ {q['side_abs_mm_max']:.1f}, tilt ≤ {q['max_tilt_deg']:.1f}°, "
+                  f"fell {q['fell']}")
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"steps": a.steps, "wall_s": time.perf_counter() - t0,
-                               "results": res}, indent=1))
+    out.write_text(json.dumps({"steps": a.steps, "robust": a.robust,
+                               "wall_s": time.perf_counter() - t0, "results": res}, indent=1))
 
 
 if __name__ == "__main__":

@@ -115,10 +115,10 @@ def gait_commands(cable_names, steps: int, gp: GaitParams | None = None) -> np.n
     return np.clip(np.asarray(out[:steps]), 0.0, gp.max_command)
 
 
-def tuned_gait(direction_deg: float) -> GaitParams:
-    """The committed searched parameters for a direction (``experiments/gaits/dirNNN.json``),
-    or the defaults pointed that way if none was searched."""
-    path = GAIT_DIR / f"dir{int(round(direction_deg)) % 360:03d}.json"
+def tuned_gait(direction_deg: float, gait_dir=None) -> GaitParams:
+    """The committed searched parameters for a direction (``experiments/gaits/dirNNN.json``,
+    or ``gait_dir``), or the defaults pointed that way if none was searched."""
+    path = Path(gait_dir or GAIT_DIR) / f"dir{int(round(direction_deg)) % 360:03d}.json"
     if not path.exists():
         return GaitParams(direction_deg=direction_deg)
     kw = json.loads(path.read_text())["params"]

@@ -1,0 +1,85 @@
+"""How chaotic is walking? The committed 0° gait on R copies whose settled start differs by
+noise far below anything physical (``--noise`` mm, default 1e-4, about float32 resolution at
+200 mm), for several solver/contact variants. Prints and saves the spread of the distance
+walked after 250, 500 and 1,000 steps::
+
+    python experiments/gait_chaos.py --out experiments/gaits/chaos-cpu-2core.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tripod import fem
+from tripod.fem.contact import Floor
+from tripod.gait import gait_commands, tuned_gait
+from tripod.scenes import ROBOT_CONFIG, STUDY_FLOOR, tripod_scene
+
+VARIANTS = {
+    "default": ({}, {}),
+    "touchdown_slip_20": ({}, {"touchdown_slip_speed": 20.0}),
+    "cg_iters_12": ({"cg_iters": 12}, {}),
+    "passes_3": ({}, {"passes": 3}),
+}
+
+
+def spread(variant: str, copies: int, steps: int, noise: float, direction: float, seed: int):
+    cfg_kw, floor_kw = VARIANTS[variant]
+    floor = Floor(**{**{f: getattr(STUDY_FLOOR, f) for f in STUDY_FLOOR.__dataclass_fields__},
+                     **floor_kw})
+    sc = tripod_scene(config=ROBOT_CONFIG.replace(**cfg_kw), floor=floor, dtype=jnp.float32)
+    body, s0 = sc.body, sc.settled
+    u = gait_commands(body.cable_names, steps, tuned_gait(direction))
+    u = np.repeat(u[:, None], copies, 1)
+    rng = np.random.default_rng(seed)
+    dx = rng.normal(0.0, noise, (copies,) + s0.x.shape).astype(np.float32)
+    dx[0] = 0.0
+    sb = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (copies,) + a.shape), s0)
+    sb = sb.replace(x=sb.x + dx)
+    t0 = time.perf_counter()
+    _, traj = jax.jit(lambda s, u: fem.rollout(body, sc.params, s, u, batched=True,
+                                               save_every=10))(sb, jnp.asarray(u, jnp.float32))
+    pos = np.asarray(sc.pose(traj.x).position)[:, :, :2] - np.asarray(sc.pose(s0.x).position)[:2]
+    r = np.deg2rad(direction)
+    along = pos @ np.array([np.cos(r), np.sin(r)])  # (T/10, copies)
+    out = {"variant": variant, "sim": {**cfg_kw, **floor_kw}, "wall_s": round(
+        time.perf_counter() - t0, 1)}
+    for k in (250, 500, 1000):
+        if k <= steps:
+            a = along[k // 10 - 1]
+            out[f"along_{k}"] = {"nominal": round(float(a[0]), 2), "min": round(float(a.min()), 2),
+                                 "max": round(float(a.max()), 2), "std": round(float(a.std()), 2)}
+    return out
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    p.add_argument("--copies", type=int, default=8)
+    p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--noise", type=float, default=1e-4)
+    p.add_argument("--direction", type=float, default=0.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="runs/gait_chaos.json")
+    a = p.parse_args(argv)
+    res = []
+    for v in a.variants:
+        r = spread(v, a.copies, a.steps, a.noise, a.direction, a.seed)
+        print(json.dumps(r), flush=True)
+        res.append(r)
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"copies": a.copies, "noise_mm": a.noise, "steps": a.steps,
+                               "direction_deg": a.direction, "results": res}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
