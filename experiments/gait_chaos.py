@@ -19,22 +19,26 @@ import numpy as np
 
 from tripod import fem
 from tripod.fem.contact import Floor
+from tripod.fem.types import Params
 from tripod.gait import gait_commands, tuned_gait
 from tripod.scenes import ROBOT_CONFIG, STUDY_FLOOR, tripod_scene
 
+#: name → (SimConfig overrides, Floor overrides, Params overrides)
 VARIANTS = {
-    "default": ({}, {}),
-    "touchdown_slip_20": ({}, {"touchdown_slip_speed": 20.0}),
-    "cg_iters_12": ({"cg_iters": 12}, {}),
-    "passes_3": ({}, {"passes": 3}),
+    "default": ({}, {}, {}),
+    "touchdown_slip_20": ({}, {"touchdown_slip_speed": 20.0}, {}),
+    "cg_iters_12": ({"cg_iters": 12}, {}, {}),
+    "passes_1": ({}, {"passes": 1}, {}),
+    "friction_1": ({}, {}, {"friction": 1.0}),
 }
 
 
 def spread(variant: str, copies: int, steps: int, noise: float, direction: float, seed: int):
-    cfg_kw, floor_kw = VARIANTS[variant]
+    cfg_kw, floor_kw, par_kw = VARIANTS[variant]
     floor = Floor(**{**{f: getattr(STUDY_FLOOR, f) for f in STUDY_FLOOR.__dataclass_fields__},
                      **floor_kw})
-    sc = tripod_scene(config=ROBOT_CONFIG.replace(**cfg_kw), floor=floor, dtype=jnp.float32)
+    sc = tripod_scene(config=ROBOT_CONFIG.replace(**cfg_kw), floor=floor,
+                      params=Params.create(dtype=jnp.float32, **par_kw), dtype=jnp.float32)
     body, s0 = sc.body, sc.settled
     u = gait_commands(body.cable_names, steps, tuned_gait(direction))
     u = np.repeat(u[:, None], copies, 1)
@@ -46,11 +50,14 @@ def spread(variant: str, copies: int, steps: int, noise: float, direction: float
     t0 = time.perf_counter()
     _, traj = jax.jit(lambda s, u: fem.rollout(body, sc.params, s, u, batched=True,
                                                save_every=10))(sb, jnp.asarray(u, jnp.float32))
-    pos = np.asarray(sc.pose(traj.x).position)[:, :, :2] - np.asarray(sc.pose(s0.x).position)[:2]
+    pose = sc.pose(traj.x)
+    pos = np.asarray(pose.position)[:, :, :2] - np.asarray(sc.pose(s0.x).position)[:2]
+    tilt = np.degrees(np.abs(np.asarray(pose.rpy)[:, :, :2])).max(axis=(0, 2))
     r = np.deg2rad(direction)
     along = pos @ np.array([np.cos(r), np.sin(r)])  # (T/10, copies)
-    out = {"variant": variant, "sim": {**cfg_kw, **floor_kw}, "wall_s": round(
-        time.perf_counter() - t0, 1)}
+    out = {"variant": variant, "sim": {**cfg_kw, **floor_kw, **par_kw}, "wall_s": round(
+        time.perf_counter() - t0, 1), "fell": int((tilt > 40.0).sum()),
+        "max_tilt_deg": round(float(tilt.max()), 1)}
     for k in (250, 500, 1000):
         if k <= steps:
             a = along[k // 10 - 1]
