@@ -22,7 +22,7 @@ from tripod.scenes import tripod_scene
 
 
 def walk(directions=(0.0, 90.0, 180.0, 270.0), steps: int = 1000, mesh="tripod_coarse",
-         robust: int = 1, spread: float = 0.1, gait_dir=None):
+         robust: int = 1, spread: float = 0.1, gait_dir=None, passes: int = 2):
     """Per direction: along (mm), side (mm), max tilt (deg), finite, gait parameters.
 
     With ``robust`` = R > 1 every gait also runs on R copies whose friction μ is spread
@@ -30,7 +30,10 @@ def walk(directions=(0.0, 90.0, 180.0, 270.0), steps: int = 1000, mesh="tripod_c
     run's distance is one sample); ``along_mm`` etc. are then the nominal copy's and
     ``robust`` holds the min / mean / max over the R copies.
     """
-    sc = tripod_scene(mesh, dtype=jnp.float32)
+    from tripod.scenes import STUDY_FLOOR
+
+    sc = tripod_scene(mesh, floor=dataclasses.replace(STUDY_FLOOR, passes=passes),
+                      dtype=jnp.float32)
     body, s0 = sc.body, sc.settled
     gps = [tuned_gait(d, gait_dir) for d in directions]
     nd = len(gps)
@@ -75,9 +78,10 @@ def main(argv=None):
     p.add_argument("--robust", type=int, default=1,
                    help="also run R copies per gait with friction spread ±5 %%")
     p.add_argument("--gait-dir", default=None, help="gait JSON folder (default: committed)")
+    p.add_argument("--passes", type=int, default=2, help="contact passes per step (Floor)")
     a = p.parse_args(argv)
     t0 = time.perf_counter()
-    res = walk(steps=a.steps, robust=a.robust, gait_dir=a.gait_dir)
+    res = walk(steps=a.steps, robust=a.robust, gait_dir=a.gait_dir, passes=a.passes)
     for r in res:
         print(f"{r['direction_deg']:5.0f}°: along {r['along_mm']:7.1f} mm, side "
               f"{r['side_mm']:7.1f} mm, max tilt {r['max_tilt_deg']:5.1f}°")
@@ -89,7 +93,7 @@ def main(argv=None):
                   f"fell {q['fell']}")
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"steps": a.steps, "robust": a.robust,
+    out.write_text(json.dumps({"steps": a.steps, "robust": a.robust, "passes": a.passes,
                                "wall_s": time.perf_counter() - t0, "results": res}, indent=1))
 
 

@@ -52,10 +52,14 @@ def to_vector(gp: GaitParams) -> np.ndarray:
                      gp.place_steps, gp.push_steps, order], float)
 
 
-def search_many(directions, pop=24, generations=6, steps=1000, seed=0, warm=False):
+def search_many(directions, pop=24, generations=6, steps=1000, seed=0, warm=False, passes=2):
     """CEM for several directions in one batch (``pop`` robots per direction per generation).
     Returns, per direction, (best score, best GaitParams, history)."""
-    sc = tripod_scene(dtype=jnp.float32)
+    import dataclasses as dc
+
+    from tripod.scenes import STUDY_FLOOR
+
+    sc = tripod_scene(floor=dc.replace(STUDY_FLOOR, passes=passes), dtype=jnp.float32)
     body, s0 = sc.body, sc.settled
     p0 = np.asarray(sc.pose(s0.x).position)
     nd = len(directions)
@@ -109,6 +113,7 @@ def main(argv=None):
     p.add_argument("--direction", type=float, nargs="+", default=[0.0])
     p.add_argument("--warm", action="store_true", help="start from the committed gaits")
     p.add_argument("--out-dir", default=None, help="write dirNNN.json per direction here")
+    p.add_argument("--passes", type=int, default=2, help="contact passes per step (Floor)")
     p.add_argument("--pop", type=int, default=40)
     p.add_argument("--generations", type=int, default=5)
     p.add_argument("--steps", type=int, default=400)
@@ -116,12 +121,14 @@ def main(argv=None):
     p.add_argument("--out", default="runs/gait_search.json")
     a = p.parse_args(argv)
     if len(a.direction) > 1 or a.out_dir or a.warm:
-        res = search_many(a.direction, a.pop, a.generations, a.steps, a.seed, a.warm)
+        res = search_many(a.direction, a.pop, a.generations, a.steps, a.seed, a.warm,
+                          a.passes)
         out_dir = Path(a.out_dir or "runs")
         out_dir.mkdir(parents=True, exist_ok=True)
         for d, (score, gp, hist) in zip(a.direction, res, strict=True):
             f = out_dir / f"dir{int(round(d)) % 360:03d}.json"
             f.write_text(json.dumps({"direction_deg": d, "score": score, "steps": a.steps,
+                                     "passes": a.passes,
                                      "params": dataclasses.asdict(gp), "history": hist},
                                     indent=1))
             print(f"dir {d}: best {score:.1f}: {gp} → {f}")
