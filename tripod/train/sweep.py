@@ -269,8 +269,8 @@ def _row(spec: Spec, c: Config, gi: int, curves: dict, k: int, proc: int) -> dic
         col = curves[m][:, k].astype(float)
         finite &= bool(np.all(np.isfinite(col)))
         row[f"final/{m}"] = float(col[-1])
-        row[f"best/{m}"] = float(np.nanmax(col) if spec.mode == "max" or m != spec.metric
-                                 else np.nanmin(col))
+        lower = spec.mode == "min" if m == spec.metric else ("distance" in m or "fell" in m)
+        row[f"best/{m}"] = float(np.nanmin(col) if lower else np.nanmax(col))
     row["status"] = "ok" if finite else "diverged"
     return row
 
