@@ -228,7 +228,7 @@ def test_nested_vmap_of_the_physics_step_merges_the_copy_axes(leg):
     out = f(leg.params.replace(E=Es), st, u)
     for k in range(K):
         ref = pipeline.step_batch(body, leg.params.replace(E=Es[k]),
-                                  jax.tree_util.tree_map(lambda a: a[k], st), u[k])
+                                  jax.tree_util.tree_map(lambda a, k=k: a[k], st), u[k])
         np.testing.assert_allclose(out.x[k], ref.x, atol=1e-3)
         np.testing.assert_allclose(out.tension[k], ref.tension, rtol=1e-3, atol=1e-2)
     assert float(jnp.max(jnp.abs(out.x - st.x))) > 1.0  # it moved
