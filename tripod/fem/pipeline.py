@@ -752,16 +752,13 @@ def batching_step(body: Body):
     @many.def_vmap
     def _many_rule(axis_size, in_batched, params, state, u):
         # an outer vmap of K over B copies: run the K·B copies as one batch
-        p_b, s_b, u_b = in_batched
-        params, state = _full(axis_size, params, p_b), _full(axis_size, state, s_b)
-        u = u if u_b else jnp.broadcast_to(u, (axis_size,) + u.shape)
+        params, state, u = _full(axis_size, (params, state, u), tuple(in_batched))
         k, b = u.shape[:2]
 
         def flat(a):
             return a.reshape((k * b,) + a.shape[2:])
 
-        out = many(jax.tree_util.tree_map(flat, params), jax.tree_util.tree_map(flat, state),
-                   flat(u))
+        out = many(*jax.tree_util.tree_map(flat, (params, state, u)))
         out = jax.tree_util.tree_map(lambda a: a.reshape((k, b) + a.shape[1:]), out)
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
@@ -771,12 +768,9 @@ def batching_step(body: Body):
 
     @one.def_vmap
     def _rule(axis_size, in_batched, params, state, u):
-        p_b, s_b, u_b = in_batched
-        state = _full(axis_size, state, s_b)
-        u = u if u_b else jnp.broadcast_to(u, (axis_size,) + u.shape)
-        # every parameter leaf gets the copy axis (step_batch broadcasts shared ones the same
-        # way), so an outer vmap can merge its axis with this one in ``many``'s rule
-        out = many(_full(axis_size, params, p_b), state, u)
+        # every parameter leaf gets the copy axis too (step_batch broadcasts shared ones the
+        # same way), so an outer vmap can merge its axis with this one in ``many``'s rule
+        out = many(*_full(axis_size, (params, state, u), tuple(in_batched)))
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
     return one

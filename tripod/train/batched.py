@@ -64,37 +64,16 @@ def _optimizer(hp):
                        optax.adam(learning_rate=hp["learning_rate"]))
 
 
-class _ResetEnv:
-    """Vmap → Episode env whose done copies are reset with ``env.reset(key, hyper)``.
+def _wrap(env, episode_length: int, hyper: dict, auto_reset: bool = True):
+    """Vmap → Episode (→ full-reset AutoReset) env whose resets call
+    ``env.reset(key, hyper)`` with the configuration's (traced) env hyperparameters, so reward
+    scales and randomisation spreads hold for every episode of that configuration."""
+    from brax.envs.wrappers.training import EpisodeWrapper
 
-    The full reset of :class:`tripod.envs.base.AutoResetWrapper`, but with the configuration's
-    (traced) env hyperparameters, so reward scales and randomisation spreads hold for every
-    episode of that configuration.
-    """
+    from tripod.envs.base import AutoResetWrapper
 
-    def __init__(self, env, episode_length: int, hyper: dict, auto_reset: bool = True):
-        from brax.envs.wrappers.training import EpisodeWrapper
-
-        self.base = env
-        self.hyper = hyper
-        self.auto_reset = auto_reset
-        self.inner = EpisodeWrapper(_HyperVmap(env, hyper), episode_length, 1)
-
-    def reset(self, keys):
-        state = self.inner.reset(keys)
-        state.info["reset_rng"] = jax.vmap(lambda k: jax.random.split(k)[0])(keys)
-        return state
-
-    def step(self, state, action):
-        from tripod.envs.base import AutoResetWrapper
-
-        if not self.auto_reset:
-            return self.inner.step(state, action)
-        return AutoResetWrapper.step(self, state, action)
-
-    @property
-    def env(self):  # AutoResetWrapper.step calls self.env.step / self.env.reset
-        return self.inner
+    wrapped = EpisodeWrapper(_HyperVmap(env, hyper), episode_length, 1)
+    return AutoResetWrapper(wrapped) if auto_reset else wrapped
 
 
 class _HyperVmap:
@@ -157,7 +136,7 @@ class Program:
                                              value=self.net.value_network.init(k_val))
         norm = running_statistics.init_state(
             jax.ShapeDtypeStruct((self.env.observation_size,), jnp.float32))
-        env = _ResetEnv(self.env, self.cfg.episode_length, self.env_hyper(hp))
+        env = _wrap(self.env, self.cfg.episode_length, self.env_hyper(hp))
         env_state = env.reset(jax.random.split(k_env, self.cfg.num_envs))
         return TrainState(params=params, opt_state=_optimizer(hp).init(params), normalizer=norm,
                           env_state=env_state, key=key, env_steps=jnp.zeros((), jnp.int32))
@@ -180,7 +159,7 @@ class Program:
         from brax.training.acme import running_statistics
 
         c = self.cfg
-        env = _ResetEnv(self.env, c.episode_length, self.env_hyper(hp))
+        env = _wrap(self.env, c.episode_length, self.env_hyper(hp))
         opt = _optimizer(hp)
         loss_and_grad = jax.value_and_grad(self._loss_fn(hp), has_aux=True)
         key_sgd, key_unroll, new_key = jax.random.split(ts.key, 3)
@@ -236,7 +215,7 @@ class Program:
         last step, e.g. the final distance) and ``eval/episode_length``."""
         self.traces["evaluate"] += 1
         c = self.cfg
-        env = _ResetEnv(self.env, c.episode_length, self.env_hyper(hp), auto_reset=False)
+        env = _wrap(self.env, c.episode_length, self.env_hyper(hp), auto_reset=False)
         policy = self.make_policy((ts.normalizer, ts.params.policy, ts.params.value),
                                   deterministic=c.deterministic_eval)
         k_reset, k_act = jax.random.split(key)
