@@ -23,22 +23,29 @@ from tripod.fem.types import Params
 from tripod.gait import gait_commands, tuned_gait
 from tripod.scenes import ROBOT_CONFIG, STUDY_FLOOR, tripod_scene
 
-#: name → (SimConfig overrides, Floor overrides, Params overrides)
+#: name → (SimConfig overrides, Floor overrides, Params overrides[, tripod_scene overrides])
 VARIANTS = {
-    "default": ({}, {}, {}),
-    "touchdown_slip_20": ({}, {"touchdown_slip_speed": 20.0}, {}),
-    "cg_iters_12": ({"cg_iters": 12}, {}, {}),
-    "passes_1": ({}, {"passes": 1}, {}),
-    "friction_1": ({}, {}, {"friction": 1.0}),
+    "lagged": ({}, {"friction_model": "lagged"}, {}),
+    "lagged_cg_iters_12": ({"cg_iters": 12}, {"friction_model": "lagged"}, {}),
+    "lagged_touchdown_slip_20": ({}, {"friction_model": "lagged",
+                                      "touchdown_slip_speed": 20.0}, {}),
+    "lagged_passes_1": ({}, {"friction_model": "lagged", "passes": 1}, {}),
+    "lagged_friction_1": ({}, {"friction_model": "lagged"}, {"friction": 1.0}),
+    "projected": ({}, {"friction_model": "projected"}, {}),
+    "projected_cg_iters_12": ({"cg_iters": 12}, {"friction_model": "projected"}, {}),
+    "projected_friction_1": ({}, {"friction_model": "projected"}, {"friction": 1.0}),
+    "projected_node": ({}, {"friction_model": "projected"}, {}, {"contact_patches": "node"}),
 }
 
 
 def spread(variant: str, copies: int, steps: int, noise: float, direction: float, seed: int):
-    cfg_kw, floor_kw, par_kw = VARIANTS[variant]
+    cfg_kw, floor_kw, par_kw, *scene_kw = VARIANTS[variant]
+    scene_kw = scene_kw[0] if scene_kw else {}
     floor = Floor(**{**{f: getattr(STUDY_FLOOR, f) for f in STUDY_FLOOR.__dataclass_fields__},
                      **floor_kw})
     sc = tripod_scene(config=ROBOT_CONFIG.replace(**cfg_kw), floor=floor,
-                      params=Params.create(dtype=jnp.float32, **par_kw), dtype=jnp.float32)
+                      params=Params.create(dtype=jnp.float32, **par_kw), dtype=jnp.float32,
+                      **scene_kw)
     body, s0 = sc.body, sc.settled
     u = gait_commands(body.cable_names, steps, tuned_gait(direction))
     u = np.repeat(u[:, None], copies, 1)
@@ -55,7 +62,7 @@ def spread(variant: str, copies: int, steps: int, noise: float, direction: float
     tilt = np.degrees(np.abs(np.asarray(pose.rpy)[:, :, :2])).max(axis=(0, 2))
     r = np.deg2rad(direction)
     along = pos @ np.array([np.cos(r), np.sin(r)])  # (T/10, copies)
-    out = {"variant": variant, "sim": {**cfg_kw, **floor_kw, **par_kw}, "wall_s": round(
+    out = {"variant": variant, "sim": {**cfg_kw, **floor_kw, **par_kw, **scene_kw}, "wall_s": round(
         time.perf_counter() - t0, 1), "fell": int((tilt > 40.0).sum()),
         "max_tilt_deg": round(float(tilt.max()), 1)}
     for k in (250, 500, 1000):

@@ -18,7 +18,7 @@ import numpy as np
 
 from tripod import fem
 from tripod.gait import gait_commands, tuned_gait
-from tripod.scenes import tripod_scene
+from tripod.scenes import study_floor, tripod_scene
 
 
 def walk(directions=(0.0, 90.0, 180.0, 270.0), steps: int = 1000, mesh="tripod_coarse",
@@ -30,9 +30,7 @@ def walk(directions=(0.0, 90.0, 180.0, 270.0), steps: int = 1000, mesh="tripod_c
     run's distance is one sample); ``along_mm`` etc. are then the nominal copy's and
     ``robust`` holds the min / mean / max over the R copies.
     """
-    from tripod.scenes import STUDY_FLOOR
-
-    sc = tripod_scene(mesh, floor=dataclasses.replace(STUDY_FLOOR, passes=passes),
+    sc = tripod_scene(mesh, floor=study_floor(passes),
                       dtype=jnp.float32)
     body, s0 = sc.body, sc.settled
     gps = [tuned_gait(d, gait_dir) for d in directions]
@@ -78,7 +76,8 @@ def main(argv=None):
     p.add_argument("--robust", type=int, default=1,
                    help="also run R copies per gait with friction spread ±5 %%")
     p.add_argument("--gait-dir", default=None, help="gait JSON folder (default: committed)")
-    p.add_argument("--passes", type=int, default=2, help="contact passes per step (Floor)")
+    p.add_argument("--passes", type=int, default=2,
+                   help="contact solves per step (Floor); 1 = the lagged friction model")
     a = p.parse_args(argv)
     t0 = time.perf_counter()
     res = walk(steps=a.steps, robust=a.robust, gait_dir=a.gait_dir, passes=a.passes)

@@ -28,7 +28,7 @@ import numpy as np
 
 from tripod import fem
 from tripod.gait import GaitParams, gait_commands, tuned_gait
-from tripod.scenes import tripod_scene
+from tripod.scenes import study_floor, tripod_scene
 
 #: searched parameters and their ranges
 SPACE = {"amplitude": (2.0, 15.0), "lift": (0.0, 25.0), "bend_offset_deg": (-180.0, 180.0),
@@ -55,11 +55,7 @@ def to_vector(gp: GaitParams) -> np.ndarray:
 def search_many(directions, pop=24, generations=6, steps=1000, seed=0, warm=False, passes=2):
     """CEM for several directions in one batch (``pop`` robots per direction per generation).
     Returns, per direction, (best score, best GaitParams, history)."""
-    import dataclasses as dc
-
-    from tripod.scenes import STUDY_FLOOR
-
-    sc = tripod_scene(floor=dc.replace(STUDY_FLOOR, passes=passes), dtype=jnp.float32)
+    sc = tripod_scene(floor=study_floor(passes), dtype=jnp.float32)
     body, s0 = sc.body, sc.settled
     p0 = np.asarray(sc.pose(s0.x).position)
     nd = len(directions)
@@ -113,7 +109,8 @@ def main(argv=None):
     p.add_argument("--direction", type=float, nargs="+", default=[0.0])
     p.add_argument("--warm", action="store_true", help="start from the committed gaits")
     p.add_argument("--out-dir", default=None, help="write dirNNN.json per direction here")
-    p.add_argument("--passes", type=int, default=2, help="contact passes per step (Floor)")
+    p.add_argument("--passes", type=int, default=2,
+                   help="contact solves per step (Floor); 1 = the lagged friction model")
     p.add_argument("--pop", type=int, default=40)
     p.add_argument("--generations", type=int, default=5)
     p.add_argument("--steps", type=int, default=400)

@@ -14,14 +14,16 @@ from tripod.scenes import tripod_scene
 G = 9810.0
 
 
-def _block_on_incline(theta_deg, mu, touchdown=None, cg=4, drop=2.0):
-    """A 40×40×20 mm, 0.1 kg block ``drop`` mm above a floor tilted by theta about y."""
+def _block_on_incline(theta_deg, mu, touchdown=None, cg=4, drop=2.0, model="projected"):
+    """A 40×40×20 mm, 0.1 kg block ``drop`` mm above a floor tilted by theta about y, with
+    friction ``model`` (``Floor.friction_model``)."""
     th = np.deg2rad(theta_deg)
     rot = np.array([[np.cos(th), 0, -np.sin(th)], [0, 1, 0], [np.sin(th), 0, np.cos(th)]])
     n = rot @ [0.0, 0.0, 1.0]
     m = box_mesh((40.0, 40.0, 20.0), (2, 2, 2), origin=(-20.0, -20.0, 0.0))
     m = m.transformed(rotation=rot, translation=n * (5.0 + drop))
-    floor = fem.Floor(height=0.0, normal=tuple(n), distance=5.0, touchdown_slip_speed=touchdown)
+    floor = fem.Floor(height=0.0, normal=tuple(n), distance=5.0, touchdown_slip_speed=touchdown,
+                      friction_model=model)
     p = fem.Params.create(mass=0.1, friction=mu)
     b = fem.make_body(m, config=fem.SimConfig(floor=floor, cg_iters=cg), params=p,
                       contact_slots=16)
@@ -36,10 +38,15 @@ def rollout_fn():
     return jax.jit(fem.rollout, static_argnames=("batched", "remat", "save_every"))
 
 
+MODELS = ["projected", "lagged"]
+
+
+@pytest.mark.parametrize("model", MODELS)
 @pytest.mark.parametrize("theta", [20.0, 35.0])
-def test_block_on_incline_sticks_below_and_slides_above_friction_angle(theta, rollout_fn):
+def test_block_on_incline_sticks_below_and_slides_above_friction_angle(theta, model,
+                                                                       rollout_fn):
     mu = 0.5  # friction angle 26.6°
-    b, p, n, down = _block_on_incline(theta, mu)
+    b, p, n, down = _block_on_incline(theta, mu, model=model)
     _, traj = rollout_fn(b, p, fem.init_state(b), jnp.zeros((150, 0)))
     com = np.asarray(traj.x).mean(1)
     s = (com - com[0]) @ down
@@ -59,9 +66,11 @@ def test_block_on_incline_sticks_below_and_slides_above_friction_angle(theta, ro
         assert f @ n == pytest.approx(0.1 * G * np.cos(np.deg2rad(theta)), rel=0.02)
 
 
-def test_sliding_block_decelerates_at_mu_g_then_sticks(rollout_fn):
+@pytest.mark.parametrize("model", MODELS)
+def test_sliding_block_decelerates_at_mu_g_then_sticks(model, rollout_fn):
     mu = 0.5
-    b, p, n, _ = _block_on_incline(0.0, mu, touchdown=50.0, drop=0.0)  # sliding, no impact
+    b, p, n, _ = _block_on_incline(0.0, mu, touchdown=50.0, drop=0.0,
+                                   model=model)  # sliding, no impact
     s0 = fem.init_state(b)
     s0 = s0.replace(v=s0.v.at[:, 0].set(500.0))
     _, traj = rollout_fn(b, p, s0, jnp.zeros((40, 0)))
@@ -179,7 +188,30 @@ def test_pose_recovers_a_known_rigid_transform():
         fit_pose(rest, x[:10])
 
 
+def test_friction_patches():
+    """Each contact node belongs to exactly one patch: the robot's legs and the platform."""
+    body = tripod_scene("tripod_coarse").body
+    cp, mask = np.asarray(body.contact_patch), np.asarray(body.contact_mask)
+    assert cp.shape == (4, body.n_nodes)
+    np.testing.assert_array_equal(cp.sum(0), mask)
+    for i in range(3):
+        assert set(np.flatnonzero(cp[i])) <= set(body.node_set(f"leg{i}"))
+        assert set(body.node_set(f"leg{i}_tip")) <= set(np.flatnonzero(cp[i]))
+    m = box_mesh((10.0, 10.0, 10.0), (1, 1, 1))
+    assert np.asarray(fem.make_body(m).contact_patch).shape == (1, m.n_nodes)
+    assert np.asarray(fem.make_body(m, contact_patches="node").contact_patch).shape == (
+        0, m.n_nodes)
+    with pytest.raises(ValueError, match="contact_patches"):
+        fem.make_body(m, contact_patches="feet")
+    with pytest.raises(ValueError, match="no contact node"):
+        fem.make_body(m, contact_nodes=[0], contact_patches=[[1]])
+
+
 def test_bad_floor_config_is_rejected():
+    with pytest.raises(ValueError, match="friction_model"):
+        fem.Floor(friction_model="smooth")
+    with pytest.raises(ValueError, match="passes=2"):
+        fem.Floor(passes=1)
     with pytest.raises(ValueError, match="normal"):
         fem.Floor(normal=(0.0, 0.0, 0.0))
     with pytest.raises(ValueError, match="distance"):

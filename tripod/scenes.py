@@ -40,6 +40,15 @@ LEG_MASS = 2.0 * 3.4361e5 / 4.159e6
 #: Study scene: floor frame at z = −200, contact distance 5 mm (the robot rests 5 mm above it).
 STUDY_FLOOR = Floor(height=-200.0, normal=(0.0, 0.0, 1.0), distance=5.0)
 
+
+def study_floor(passes: int = 2) -> Floor:
+    """The study's floor with ``passes`` contact solves per step (1: the lagged friction
+    model, the only one a single solve supports; 2: the projected one, the default)."""
+    return dataclasses.replace(STUDY_FLOOR, passes=passes,
+                               friction_model="projected" if passes == 2 else "lagged")
+
+#: Friction patches of the robot: each leg sticks or slides as a whole, the platform too.
+LEG_PATCHES = ("leg0", "leg1", "leg2")
 #: Surface nodes this close to a leg's bottom (mm) form the ``feet`` set.
 FEET_HEIGHT = 15.0
 
@@ -139,6 +148,18 @@ def tip_rotation_angle(rest: np.ndarray, cur: np.ndarray) -> float:
     return float(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1)))
 
 
+def _patches(m: Mesh, spec):
+    """Friction patches present in the mesh (the study's mesh has no leg node sets: one
+    patch per foot found from geometry instead)."""
+    if isinstance(spec, str) or all(k in m.node_sets for k in spec):
+        return spec
+    feet = feet_nodes(m)
+    ang = np.arctan2(m.nodes[feet, 1], m.nodes[feet, 0])
+    leg = np.argmin(np.abs(np.angle(np.exp(1j * (ang[:, None] - np.deg2rad(
+        [0.0, 120.0, 240.0])[None, :])))), axis=1)
+    return [feet[leg == i] for i in range(3)]
+
+
 def feet_nodes(mesh: Mesh, height: float = FEET_HEIGHT) -> np.ndarray:
     """Surface nodes within ``height`` mm of the mesh's lowest point (the robot's feet)."""
     sn = surface_nodes(mesh.tets)
@@ -149,7 +170,8 @@ def feet_nodes(mesh: Mesh, height: float = FEET_HEIGHT) -> np.ndarray:
 def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = None,
                  params: Params | None = None, floor: Floor | None = STUDY_FLOOR,
                  anchor_radius: float = ANCHOR_RADIUS, settle_steps: int = SETTLE_STEPS,
-                 cable_max_outside: float = 5.0, dtype=None) -> Scene:
+                 cable_max_outside: float = 5.0, contact_patches=LEG_PATCHES,
+                 dtype=None) -> Scene:
     """The whole robot on the floor (see the module docstring).
 
     Args:
@@ -162,6 +184,8 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
       settle_steps: drop-and-settle steps for :attr:`Scene.settled`.
       cable_max_outside: tolerance (mm) for cable points outside the mesh (the study's
         faceted 50 mm mesh leaves cable points up to 13.5 mm outside; SOFA extrapolates them).
+      contact_patches: friction patches of the ``projected`` friction model (default: each leg
+        one patch, the platform another; see :func:`tripod.fem.make_body`).
     """
     m = mesh if isinstance(mesh, Mesh) else load_mesh(mesh)
     if "platform" not in m.node_sets:
@@ -174,6 +198,7 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
     params = params or Params.create(dtype=dtype)
     body = make_body(m, config=config, params=params, anchor_radius=anchor_radius,
                      contact_slots=CONTACT_SLOTS if floor is not None else 0,
+                     contact_patches=_patches(m, contact_patches),
                      cable_max_outside=cable_max_outside, dtype=dtype)
     return Scene(body=body, params=params, mesh=m, readout="platform", pose_set="platform",
                  settle_steps=settle_steps if floor is not None else 0)

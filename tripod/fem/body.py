@@ -52,6 +52,9 @@ class Body:
         cable_rest: (C,) rest lengths (mm).
       contact_mask: (N,) 1.0 for free nodes that can touch the floor (by default the surface
         nodes), 0.0 elsewhere.
+      contact_patch: (P, N) 1.0 where a contact node belongs to friction patch p (each contact
+        node in exactly one); (0, N) for per-node friction. Used by the ``projected`` friction
+        model (see :class:`tripod.fem.contact.Floor`).
       cable_local: (C, P, K) cable node indices into ``cable_dof_nodes`` (static, sorted node
         ids the cables touch); precond_cols: (3N, 3·n_cd) the columns of the dense
         preconditioner at those nodes' dofs (empty without a dense preconditioner).
@@ -79,6 +82,7 @@ class Body:
     cable_local: jnp.ndarray
     precond_cols: jnp.ndarray
     contact_mask: jnp.ndarray
+    contact_patch: jnp.ndarray
     config: SimConfig = struct.field(pytree_node=False)
     cable_names: tuple = struct.field(pytree_node=False, default=())
     node_sets: dict = struct.field(pytree_node=False, default_factory=dict)
@@ -162,7 +166,7 @@ def _resolve_fixed(mesh: Mesh, fixed) -> np.ndarray:
 def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] | None = None,
               config: SimConfig | None = None, params: Params | None = None,
               anchor_radius: float = 0.0, contact_nodes="surface", contact_slots: int = 0,
-              cable_max_outside: float = 5.0, dtype=None) -> Body:
+              contact_patches="body", cable_max_outside: float = 5.0, dtype=None) -> Body:
     """Build a :class:`Body` from a mesh.
 
     Args:
@@ -185,6 +189,11 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         still exact constraints but CG converges slowly on them, and with a few iterations the
         contact forces come out wrong: size F for the contacts you expect (the standing robot
         has 24). 0: no correction.
+      contact_patches: friction patches of the ``projected`` friction model (each patch sticks
+        or slides as a whole, on the cone of its summed normal force, like a foot):
+        ``"body"`` (default: one patch), ``"node"`` (every contact node on its own), or a list
+        of node sets in any form ``fixed`` takes (first match wins; contact nodes in none form
+        one more patch).
       dtype: float dtype (default: JAX's default, float64 with x64 enabled).
     """
     config = config or SimConfig()
@@ -217,6 +226,7 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
     else:
         contact[_resolve_fixed(mesh, contact_nodes)] = 1.0
     contact *= free3.min(axis=0)
+    patch = _contact_patches(mesh, contact, contact_patches)
     names = tuple(sorted(mesh.cables) if cables is None else cables)
     for c in names:
         if c not in mesh.cables:
@@ -286,11 +296,39 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         cable_nodes=jnp.asarray(packed["nodes"], jnp.int32), cable_w=arr(packed["weights"]),
         cable_seg=arr(packed["seg_mask"]), cable_rest=arr(packed["rest_length"]),
         cable_local=jnp.asarray(cable_local, jnp.int32), precond_cols=arr(precond_cols),
-        contact_mask=arr(contact), contact_slots=contact_slots,
+        contact_mask=arr(contact), contact_patch=arr(patch), contact_slots=contact_slots,
         has_fixed=bool((free3 < 1).any()),
         cable_dof_nodes=tuple(int(i) for i in cd),
         config=config, cable_names=names, node_sets=node_sets, dense_precond=use_dense,
         name=mesh.name)
+
+
+def _contact_patches(mesh: Mesh, contact: np.ndarray, spec) -> np.ndarray:
+    """(P, N) one-hot friction-patch membership of the contact nodes (see ``make_body``)."""
+    n = len(contact)
+    on = contact > 0
+    if isinstance(spec, str):
+        if spec == "body":
+            return on[None, :].astype(float)
+        if spec == "node":
+            return np.zeros((0, n))
+        raise ValueError(f"contact_patches must be 'body', 'node' or a list of node sets, "
+                         f"got {spec!r}")
+    owner = np.full(n, -1)
+    for p, s in enumerate(spec):
+        idx = _resolve_fixed(mesh, s)
+        take = idx[owner[idx] < 0]
+        owner[take] = p
+    n_named = len(spec)
+    owner[(owner < 0) & on] = n_named
+    n_patch = n_named + int(((owner == n_named) & on).any())
+    out = np.zeros((n_patch, n))
+    sel = on & (owner >= 0)
+    out[owner[sel], np.flatnonzero(sel)] = 1.0
+    empty = [i for i in range(n_named) if out[i].sum() == 0]
+    if empty:
+        raise ValueError(f"contact_patches {[spec[i] for i in empty]} contain no contact node")
+    return out
 
 
 def _gs_frame_np(e1, e2):

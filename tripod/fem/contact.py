@@ -11,24 +11,38 @@ constrained-dof filter of Baraff & Witkin (1998), generalised to a floor of any 
 * every candidate's normal velocity is prescribed so that it ends the step exactly on the
   contact surface, ``n·v⁺ = −gap / h`` (inelastic, no penetration at rest: the constraint is
   exact, there is no penalty stiffness);
-* a node touching down with a tangential speed above ``Floor.touchdown_slip_speed`` (if set)
-  starts sliding; a *sticking* candidate also has its tangential velocity prescribed to zero
-  (static friction is exact: stuck feet do not creep); a *sliding* one is free tangentially and
-  receives the kinetic friction force ``μ f_n`` opposing its slip velocity (normal force of the
-  previous step, so sliding on a plane with a steady normal load is exact);
+* friction (``Floor.friction_model = "projected"``, the default) is one projection of
+  Coulomb's law per step, in two solves: the first sticks every candidate (tangential velocity
+  prescribed to zero) and yields the holding impulses; the second keeps a *friction patch* (a
+  foot: by default the whole body, each leg for the robot) stuck if its summed holding impulse
+  lies inside μ times its normal load, else lets all its nodes slide with the kinetic force
+  μ fₙ along that impulse (the load is the previous step's normal force, the first solve's on
+  touch-down). Static friction is exact (stuck patches do not creep), a sliding patch cannot
+  be pushed backwards by its own friction, and the friction force is continuous in the state
+  across the cone (both modes give the same motion there). There is no stick/slide memory;
+* the ``"lagged"`` model (the only one possible with a single solve) decides per node from
+  the previous step: a node touching down with a tangential speed above
+  ``Floor.touchdown_slip_speed`` (if set) starts sliding; a *sticking* candidate has its
+  tangential velocity prescribed to zero; a *sliding* one is free tangentially and receives
+  the kinetic friction force ``μ f_n`` opposing its slip velocity (normal force of the
+  previous step); a sticking node whose tangential force exceeds the cone slides next step,
+  a sliding node whose slip reverses sticks next step. Walking with it is chaotic at rounding
+  level (``experiments/gait_chaos.py``): a 1e-4 mm perturbation changes the distance walked
+  in 10 s by ±67 mm, against ±10 mm with the projected model;
 * the constraint impulse is the CG residual on the constrained dofs, so the contact forces come
-  at no extra cost. After the step, a node whose normal force came out adhesive (≤ 0) is released;
-  a sticking node whose tangential force exceeds the cone ``μ f_n`` slides next step; a sliding
-  node whose slip reverses sticks next step.
+  at no extra cost. After the step, a node whose normal force came out adhesive (≤ 0) is
+  released.
 
 The preconditioner is made exact for contacts on a static set of "slot" nodes (the feet) by a
 Woodbury correction (see ``pipeline._SlotCorrection``): without it, 4 CG iterations left the
 contact forces so inexact that the standing robot chattered and diverged.
 
-The active set is therefore updated once per step from the previous step (a one-step lag, like
-SOFA's collision detection at the start of its step), which keeps the step one linear solve:
-cost per copy is a handful of elementwise operations over the surface nodes. The step is
-differentiable almost everywhere (the active set is piecewise constant in the state).
+The candidates come from the previous step (like SOFA's collision detection at the start of
+its step); with ``Floor.passes = 2`` (default) the second solve also adds the nodes the first
+drove below the surface and releases the adhesive ones. Cost per copy: two linear solves plus
+a handful of elementwise operations over the surface nodes and one sum per friction patch.
+The step is differentiable almost everywhere (the active set and the patch modes are
+piecewise constant in the state).
 
 Everything here works on the internal layout: node fields (3, N, B), node scalars (N, B).
 """
@@ -53,11 +67,11 @@ class Floor:
       normal: (3,) outward normal (normalised here); tilt it for an incline.
       distance: contact distance (mm): bodies rest this far above the plane (SOFA's
         ``contactDistance``, 5 in the study).
-      touchdown_slip_speed: a node touching down faster than this tangentially (mm/s) starts
-        sliding instead of sticking. None (default): touch-down always sticks for one step,
-        an inelastic tangential stop (right inside a wide friction cone such as the study's
-        μ = 5, and stable for the rocking feet of the robot; set e.g. 50 for a low-μ block
-        landing at speed, where sticking would take more than μ times the normal impulse).
+      touchdown_slip_speed: (``"lagged"`` friction only) a node touching down faster than
+        this tangentially (mm/s) starts sliding instead of sticking. None (default): touch-down
+        always sticks for one step, an inelastic tangential stop (right inside a wide friction
+        cone such as the study's μ = 5; set e.g. 50 for a low-μ block landing at speed, where
+        sticking would take more than μ times the normal impulse).
       depenetration_speed: a node found below the contact surface (it crossed it within one
         step, unpredicted) is pushed back out at most this fast (mm/s), over several steps if
         needed, instead of in one step: a 30 mm penetration of a flipping robot pushed out in
@@ -66,6 +80,19 @@ class Floor:
         solve in the same step adds the nodes the first one drove below the surface and
         releases the adhesive ones (twice the CG work; a foot slammed down within one step
         otherwise penetrates by up to its speed × h, and crushes elements when pushed out).
+      friction_model: ``"projected"`` (default, needs ``passes = 2``): every contact sticks
+        in the first solve; the second solve clips each friction patch's tangential impulse to
+        its cone (see ``make_body(contact_patches=...)``: a whole body, each node, or e.g. each
+        leg of the robot). A patch whose holding impulse exceeds μ times its normal load slides,
+        with friction μ fₙ along that impulse; the load is the previous step's normal force
+        (the first-solve normal impulse on touch-down). One projection of Coulomb's law per
+        step with no stick/slide state: the friction force is a continuous function of the
+        state (at the cone boundary both modes give the same motion), and sliding friction
+        never reverses a slip. Nodes first caught by the second solve land without friction
+        that step. ``"lagged"``: stick or slide per node is decided from the previous step's
+        force (on the cone: slide) and slip (reversed: stick); the only choice with
+        ``passes = 1``. Walking under ``"lagged"`` is chaotic at rounding level
+        (``experiments/gait_chaos.py``).
     """
 
     height: float = -200.0
@@ -74,6 +101,7 @@ class Floor:
     touchdown_slip_speed: float | None = None
     depenetration_speed: float = 200.0
     passes: int = 2
+    friction_model: str = "projected"
 
     def __post_init__(self):
         n = np.asarray(self.normal, dtype=float)
@@ -86,6 +114,12 @@ class Floor:
             raise ValueError(f"Floor.distance must be >= 0, got {self.distance}")
         if self.passes not in (1, 2):
             raise ValueError(f"Floor.passes must be 1 or 2, got {self.passes}")
+        if self.friction_model not in ("lagged", "projected"):
+            raise ValueError(f"Floor.friction_model must be 'lagged' or 'projected', got "
+                             f"{self.friction_model!r}")
+        if self.friction_model == "projected" and self.passes != 2:
+            raise ValueError("Floor.friction_model='projected' needs passes=2 (the second "
+                             "solve applies the cone)")
         if not self.depenetration_speed > 0:
             raise ValueError(f"Floor.depenetration_speed must be > 0, got "
                              f"{self.depenetration_speed}")
@@ -125,6 +159,7 @@ class ContactSet:
       delta0: (3, N, B) prescribed velocity change on the constrained components (0 elsewhere).
       friction: (3, N, B) kinetic friction force on sliding nodes (kg·mm/s²).
       fric_dir: (3, N, B) unit direction of that force (0 where none).
+      fn_prev: (N, B) normal contact force of the previous step (kg·mm/s²).
     """
 
     normal: tuple
@@ -134,6 +169,7 @@ class ContactSet:
     delta0: jnp.ndarray
     friction: jnp.ndarray
     fric_dir: jnp.ndarray
+    fn_prev: jnp.ndarray
 
     def keep(self, p, nodes=None):
         """Remove the constrained components of a node field p (3, N, B) or (3, N, M, B)
@@ -196,17 +232,22 @@ def candidates(floor: Floor, mask, x, v, force, mu, h) -> ContactSet:
     mu_b = mu[None, :]
     act = (mask[:, None] > 0) & (was | (gap + h * vn < 0.0))
     moving = vtn > _EPS_V
-    slide = act & ((was & (ftn >= mu_b * fn * (1.0 - 1e-3))) | (mu_b <= 0.0)
-                   | _touchdown_slip(floor, ~was, vtn))
+    if floor.friction_model == "projected":  # all stick first; the second solve clips
+        slide = jnp.zeros_like(act)
+    else:
+        slide = act & ((was & (ftn >= mu_b * fn * (1.0 - 1e-3))) | (mu_b <= 0.0)
+                       | _touchdown_slip(floor, ~was, vtn))
     fric_dir = jnp.where(moving, -vt / jnp.where(moving, vtn, 1.0), ft / ftn) * slide
     act_f, slide_f = act.astype(x.dtype), slide.astype(x.dtype)
     stick_f = act_f - slide_f
     delta0 = nvec(n, (_normal_target(floor, gap, h) - vn) * act_f) - vt * stick_f
     return ContactSet(normal=n, act=act_f, stick=stick_f, slide=slide_f, delta0=delta0,
-                      friction=fric_dir * (mu_b * jnp.maximum(fn, 0.0)), fric_dir=fric_dir)
+                      friction=fric_dir * (mu_b * jnp.maximum(fn, 0.0)), fric_dir=fric_dir,
+                      fn_prev=jnp.maximum(fn, 0.0))
 
 
-def refine(floor: Floor, cs: ContactSet, mask, x, v, v_pred, impulse, h) -> ContactSet:
+def refine(floor: Floor, cs: ContactSet, mask, x, v, v_pred, impulse, h,
+           mu=None, patch=None) -> ContactSet:
     """Second pass of a step, from the first pass's result: nodes the first pass left free
     that would end below the contact surface (``n·(x + h v_pred) < level``, e.g. a foot slammed
     down within the step) become sticking contacts landing on it, and constrained nodes whose
@@ -215,11 +256,15 @@ def refine(floor: Floor, cs: ContactSet, mask, x, v, v_pred, impulse, h) -> Cont
     Args:
       x, v: (3, N, B) state at the start of the step; v_pred: first-pass velocities;
       impulse: (3, N, B) first-pass constraint impulses.
+      mu: (B,) friction coefficient, patch: (P, N) friction patches (``projected`` model).
     """
     n = cs.normal
     gap, vn, vt, vtn = _kinematics(floor, x, v)
     hit = (mask[:, None] > 0) & (cs.act == 0) & (gap + h * ndot(n, v_pred) < 0.0)
-    keep = (cs.act > 0) & (ndot(n, impulse) > 0.0)
+    pn = ndot(n, impulse)
+    keep = (cs.act > 0) & (pn > 0.0)
+    if floor.friction_model == "projected":
+        return _project_cone(cs, hit, keep, gap, vn, impulse, pn, mu, patch, floor, h)
     hit_slide = _touchdown_slip(floor, hit, vtn)
     hit_f, keep_f = hit.astype(x.dtype), keep.astype(x.dtype)
     hs_f = hit_slide.astype(x.dtype)
@@ -231,6 +276,53 @@ def refine(floor: Floor, cs: ContactSet, mask, x, v, v_pred, impulse, h) -> Cont
     fric_dir = cs.fric_dir * cs.slide * keep_f + new_dir * hs_f
     return ContactSet(normal=n, act=act, stick=stick, slide=slide, delta0=delta0,
                       friction=cs.friction * cs.slide * keep_f, fric_dir=fric_dir)
+
+
+def _project_cone(cs: ContactSet, hit, keep, gap, vn, impulse, pn, mu, patch, floor: Floor, h):
+    """Second-pass set of the ``projected`` friction model.
+
+    Per friction patch (``patch`` (P, N); per node when P = 0): if the kept contacts' summed
+    first-solve tangential impulse lies inside μ times their summed normal impulse, they stay
+    stuck; otherwise they all slide, each with friction μ pₙ / h along the patch's holding
+    impulse (the patch's friction is the impulse clipped onto its cone). New hits land without
+    friction this step."""
+    n = cs.normal
+    dt = impulse.dtype
+    keep_f, hit_f = keep.astype(dt), hit.astype(dt)
+    pn_k = jnp.maximum(pn, 0.0) * keep_f
+    pt = (impulse - nvec(n, pn)) * cs.act
+    mu_b = mu[None, :]
+    # normal load the cone is measured against: last step's normal force where there was
+    # one (steady sliding is then exact: stopping the contacts in the first solve distorts
+    # its normal impulses), this step's first-solve normal impulse on touch-down
+    prev = cs.fn_prev * cs.act
+    if patch is not None and patch.shape[0] > 0:  # sum over each patch, spread back
+        # a patch's load is its signed normal impulse (nodes released for pulling hand their
+        # share to the others), shared among the kept nodes in proportion to pₙ⁺
+        pt_p = jnp.einsum("pn,cnb->cpb", patch, pt)
+        prev_p = patch @ prev
+        load_p = jnp.where(prev_p > 0, prev_p, jnp.maximum(patch @ (pn * cs.act), 0.0) / h)
+        pos_p = patch @ pn_k
+        ptn_p = jnp.sqrt(ndot(pt_p, pt_p) + 1e-30)
+        broke_p = (ptn_p / h > mu_b * load_p).astype(dt)  # (P, B)
+        broke_f = keep_f * (patch.T @ broke_p)
+        share = load_p / jnp.where(pos_p > 0, pos_p, 1.0)  # (P, B)
+        cap = mu_b * pn_k * (patch.T @ share)
+        dir_ = jnp.einsum("pn,cpb->cnb", patch, pt_p / ptn_p)
+    else:
+        load = jnp.where(prev > 0, prev, pn_k / h)
+        ptn = jnp.sqrt(ndot(pt, pt) + 1e-30)
+        broke_f = keep_f * (ptn / h > mu_b * load).astype(dt)
+        cap = mu_b * load * keep_f
+        dir_ = pt / ptn
+    stick = keep_f - broke_f
+    slide = broke_f + hit_f
+    act = keep_f + hit_f
+    fric_dir = dir_ * broke_f
+    delta0 = nvec(n, (_normal_target(floor, gap, h) - vn) * act)
+    delta0 = delta0 + cs.delta0 * stick[None] - nvec(n, ndot(n, cs.delta0)) * stick
+    return ContactSet(normal=n, act=act, stick=stick, slide=slide, delta0=delta0,
+                      friction=fric_dir * cap, fric_dir=fric_dir, fn_prev=cs.fn_prev)
 
 
 def new_forces(cs: ContactSet, impulse, v_new, mu, h):

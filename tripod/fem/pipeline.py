@@ -487,7 +487,7 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
             # cables beyond the actuator's force limit into force-controlled ones; re-solve
             if contact_pass:
                 cs = con.refine(cfg.floor, cs, body.contact_mask, x, v, v + delta,
-                                cs.constrained(r), h)
+                                cs.constrained(r), h, pb["friction"], body.contact_patch)
                 ops = ops.with_contact(cs)
                 delta_c = cs.delta0 * body.free[:, :, None]
             rhs2 = rhs0 + (h * cs.friction if cs is not None else 0.0)
