@@ -12,6 +12,9 @@ from the committed gaits and scored over the full 1,000 steps the check uses::
 
     python experiments/gait_search.py --direction 0 90 180 270 --steps 1000 --warm \
         --out-dir experiments/gaits
+
+``--robust R`` scores every candidate by the worst of R copies with friction spread ±2.5 %
+(walking is sensitive to small changes; the committed gaits came from ``--robust 2``).
 """
 
 from __future__ import annotations
@@ -52,9 +55,12 @@ def to_vector(gp: GaitParams) -> np.ndarray:
                      gp.place_steps, gp.push_steps, order], float)
 
 
-def search_many(directions, pop=24, generations=6, steps=1000, seed=0, warm=False, passes=2):
-    """CEM for several directions in one batch (``pop`` robots per direction per generation).
-    Returns, per direction, (best score, best GaitParams, history)."""
+def search_many(directions, pop=24, generations=6, steps=1000, seed=0, warm=False, passes=2,
+                robust=1, spread=0.05):
+    """CEM for several directions in one batch (``pop`` candidates per direction per
+    generation). With ``robust`` = R > 1 every candidate runs on R copies whose friction μ
+    spans ±``spread``/2 around the study's, and scores its worst copy. Returns, per
+    direction, (best score, best GaitParams, history)."""
     sc = tripod_scene(floor=study_floor(passes), dtype=jnp.float32)
     body, s0 = sc.body, sc.settled
     p0 = np.asarray(sc.pose(s0.x).position)
@@ -63,8 +69,12 @@ def search_many(directions, pop=24, generations=6, steps=1000, seed=0, warm=Fals
     rng = np.random.default_rng(seed)
     mean = np.stack([to_vector(tuned_gait(d)) if warm else (lo + hi) / 2 for d in directions])
     std = np.tile((hi - lo) / (6 if warm else 3), (nd, 1))
-    sb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (nd * pop,) + x.shape), s0)
-    run = jax.jit(lambda s, u: fem.rollout(body, sc.params, s, u, batched=True,
+    nr = max(int(robust), 1)
+    scale = np.ones(1) if nr == 1 else 1.0 + spread * (np.linspace(0, 1, nr) - 0.5)
+    params = sc.params.replace(friction=jnp.asarray(
+        np.tile(scale, nd * pop) * float(sc.params.friction), jnp.float32))
+    sb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (nd * pop * nr,) + x.shape), s0)
+    run = jax.jit(lambda s, u: fem.rollout(body, params, s, u, batched=True,
                                            save_every=10))
     best = [(-np.inf, None) for _ in directions]
     history = [[] for _ in directions]
@@ -77,17 +87,18 @@ def search_many(directions, pop=24, generations=6, steps=1000, seed=0, warm=Fals
         gps = [[to_params(d, zi) for zi in z[j]] for j, d in enumerate(directions)]
         u = np.stack([gait_commands(body.cable_names, steps, gp) for row in gps for gp in row],
                      1)
+        u = np.repeat(u, nr, axis=1)  # candidate-major: the R copies of a candidate together
         _, traj = run(sb, jnp.asarray(u, jnp.float32))
         pose = sc.pose(traj.x)
-        pos = (np.asarray(pose.position)[:, :, :2] - p0[:2]).reshape(-1, nd, pop, 2)
+        pos = (np.asarray(pose.position)[:, :, :2] - p0[:2]).reshape(-1, nd, pop, nr, 2)
         tilt = np.degrees(np.abs(np.asarray(pose.rpy)[:, :, :2])).max(axis=(0, 2)).reshape(
-            nd, pop)
+            nd, pop, nr)
         for j, d in enumerate(directions):
             r = np.deg2rad(d)
             fwd, side = np.array([np.cos(r), np.sin(r)]), np.array([-np.sin(r), np.cos(r)])
             score = pos[-1, j] @ fwd - 0.5 * np.abs(pos[-1, j] @ side) - 1000.0 * (
                 tilt[j] > 35.0)
-            score = np.where(np.isfinite(score), score, -1e9)
+            score = np.where(np.isfinite(score), score, -1e9).min(axis=-1)  # worst copy
             elite = z[j][np.argsort(score)[-max(2, pop // 5):]]
             mean[j] = elite.mean(0)
             std[j] = np.maximum(elite.std(0), 0.05 * (hi - lo))
@@ -111,6 +122,8 @@ def main(argv=None):
     p.add_argument("--out-dir", default=None, help="write dirNNN.json per direction here")
     p.add_argument("--passes", type=int, default=2,
                    help="contact solves per step (Floor); 1 = the lagged friction model")
+    p.add_argument("--robust", type=int, default=1,
+                   help="score each candidate's worst of R copies with μ spread ±2.5 %%")
     p.add_argument("--pop", type=int, default=40)
     p.add_argument("--generations", type=int, default=5)
     p.add_argument("--steps", type=int, default=400)
@@ -119,13 +132,13 @@ def main(argv=None):
     a = p.parse_args(argv)
     if len(a.direction) > 1 or a.out_dir or a.warm:
         res = search_many(a.direction, a.pop, a.generations, a.steps, a.seed, a.warm,
-                          a.passes)
+                          a.passes, a.robust)
         out_dir = Path(a.out_dir or "runs")
         out_dir.mkdir(parents=True, exist_ok=True)
         for d, (score, gp, hist) in zip(a.direction, res, strict=True):
             f = out_dir / f"dir{int(round(d)) % 360:03d}.json"
             f.write_text(json.dumps({"direction_deg": d, "score": score, "steps": a.steps,
-                                     "passes": a.passes,
+                                     "passes": a.passes, "robust": a.robust,
                                      "params": dataclasses.asdict(gp), "history": hist},
                                     indent=1))
             print(f"dir {d}: best {score:.1f}: {gp} → {f}")

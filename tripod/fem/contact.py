@@ -262,9 +262,9 @@ def refine(floor: Floor, cs: ContactSet, mask, x, v, v_pred, impulse, h,
     gap, vn, vt, vtn = _kinematics(floor, x, v)
     hit = (mask[:, None] > 0) & (cs.act == 0) & (gap + h * ndot(n, v_pred) < 0.0)
     pn = ndot(n, impulse)
-    keep = (cs.act > 0) & (pn > 0.0)
     if floor.friction_model == "projected":
-        return _project_cone(cs, hit, keep, gap, vn, impulse, pn, mu, patch, floor, h)
+        return _project_cone(cs, hit, pn, gap, vn, impulse, mu, patch, floor, h)
+    keep = (cs.act > 0) & (pn > 0.0)
     hit_slide = _touchdown_slip(floor, hit, vtn)
     hit_f, keep_f = hit.astype(x.dtype), keep.astype(x.dtype)
     hs_f = hit_slide.astype(x.dtype)
@@ -275,46 +275,48 @@ def refine(floor: Floor, cs: ContactSet, mask, x, v, v_pred, impulse, h,
     new_dir = jnp.where(vtn > _EPS_V, -vt / vtn, 0.0)
     fric_dir = cs.fric_dir * cs.slide * keep_f + new_dir * hs_f
     return ContactSet(normal=n, act=act, stick=stick, slide=slide, delta0=delta0,
-                      friction=cs.friction * cs.slide * keep_f, fric_dir=fric_dir)
+                      friction=cs.friction * cs.slide * keep_f, fric_dir=fric_dir,
+                      fn_prev=cs.fn_prev)
 
 
-def _project_cone(cs: ContactSet, hit, keep, gap, vn, impulse, pn, mu, patch, floor: Floor, h):
+def _project_cone(cs: ContactSet, hit, pn, gap, vn, impulse, mu, patch, floor: Floor, h):
     """Second-pass set of the ``projected`` friction model.
 
-    Per friction patch (``patch`` (P, N); per node when P = 0): if the kept contacts' summed
-    first-solve tangential impulse lies inside μ times their summed normal impulse, they stay
-    stuck; otherwise they all slide, each with friction μ pₙ / h along the patch's holding
-    impulse (the patch's friction is the impulse clipped onto its cone). New hits land without
-    friction this step."""
+    Per friction patch (``patch`` (P, N); per node when P = 0): if the first solve's summed
+    tangential (holding) impulse of the patch's contacts lies inside μ times the patch's normal
+    load, they stay stuck, and those whose normal impulse came out adhesive are released;
+    otherwise the patch slides: all its contacts stay (the first solve's stop distorts their
+    normal impulses; any that pull are released after the step) and each receives friction
+    μ fₙ along the patch's holding impulse, the patch's impulse clipped onto its cone. The
+    load is the previous step's normal force (steady sliding is then exact), or the first
+    solve's normal impulse on touch-down; it is shared among the nodes like the previous
+    step's (or that) normal force. New hits land without friction this step."""
     n = cs.normal
     dt = impulse.dtype
-    keep_f, hit_f = keep.astype(dt), hit.astype(dt)
-    pn_k = jnp.maximum(pn, 0.0) * keep_f
-    pt = (impulse - nvec(n, pn)) * cs.act
+    act0, hit_f = cs.act, hit.astype(dt)
     mu_b = mu[None, :]
-    # normal load the cone is measured against: last step's normal force where there was
-    # one (steady sliding is then exact: stopping the contacts in the first solve distorts
-    # its normal impulses), this step's first-solve normal impulse on touch-down
-    prev = cs.fn_prev * cs.act
+    pt = (impulse - nvec(n, pn)) * act0
+    prev = cs.fn_prev * act0
+    pos = jnp.maximum(pn, 0.0) * act0 / h  # first-solve normal force (kg·mm/s²)
     if patch is not None and patch.shape[0] > 0:  # sum over each patch, spread back
-        # a patch's load is its signed normal impulse (nodes released for pulling hand their
-        # share to the others), shared among the kept nodes in proportion to pₙ⁺
         pt_p = jnp.einsum("pn,cnb->cpb", patch, pt)
         prev_p = patch @ prev
-        load_p = jnp.where(prev_p > 0, prev_p, jnp.maximum(patch @ (pn * cs.act), 0.0) / h)
-        pos_p = patch @ pn_k
+        had = prev_p > 0  # (P, B)
+        load_p = jnp.where(had, prev_p, jnp.maximum(patch @ (pn * act0), 0.0) / h)
         ptn_p = jnp.sqrt(ndot(pt_p, pt_p) + 1e-30)
-        broke_p = (ptn_p / h > mu_b * load_p).astype(dt)  # (P, B)
-        broke_f = keep_f * (patch.T @ broke_p)
-        share = load_p / jnp.where(pos_p > 0, pos_p, 1.0)  # (P, B)
-        cap = mu_b * pn_k * (patch.T @ share)
+        broke = patch.T @ (ptn_p / h > mu_b * load_p).astype(dt)  # (N, B)
+        weight = jnp.where(patch.T @ had.astype(dt) > 0, prev, pos)
+        weight_p = patch @ weight
+        cap = mu_b * weight * (patch.T @ (load_p / jnp.where(weight_p > 0, weight_p, 1.0)))
         dir_ = jnp.einsum("pn,cpb->cnb", patch, pt_p / ptn_p)
     else:
-        load = jnp.where(prev > 0, prev, pn_k / h)
+        load = jnp.where(prev > 0, prev, pos)
         ptn = jnp.sqrt(ndot(pt, pt) + 1e-30)
-        broke_f = keep_f * (ptn / h > mu_b * load).astype(dt)
-        cap = mu_b * load * keep_f
+        broke = (ptn / h > mu_b * load).astype(dt)
+        cap = mu_b * load
         dir_ = pt / ptn
+    keep_f = act0 * jnp.maximum(broke, (pn > 0.0).astype(dt))
+    broke_f = keep_f * broke
     stick = keep_f - broke_f
     slide = broke_f + hit_f
     act = keep_f + hit_f
