@@ -153,7 +153,7 @@ def test_contact_jit_vmap_and_gradient(rollout_fn):
     assert np.isfinite(float(g))
     assert float(g) == pytest.approx(float(fd), rel=1e-5)
     rigid = -0.5 * G * np.cos(np.deg2rad(35.0)) * 0.5**2
-    assert float(g) == pytest.approx(rigid, rel=0.15)
+    assert float(g) == pytest.approx(rigid, rel=0.05)
 
 
 def test_tripod_gradient_through_50_steps_with_contact(tripod32):

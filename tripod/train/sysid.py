@@ -95,10 +95,10 @@ class Experiment:
       truth: parameters the data was generated with (synthetic data only; never used by the
         fit, kept for reports).
       touchdown_slip_speed: the tripod floor's ``Floor.touchdown_slip_speed`` (mm/s) for this
-        experiment. A sliding robot needs it: with the scene default (None: every touch-down
-        sticks) feet nodes that lift and land again re-stick, and a tripod on a 25° tilt at
-        μ = 0.1 slid 8 mm in 1 s instead of 1,600; with 20 mm/s it slides at
-        g (sin θ − μ cos θ) to 0.1 %.
+        experiment; it only affects the ``"lagged"`` friction model. (With that model and
+        None, feet nodes that lift and land again re-stick, and a tripod on a 25° tilt at
+        μ = 0.1 slid 8 mm in 1 s instead of 1,600; with 20 mm/s it slid at
+        g (sin θ − μ cos θ) to 0.1 %. The default projected model needs no such setting.)
       initial_velocity: (3,) velocity (mm/s) given to every node at the start (a push), with
         the contact state cleared so the feet start sliding; None: start from rest. A slide
         that starts from rest breaks loose at a step that jumps with μ (the loss is then
