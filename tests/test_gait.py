@@ -48,3 +48,38 @@ def test_tuned_gaits_walk_100_mm_in_four_directions():
         assert along >= 100.0, (d, along, side)
         assert abs(side) < along, (d, along, side)
         assert tilt[j] < 40.0, (d, tilt[j])
+
+
+def test_gait_controller_picks_the_gait_toward_the_goal_and_holds_it_for_a_cycle():
+    from tripod.gait import GaitController, cycle_length
+
+    ctl = GaitController(CABLES)
+    assert ctl.table.shape == (4, max(ctl.lengths), 9)
+    assert list(ctl.lengths) == [cycle_length(g) for g in ctl.gaits]
+    # headings are the nominal directions turned by the measured drift (within 30°)
+    np.testing.assert_allclose(np.cos(ctl.headings - np.deg2rad([0, 90, 180, 270])), 1.0,
+                               atol=1 - np.cos(np.deg2rad(30)))
+
+    def obs(goal, yaw=0.0, pos=(0.0, 0.0)):
+        o = np.zeros((1, 8), np.float32)
+        o[0, :2], o[0, 5], o[0, 6:8] = pos, yaw, goal
+        return o
+
+    assert int(ctl.choose(obs((80.0, 0.0)))[0]) == 0
+    assert int(ctl.choose(obs((0.0, 80.0)))[0]) == 1
+    assert int(ctl.choose(obs((-80.0, 5.0)))[0]) == 2
+    assert int(ctl.choose(obs((0.0, -80.0)))[0]) == 3
+    assert int(ctl.choose(obs((0.0, 80.0), yaw=np.pi / 2))[0]) == 0  # robot frame
+    assert int(ctl.choose(obs((10.0, 10.0), pos=(10.0, 90.0)))[0]) == 3  # relative to robot
+    # a cycle toward +y plays to its end even when the goal moves behind the robot
+    s = ctl.init(1)
+    a, s = ctl.apply(s, obs((0.0, 80.0)))
+    assert a.shape == (1, 9) and float(a.min()) >= -1.0 and float(a.max()) <= 1.0
+    n1 = int(ctl.lengths[1])
+    for _ in range(n1 - 1):
+        a, s = ctl.apply(s, obs((0.0, -80.0)))
+        assert int(s["gait"][0]) == 1
+    assert int(s["phase"][0]) == 0
+    a, s = ctl.apply(s, obs((0.0, -80.0)))
+    assert int(s["gait"][0]) == 3
+    np.testing.assert_allclose((np.asarray(a[0]) + 1) * 12.5, ctl.table[3, 0], atol=1e-5)

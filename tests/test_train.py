@@ -111,3 +111,16 @@ def test_eval_cli_runs_on_the_shipped_policy(tmp_path):
     assert res["path"]["max_deviation_mm"] >= res["path"]["mean_deviation_mm"] >= 0
     with pytest.raises(SystemExit, match="no run or checkpoint"):
         ev.main([str(tmp_path / "none"), "--no-progress"])
+
+
+def test_eval_cli_runs_the_gait_controller(tmp_path):
+    """The scripted steering baseline goes through the same protocol and files; it moves the
+    robot toward its goals (closest distance below the start distance)."""
+    res = ev.main(["--controller", "gait", "--goals", "2", "--max-steps", "150", "--no-path",
+                   "--out", str(tmp_path), "--no-progress"])
+    assert res["controller"] == "gait" and len(res["gaits"]) == 4
+    for e in res["goals"]["episodes"]:
+        assert e["closest_mm"] < np.hypot(*e["goal"]) - 10.0
+    assert (tmp_path / "goals_map.png").exists() and (tmp_path / "eval.json").exists()
+    with pytest.raises(ValueError, match="action_mode"):
+        ev.evaluate_controller(tmp_path, env_overrides={"action_mode": "delta"})

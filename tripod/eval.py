@@ -10,11 +10,14 @@ mean and max deviation from the path and steps taken; ``path.json`` + ``path.png
 TripodLeg runs report the mean final tip distance over targets.
 
 Without an argument it evaluates the policy shipped in ``policies/tripod_walk``.
+``--controller gait`` evaluates the scripted steering baseline (:class:`tripod.gait.
+GaitController`: the tuned gaits, re-aimed at the goal every gait cycle) the same way.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -33,9 +36,14 @@ def _rollout_batch(env, policy, states, max_steps: int, chunk: int = 50, progres
     from tqdm.auto import tqdm
 
     key = jax.random.PRNGKey(0)
+    stateful = hasattr(policy, "init")  # a controller: init(batch), apply(state, obs)
 
-    def one(s, _):
-        a, _ = policy(s.obs, key)
+    def one(carry, _):
+        s, c = carry
+        if stateful:
+            a, c = policy.apply(c, s.obs)
+        else:
+            a, _ = policy(s.obs, key)
         ns = jax.vmap(env.step)(s, a)
         # done envs stay frozen (the protocol stops an episode at its end)
         ns = jax.tree_util.tree_map(
@@ -43,14 +51,15 @@ def _rollout_batch(env, policy, states, max_steps: int, chunk: int = 50, progres
                 jnp.reshape(s.done, s.done.shape + (1,) * (new.ndim - 1)) > 0, old, new),
             ns, s)
         pos = _position(env, ns)
-        return ns, (ns.metrics, ns.done, pos)
+        return (ns, c), (ns.metrics, ns.done, pos)
 
     run = jax.jit(lambda s: jax.lax.scan(one, s, None, length=chunk))
     outs = []
     bar = tqdm(total=max_steps, desc=desc, disable=not progress, leave=False)
     s = states
+    c = policy.init(states.obs.shape[0]) if stateful else ()
     for _ in range(-(-max_steps // chunk)):
-        s, o = run(s)
+        (s, c), o = run((s, c))
         outs.append(jax.tree_util.tree_map(np.asarray, o))
         bar.update(chunk)
         if bool(np.all(np.asarray(s.done) > 0)):
@@ -236,10 +245,48 @@ def evaluate_run(run_or_ckpt: str | Path = SHIPPED, out: str | Path | None = Non
     return res
 
 
+def evaluate_controller(out: str | Path, n_goals: int = 50, seed: int = 0,
+                        max_steps: int = 1000, path_steps: int = 2000, radius: float = 100.0,
+                        spacing: float = 20.0, waypoints=None, progress: bool = True,
+                        path: bool = True, gait_dir=None, env_overrides: dict | None = None
+                        ) -> dict:
+    """The same protocol (``eval.json`` + PNGs in ``out``) for the scripted steering baseline
+    :class:`tripod.gait.GaitController` on TripodWalk's defaults (``env_overrides`` apply)."""
+    from tripod import envs
+    from tripod.gait import GaitController
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    over = dict(env_overrides or {})
+    cfg = envs.make_config("TripodWalk", over)
+    if cfg.action_mode != "absolute" or cfg.control_steps != 1:
+        raise ValueError("the gait controller needs action_mode='absolute' and control_steps=1")
+    env = envs.make("TripodWalk", over)
+    ctl = GaitController(env.scene.body.cable_names, gait_dir=gait_dir,
+                         max_shortening=env.config.max_shortening)
+    res = dict(env="TripodWalk", controller="gait", gaits=[dataclasses.asdict(g)
+                                                           for g in ctl.gaits],
+               headings_deg=np.rad2deg(ctl.headings).round(1).tolist(),
+               device=str(jax.devices()[0].device_kind))
+    res["goals"] = evaluate_goals(env, ctl, n_goals, seed, max_steps, progress)
+    plot_goals(out / "goals_map.png", res["goals"], tuple(np.asarray(env._xy0)))
+    if path:
+        over.update(radius=radius, spacing=spacing,
+                    waypoints=() if waypoints is None else
+                    tuple(map(tuple, np.asarray(waypoints, float).tolist())))
+        track = envs.make("TripodTrack", over)
+        res["path"] = evaluate_path(track, ctl, path_steps, progress)
+        plot_path(out / "path.png", res["path"], tuple(np.asarray(env._xy0)))
+    (out / "eval.json").write_text(json.dumps(res, indent=1))
+    return res
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m tripod.eval", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run", nargs="?", default=str(SHIPPED), help="run folder or checkpoint")
+    p.add_argument("--controller", choices=["gait"], default=None,
+                   help="evaluate the scripted steering baseline instead of a policy")
     p.add_argument("--out", default=None, help="output folder (default: runs/eval-<time>)")
     p.add_argument("--goals", type=int, default=50)
     p.add_argument("--seed", type=int, default=0)
@@ -254,8 +301,14 @@ def main(argv=None):
     out = a.out or f"runs/eval-{time.strftime('%Y%m%d-%H%M%S')}"
     try:
         wp = load_waypoints(a.waypoints) if a.waypoints else None
-        res = evaluate_run(a.run, out, a.goals, a.seed, a.max_steps, a.path_steps, a.radius,
-                           a.spacing, wp, progress=not a.no_progress, path=not a.no_path)
+        if a.controller:
+            res = evaluate_controller(out, a.goals, a.seed, a.max_steps, a.path_steps,
+                                      a.radius, a.spacing, wp, progress=not a.no_progress,
+                                      path=not a.no_path)
+        else:
+            res = evaluate_run(a.run, out, a.goals, a.seed, a.max_steps, a.path_steps,
+                               a.radius, a.spacing, wp, progress=not a.no_progress,
+                               path=not a.no_path)
     except (FileNotFoundError, ValueError) as err:
         raise SystemExit(f"error: {err}") from None
     if "goals" in res:

@@ -123,3 +123,69 @@ def tuned_gait(direction_deg: float, gait_dir=None) -> GaitParams:
         return GaitParams(direction_deg=direction_deg)
     kw = json.loads(path.read_text())["params"]
     return GaitParams(**{**kw, "direction_deg": direction_deg})
+
+
+def cycle_length(gp: GaitParams) -> int:
+    """Steps of one gait cycle (three lift–place phases, then the push)."""
+    return 3 * (int(gp.lift_steps) + int(gp.place_steps)) + int(gp.push_steps)
+
+
+def measured_headings(directions, gait_dir=None) -> np.ndarray:
+    """Heading (rad, robot frame) each tuned gait actually walks: its direction turned by the
+    sideways drift of the committed check (``check-robust.json``: nominal along / side), or
+    the nominal direction where no check is stored."""
+    path = Path(gait_dir or GAIT_DIR) / "check-robust.json"
+    found = {}
+    if path.exists():
+        for r in json.loads(path.read_text())["results"]:
+            found[int(round(r["direction_deg"])) % 360] = np.arctan2(r["side_mm"], r["along_mm"])
+    return np.array([np.deg2rad(d) + found.get(int(round(d)) % 360, 0.0) for d in directions])
+
+
+class GaitController:
+    """Closed-loop steering with the tuned open-loop gaits: a scripted goal-reaching baseline.
+
+    At the start of every gait cycle it picks, among the tuned gaits for ``directions``, the one
+    whose measured heading (:func:`measured_headings`, turned by the robot's current yaw) points
+    closest to the goal, and plays that cycle to its end (every cycle starts and ends with all
+    cables released, so switching is smooth). Works on TripodWalk / TripodTrack observations
+    (position x, y at 0:2, yaw at 5, goal at 6:8) and returns their actions (absolute mode,
+    [−1, 1] → 0..``max_shortening`` mm). Pure JAX: ``init(batch)`` gives the controller state,
+    ``apply(state, obs)`` (obs (B, ≥ 8)) → ``(action (B, C), state)``.
+    """
+
+    def __init__(self, cable_names, directions=(0.0, 90.0, 180.0, 270.0), gait_dir=None,
+                 max_shortening: float = 25.0):
+        gps = [tuned_gait(d, gait_dir) for d in directions]
+        lengths = np.array([cycle_length(g) for g in gps])
+        table = np.zeros((len(gps), lengths.max(), len(cable_names)), np.float32)
+        for i, g in enumerate(gps):
+            table[i, :lengths[i]] = gait_commands(cable_names, int(lengths[i]), g)
+        self.directions = tuple(float(d) for d in directions)
+        self.gaits = gps
+        self.max_shortening = float(max_shortening)
+        self.lengths = lengths.astype(np.int32)
+        self.table = table
+        self.headings = measured_headings(directions, gait_dir).astype(np.float32)
+
+    def init(self, batch: int) -> dict:
+        z = np.zeros(batch, np.int32)
+        return {"gait": z, "phase": z}
+
+    def choose(self, obs):
+        """Index (B,) of the gait heading closest to the goal bearing in the robot frame."""
+        import jax.numpy as jnp
+
+        d = obs[..., 6:8] - obs[..., 0:2]
+        rel = jnp.arctan2(d[..., 1], d[..., 0]) - obs[..., 5]
+        return jnp.argmax(jnp.cos(rel[..., None] - jnp.asarray(self.headings)), axis=-1)
+
+    def apply(self, state: dict, obs):
+        import jax.numpy as jnp
+
+        phase = state["phase"]
+        gait = jnp.where(phase == 0, self.choose(obs), state["gait"]).astype(jnp.int32)
+        u = jnp.asarray(self.table)[gait, phase]
+        nxt = (phase + 1) % jnp.asarray(self.lengths)[gait]
+        action = u / (0.5 * self.max_shortening) - 1.0
+        return action, {"gait": gait, "phase": nxt.astype(jnp.int32)}
