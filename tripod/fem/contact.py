@@ -250,8 +250,10 @@ def refine(floor: Floor, cs: ContactSet, mask, x, v, v_pred, impulse, h,
            mu=None, patch=None) -> ContactSet:
     """Second pass of a step, from the first pass's result: nodes the first pass left free
     that would end below the contact surface (``n·(x + h v_pred) < level``, e.g. a foot slammed
-    down within the step) become sticking contacts landing on it, and constrained nodes whose
-    normal impulse came out adhesive (< 0) are released. Friction modes are kept.
+    down within the step) become contacts landing on it. ``"lagged"`` friction: the new ones
+    stick, constrained nodes whose normal impulse came out adhesive (< 0) are released, and
+    friction modes are kept. ``"projected"``: the friction cone is applied per patch, see
+    :func:`_project_cone`.
 
     Args:
       x, v: (3, N, B) state at the start of the step; v_pred: first-pass velocities;
