@@ -1,5 +1,7 @@
 """Floor contact with Coulomb friction, the tripod scene and its pose read-out."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -197,6 +199,15 @@ def test_friction_patches():
     for i in range(3):
         assert set(np.flatnonzero(cp[i])) <= set(body.node_set(f"leg{i}"))
         assert set(body.node_set(f"leg{i}_tip")) <= set(np.flatnonzero(cp[i]))
+    # a mesh without leg node sets (like the study's): one patch per foot, found by angle
+    from tripod.scenes import LEG_PATCHES, _patches, feet_nodes
+    full = fem.load_mesh("tripod_coarse")
+    bare = dataclasses.replace(full, node_sets={"platform": full.node_set("platform")})
+    feet = _patches(bare.with_node_sets(feet=feet_nodes(bare)), LEG_PATCHES)
+    assert sorted(len(f) for f in feet) == [8, 8, 8]
+    owner = sorted(next(i for i in range(3) if set(f) <= set(full.node_set(f"leg{i}")))
+                   for f in feet)
+    assert owner == [0, 1, 2]
     m = box_mesh((10.0, 10.0, 10.0), (1, 1, 1))
     assert np.asarray(fem.make_body(m).contact_patch).shape == (1, m.n_nodes)
     assert np.asarray(fem.make_body(m, contact_patches="node").contact_patch).shape == (

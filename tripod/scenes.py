@@ -47,6 +47,7 @@ def study_floor(passes: int = 2) -> Floor:
     return dataclasses.replace(STUDY_FLOOR, passes=passes,
                                friction_model="projected" if passes == 2 else "lagged")
 
+
 #: Friction patches of the robot: each leg sticks or slides as a whole, the platform too.
 LEG_PATCHES = ("leg0", "leg1", "leg2")
 #: Surface nodes this close to a leg's bottom (mm) form the ``feet`` set.
@@ -149,15 +150,19 @@ def tip_rotation_angle(rest: np.ndarray, cur: np.ndarray) -> float:
 
 
 def _patches(m: Mesh, spec):
-    """Friction patches present in the mesh (the study's mesh has no leg node sets: one
-    patch per foot found from geometry instead)."""
+    """Friction patches present in the mesh. The study's mesh has no leg node sets: its
+    patches are then the three feet, the ``feet`` nodes split at the three widest angular
+    gaps around the robot's vertical axis."""
     if isinstance(spec, str) or all(k in m.node_sets for k in spec):
         return spec
     feet = feet_nodes(m)
-    ang = np.arctan2(m.nodes[feet, 1], m.nodes[feet, 0])
-    leg = np.argmin(np.abs(np.angle(np.exp(1j * (ang[:, None] - np.deg2rad(
-        [0.0, 120.0, 240.0])[None, :])))), axis=1)
-    return [feet[leg == i] for i in range(3)]
+    c = m.nodes[feet, :2] - m.nodes[feet, :2].mean(0)
+    order = np.argsort(np.arctan2(c[:, 1], c[:, 0]))
+    ang = np.arctan2(c[order, 1], c[order, 0])
+    gaps = np.diff(np.concatenate([ang, ang[:1] + 2 * np.pi]))
+    cuts = np.sort(np.argsort(gaps)[-3:]) + 1  # each cut starts a new foot (circularly)
+    groups = np.split(np.roll(order, -cuts[0]), cuts[1:] - cuts[0])
+    return [np.sort(feet[g]) for g in groups]
 
 
 def feet_nodes(mesh: Mesh, height: float = FEET_HEIGHT) -> np.ndarray:
