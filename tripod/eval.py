@@ -230,19 +230,30 @@ def evaluate_run(run_or_ckpt: str | Path = SHIPPED, out: str | Path | None = Non
     if name == "TripodLeg":
         res.update(evaluate_leg(env, policy, progress=progress))
     else:
-        res["goals"] = evaluate_goals(env, policy, n_goals, seed, max_steps, progress)
-        plot_goals(out / "goals_map.png", res["goals"], tuple(np.asarray(env._xy0)))
-        if path:
-            over = {k: v for k, v in rc["env_config"].items()
-                    if k in {f for f in env_cfg.__dataclass_fields__}}
-            over.update(radius=radius, spacing=spacing,
-                        waypoints=() if waypoints is None else
-                        tuple(map(tuple, np.asarray(waypoints, float).tolist())))
-            track = envs.make("TripodTrack", over)
-            res["path"] = evaluate_path(track, policy, path_steps, progress)
-            plot_path(out / "path.png", res["path"], tuple(np.asarray(env._xy0)))
+        over = {k: v for k, v in rc["env_config"].items()
+                if k in {f for f in env_cfg.__dataclass_fields__}}
+        _walk_protocol(res, env, policy, over, out, n_goals, seed, max_steps,
+                       path_steps if path else 0, radius, spacing, waypoints, progress)
     (out / "eval.json").write_text(json.dumps(res, indent=1))
     return res
+
+
+def _walk_protocol(res: dict, env, policy, over: dict, out: Path, n_goals, seed, max_steps,
+                   path_steps, radius, spacing, waypoints, progress) -> None:
+    """The 50-goal protocol on ``env`` and (``path_steps`` > 0) the path on a TripodTrack
+    with the same config ``over``, for a policy or a controller; results into ``res``,
+    maps into ``out``."""
+    from tripod import envs
+
+    res["goals"] = evaluate_goals(env, policy, n_goals, seed, max_steps, progress)
+    plot_goals(out / "goals_map.png", res["goals"], tuple(np.asarray(env._xy0)))
+    if path_steps:
+        track = envs.make("TripodTrack", {
+            **over, "radius": radius, "spacing": spacing,
+            "waypoints": () if waypoints is None else
+            tuple(map(tuple, np.asarray(waypoints, float).tolist()))})
+        res["path"] = evaluate_path(track, policy, path_steps, progress)
+        plot_path(out / "path.png", res["path"], tuple(np.asarray(env._xy0)))
 
 
 def evaluate_controller(out: str | Path, n_goals: int = 50, seed: int = 0,
@@ -268,15 +279,8 @@ def evaluate_controller(out: str | Path, n_goals: int = 50, seed: int = 0,
                                                            for g in ctl.gaits],
                headings_deg=np.rad2deg(ctl.headings).round(1).tolist(),
                device=str(jax.devices()[0].device_kind))
-    res["goals"] = evaluate_goals(env, ctl, n_goals, seed, max_steps, progress)
-    plot_goals(out / "goals_map.png", res["goals"], tuple(np.asarray(env._xy0)))
-    if path:
-        over.update(radius=radius, spacing=spacing,
-                    waypoints=() if waypoints is None else
-                    tuple(map(tuple, np.asarray(waypoints, float).tolist())))
-        track = envs.make("TripodTrack", over)
-        res["path"] = evaluate_path(track, ctl, path_steps, progress)
-        plot_path(out / "path.png", res["path"], tuple(np.asarray(env._xy0)))
+    _walk_protocol(res, env, ctl, over, out, n_goals, seed, max_steps,
+                   path_steps if path else 0, radius, spacing, waypoints, progress)
     (out / "eval.json").write_text(json.dumps(res, indent=1))
     return res
 
