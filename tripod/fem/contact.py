@@ -27,8 +27,9 @@ constrained-dof filter of Baraff & Witkin (1998), generalised to a floor of any 
   the kinetic friction force ``μ f_n`` opposing its slip velocity (normal force of the
   previous step); a sticking node whose tangential force exceeds the cone slides next step,
   a sliding node whose slip reverses sticks next step. Walking with it is chaotic at rounding
-  level (``experiments/gait_chaos.py``): a 1e-4 mm perturbation changes the distance walked
-  in 10 s by ±67 mm, against ±10 mm with the projected model;
+  level (``experiments/gait_chaos.py``): 1e-4 mm perturbations spread the distance the 0°
+  gait walks in 10 s over −200…+31 mm (std 68 mm), against 189…276 mm (std 24 mm) with the
+  projected model;
 * the constraint impulse is the CG residual on the constrained dofs, so the contact forces come
   at no extra cost. After the step, a node whose normal force came out adhesive (≤ 0) is
   released.
