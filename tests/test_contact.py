@@ -245,3 +245,59 @@ def test_study_robot_mesh_runs_through_the_scene_builder(reference_dir, rollout_
     assert float(pose.position[2]) == pytest.approx(1.85, abs=3.0)  # stands like ours
     assert np.abs(np.degrees(np.asarray(pose.rpy[:2]))).max() < 1.0
     assert float(sc.body.config.floor.gap(s.x).min()) > -0.5
+
+
+def test_contact_slot_correction_is_exact_at_large_batches():
+    """The Woodbury slot correction on (3, N, M, B) columns at B = 512 against float64 numpy.
+    A broadcast multiply-and-sum here was miscompiled by XLA CPU (jaxlib 0.10.2, jax-ml/jax
+    #39103) for B >= ~400: copies stopped being independent. Must fail if that comes back."""
+    from tripod.fem.pipeline import _SlotCorrection
+
+    rng = np.random.default_rng(0)
+    n, f, m, b = 40, 32, 9, 512
+    sc = object.__new__(_SlotCorrection)
+    sc.idx = jnp.asarray(np.stack([rng.permutation(n)[:f] for _ in range(b)], 1), jnp.int32)
+    sc.w_inv = jnp.asarray(rng.normal(size=(b, 3 * f, 3 * f)), jnp.float32)
+    sc.proj = jnp.asarray(rng.normal(size=(3, 3, f, b)), jnp.float32)
+    sc.rs = jnp.asarray(rng.normal(size=(3, 3, f, b)), jnp.float32)
+    sc.p0 = jnp.asarray(rng.normal(size=(3 * n, 3 * n)) / n, jnp.float32)
+    R = jnp.asarray(rng.normal(size=(3, 3, n, b)), jnp.float32)
+    a = jnp.asarray(rng.normal(size=(3, n, m, b)), jnp.float32)
+    out = np.asarray(jax.jit(sc.correction)(a, R))
+
+    A, P, Rs, W, Rn = (np.asarray(t, np.float64) for t in (a, sc.proj, sc.rs, sc.w_inv, R))
+    idx = np.asarray(sc.idx)
+    ref = np.zeros_like(A)
+    for k in range(b):  # one copy at a time, plain numpy
+        g = A[..., k][:, idx[:, k]]  # (3, F, M)
+        ca = np.einsum("abf,bfm->afm", P[..., k], g).reshape(3 * f, m)
+        y = (W[k] @ ca).reshape(3, f, m)
+        q = np.einsum("baf,bfm->afm", Rs[..., k], np.einsum("abf,bfm->afm", P[..., k], y))
+        field = np.zeros((3, n, m))
+        np.add.at(field, (slice(None), idx[:, k]), q)
+        z = (np.asarray(sc.p0, np.float64) @ field.reshape(3 * n, m)).reshape(3, n, m)
+        ref[..., k] = np.einsum("abn,bnm->anm", Rn[..., k], z)
+    np.testing.assert_allclose(out, ref, atol=2e-3 * np.abs(ref).max())
+
+
+def test_robot_copies_are_independent_of_the_batch_size(tripod32):
+    """vmap == loop at scale: 8 copies alone and the same 8 tiled into a batch of 512 take the
+    same step on the floor (contacts, friction, cables). Before the fix above, B = 512 moved
+    nodes by 27 mm and inverted elements within two steps."""
+    sc = tripod32
+    rng = np.random.default_rng(1)
+    # small commands: no actuator saturates (commands of a few mm hit the 100 N limit at once,
+    # and that second solve amplifies round-off to ~0.1 mm between batch sizes, see README)
+    u8 = jnp.asarray(rng.uniform(0.0, 0.5, (8, sc.body.n_cables)), jnp.float32)
+    step = jax.jit(lambda s, u: fem.step_batch(sc.body, sc.params, s, u))
+
+    def run(b):
+        s = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), sc.settled)
+        for _ in range(2):
+            s = step(s, jnp.tile(u8, (b // 8, 1)))
+        return np.asarray(s.x)
+
+    x8, x512 = run(8), run(512)
+    np.testing.assert_array_equal(x512[8:16], x512[:8])  # tiled copies stay identical
+    assert np.abs(x512[:8] - x8).max() < 1e-3  # mm; float32 round-off only
+    assert float(jnp.min(fem.min_volume_ratio(sc.body, jnp.asarray(x512)))) > 0.5

@@ -236,7 +236,8 @@ class _SlotCorrection:
         w = (w + diag).reshape(3 * f, 3 * f, -1)
         chol = jax.scipy.linalg.cho_factor(jnp.moveaxis(w, -1, 0), lower=True)
         eye = jnp.broadcast_to(jnp.eye(3 * f, dtype=dt), (w.shape[-1], 3 * f, 3 * f))
-        self.w_inv = jnp.moveaxis(jax.scipy.linalg.cho_solve(chol, eye), 0, -1)  # (3F, 3F, B)
+        # batch-leading (B, 3F, 3F): applied as one batched matmul (see ``correction``)
+        self.w_inv = jax.scipy.linalg.cho_solve(chol, eye)
 
     def correction(self, a, R):
         """``P Cᵀ (C P Cᵀ)⁻¹ C a`` for a = P r' (3, N, B) or (3, N, M, B)."""
@@ -244,7 +245,11 @@ class _SlotCorrection:
             return jax.vmap(lambda col: self.correction(col, R), in_axes=2, out_axes=2)(a)
         f = self.idx.shape[0]
         ca = el.matvec(self.proj, jnp.take_along_axis(a, self.idx[None], 1))  # (3, F, B)
-        y = jnp.sum(self.w_inv * ca.reshape(3 * f, -1)[None], axis=1).reshape(ca.shape)
+        # A batched matmul, not a broadcast multiply-and-sum: under vmap (the 4-D case) XLA CPU
+        # in jaxlib 0.10.2 miscompiles that sum for batches of a few hundred copies and more
+        # (jax-ml/jax#39103; copies stopped being independent at B >= 400). It is also 3x
+        # faster (tests/test_batch_consistency.py).
+        y = jnp.einsum("bkl,lb->kb", self.w_inv, ca.reshape(3 * f, -1)).reshape(ca.shape)
         q = el.tmatvec(self.rs, el.matvec(self.proj, y))  # Rᵀ Π y at the slot nodes
         bidx = jnp.arange(a.shape[-1])[None, :]
         field = jnp.zeros_like(a).at[:, self.idx, bidx].add(q)
