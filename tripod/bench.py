@@ -154,13 +154,18 @@ def main(argv=None) -> None:
         rows.append(r)
         tqdm.write(f"{mesh:14s} {r['n_tets']:6d} {tangent:8s} {copies:6d} "
                    f"{r['env_steps_per_s']:12.0f} {r['element_iterations_per_s'] / 1e6:11.2f} "
-                   f"{r['us_per_copy_step']:12.1f} {r['compile_plus_first_run_s']:9.1f}")
+                   f"{r['us_per_copy_step']:12.1f} {r['compile_plus_first_run_s']:9.1f}"
+                   + ("" if r["finite"] else "  NON-FINITE STATE"))
     out = Path(a.out) if a.out else Path("runs/bench") / (
         f"bench-{machine['platform']}-{machine['device'].replace(' ', '_')}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"machine": machine, "date": time.strftime("%Y-%m-%d %H:%M"),
                                "args": vars(a), "results": rows}, indent=1))
     print(f"wrote {out}")
+    bad = [f"{r['mesh']}/{r['tangent']}/{r['copies']}" for r in rows if not r["finite"]]
+    if bad:  # a throughput of a diverged run is no number: say so, and fail
+        raise SystemExit(f"error: the state went non-finite in {', '.join(bad)} "
+                         f"(results written, marked finite=false)")
 
 
 if __name__ == "__main__":

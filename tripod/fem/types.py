@@ -145,6 +145,8 @@ class SimConfig:
       max_cable_tension: actuator force limit (kg·mm/s² = mN) or None (SOFA: unbounded). A
         cable whose solved tension (pull or push) exceeds it is held at the limit instead of
         reaching its length (a second solve in the same step), like a servo at stall torque.
+        One re-solve: a cable below the limit in the first solve can end above it in the
+        second (seen under random 25 mm jumps), and that re-solve is sensitive to round-off.
       rigid_balance: after each linear solve, remove the net force and torque of the CG
         residual by a rigid velocity correction (momentum balance despite the fixed
         iteration count; see ``pipeline._rigid_balance``). Bodies with fixed nodes skip it.
