@@ -1,7 +1,10 @@
-"""Walk the tuned gait in the four directions for 1,000 steps (10 s) at once; print and save
-distance along the direction, sideways drift, max |roll|/|pitch| (JSON)::
+"""Walk the tuned gaits (default: the four searched directions) for 1,000 steps (10 s) at
+once; print and save distance along the direction, sideways drift, max |roll|/|pitch| (JSON)::
 
     python experiments/gait_check.py --out experiments/gaits/check.json
+    # the 8 directions the three-fold symmetry adds, merged into the committed check:
+    python experiments/gait_check.py --robust 8 --directions 30 60 120 150 210 240 300 330 \
+        --merge --out experiments/gaits/check-robust.json
 """
 
 from __future__ import annotations
@@ -72,6 +75,9 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--directions", type=float, nargs="+", default=[0.0, 90.0, 180.0, 270.0])
+    p.add_argument("--merge", action="store_true",
+                   help="keep the other directions already in --out (same steps and robust)")
     p.add_argument("--out", default="runs/gait_check.json")
     p.add_argument("--robust", type=int, default=1,
                    help="also run R copies per gait with friction spread ±5 %%")
@@ -80,7 +86,8 @@ def main(argv=None):
                    help="contact solves per step (Floor); 1 = the lagged friction model")
     a = p.parse_args(argv)
     t0 = time.perf_counter()
-    res = walk(steps=a.steps, robust=a.robust, gait_dir=a.gait_dir, passes=a.passes)
+    res = walk(tuple(a.directions), steps=a.steps, robust=a.robust, gait_dir=a.gait_dir,
+               passes=a.passes)
     for r in res:
         print(f"{r['direction_deg']:5.0f}°: along {r['along_mm']:7.1f} mm, side "
               f"{r['side_mm']:7.1f} mm, max tilt {r['max_tilt_deg']:5.1f}°")
@@ -92,8 +99,19 @@ def main(argv=None):
                   f"fell {q['fell']}")
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"steps": a.steps, "robust": a.robust, "passes": a.passes,
-                               "wall_s": time.perf_counter() - t0, "results": res}, indent=1))
+    doc = {"steps": a.steps, "robust": a.robust, "passes": a.passes,
+           "wall_s": time.perf_counter() - t0, "results": res}
+    if a.merge and out.exists():
+        old = json.loads(out.read_text())
+        for k in ("steps", "robust", "passes"):
+            if old.get(k) != doc[k]:
+                raise SystemExit(f"--merge: {out} has {k}={old.get(k)}, this run {doc[k]}")
+        new = {round(r["direction_deg"]) % 360 for r in res}
+        doc["results"] = sorted([r for r in old["results"]
+                                 if round(r["direction_deg"]) % 360 not in new] + res,
+                                key=lambda r: r["direction_deg"])
+        doc["wall_s"] = {"previous": old["wall_s"], "this": doc["wall_s"]}
+    out.write_text(json.dumps(doc, indent=1))
 
 
 if __name__ == "__main__":

@@ -1,5 +1,7 @@
 """The scripted gait: command shapes and ranges, and the robot walking with it."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -53,7 +55,7 @@ def test_tuned_gaits_walk_100_mm_in_four_directions():
 def test_gait_controller_picks_the_gait_toward_the_goal_and_holds_it_for_a_cycle():
     from tripod.gait import GaitController, cycle_length
 
-    ctl = GaitController(CABLES)
+    ctl = GaitController(CABLES, directions=(0.0, 90.0, 180.0, 270.0), speed_weighted=False)
     assert ctl.table.shape == (4, max(ctl.lengths), 9)
     assert list(ctl.lengths) == [cycle_length(g) for g in ctl.gaits]
     # headings are the nominal directions turned by the measured drift (within 30°)
@@ -83,3 +85,30 @@ def test_gait_controller_picks_the_gait_toward_the_goal_and_holds_it_for_a_cycle
     a, s = ctl.apply(s, obs((0.0, -80.0)))
     assert int(s["gait"][0]) == 3
     np.testing.assert_allclose((np.asarray(a[0]) + 1) * 12.5, ctl.table[3, 0], atol=1e-5)
+
+
+def test_gaits_turned_by_120_degrees_are_the_same_gait_on_the_next_leg():
+    """Three-fold symmetry: the gait for d + 120° is the gait for d with every cable's role
+    handed to the cable 120° further round (leg i, angle a → leg i + 1, angle a + 120°)."""
+    from tripod.gait import DIRECTIONS_12, GaitController, tuned_gait
+
+    turn = [CABLES.index(f"leg{(i + 1) % 3}_c{(a + 120) % 360:03d}")
+            for i in range(3) for a in (90, 210, 330)]
+    for d in (0.0, 90.0, 180.0, 270.0):
+        base = tuned_gait(d)
+        for k in (1, 2):
+            gp = tuned_gait(d + 120.0 * k)
+            assert dataclasses.replace(gp, direction_deg=d, leg_offset=0) == base
+            u0 = gait_commands(CABLES, 200, base)
+            uk = gait_commands(CABLES, 200, gp)
+            for _ in range(k):
+                u0 = u0[:, np.argsort(turn)]  # column j of u0 moves to column turn[j]
+            np.testing.assert_allclose(uk, u0, atol=1e-9)
+    ctl = GaitController(CABLES)
+    assert ctl.directions == DIRECTIONS_12 and ctl.table.shape[0] == 12
+    assert (ctl.speeds > 100.0).all()  # mm per 1,000 steps, from the committed check
+    # every one of the 12 walks within 30° of its direction in the committed 1,000-step check
+    # (the turned copies drift differently: the walk is chaotic and the mesh not exactly
+    # symmetric, so their headings are measured, not assumed)
+    h = np.asarray(ctl.headings)
+    assert (np.cos(h - np.deg2rad(DIRECTIONS_12)) > np.cos(np.deg2rad(30.0))).all()

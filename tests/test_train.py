@@ -85,6 +85,11 @@ def test_checkpoint_save_load_gives_identical_actions(tmp_path):
 
 
 def test_bad_training_config_is_rejected(tmp_path):
+    name, ecfg, pcfg = ppo.resolve("residual")
+    assert name == "TripodWalk" and ecfg.action_mode == "residual"
+    assert pcfg.num_timesteps == 400_000
+    with pytest.raises(ValueError, match="control_steps"):
+        ppo.resolve("residual", env_overrides={"control_steps": 2})
     with pytest.raises(ValueError, match="unknown preset"):
         ppo.resolve("huge")
     with pytest.raises(ValueError, match="unknown env"):
@@ -118,7 +123,7 @@ def test_eval_cli_runs_the_gait_controller(tmp_path):
     robot toward its goals (closest distance below the start distance)."""
     res = ev.main(["--controller", "gait", "--goals", "2", "--max-steps", "150", "--no-path",
                    "--out", str(tmp_path), "--no-progress"])
-    assert res["controller"] == "gait" and len(res["gaits"]) == 4
+    assert res["controller"] == "gait" and len(res["gaits"]) == 12
     for e in res["goals"]["episodes"]:
         assert e["closest_mm"] < np.hypot(*e["goal"]) - 10.0
     assert (tmp_path / "goals_map.png").exists() and (tmp_path / "eval.json").exists()

@@ -259,12 +259,13 @@ def _walk_protocol(res: dict, env, policy, over: dict, out: Path, n_goals, seed,
 def evaluate_controller(out: str | Path, n_goals: int = 50, seed: int = 0,
                         max_steps: int = 1000, path_steps: int = 2000, radius: float = 100.0,
                         spacing: float = 20.0, waypoints=None, progress: bool = True,
-                        path: bool = True, gait_dir=None, env_overrides: dict | None = None
-                        ) -> dict:
+                        path: bool = True, gait_dir=None, env_overrides: dict | None = None,
+                        directions=None) -> dict:
     """The same protocol (``eval.json`` + PNGs in ``out``) for the scripted steering baseline
-    :class:`tripod.gait.GaitController` on TripodWalk's defaults (``env_overrides`` apply)."""
+    :class:`tripod.gait.GaitController` on TripodWalk's defaults (``env_overrides`` apply),
+    with its gaits for ``directions`` (deg; default its 12)."""
     from tripod import envs
-    from tripod.gait import GaitController
+    from tripod.gait import DIRECTIONS_12, GaitController
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -273,11 +274,13 @@ def evaluate_controller(out: str | Path, n_goals: int = 50, seed: int = 0,
     if cfg.action_mode != "absolute" or cfg.control_steps != 1:
         raise ValueError("the gait controller needs action_mode='absolute' and control_steps=1")
     env = envs.make("TripodWalk", over)
-    ctl = GaitController(env.scene.body.cable_names, gait_dir=gait_dir,
-                         max_shortening=env.config.max_shortening)
+    ctl = GaitController(env.scene.body.cable_names, directions or DIRECTIONS_12,
+                         gait_dir=gait_dir, max_shortening=env.config.max_shortening)
     res = dict(env="TripodWalk", controller="gait", gaits=[dataclasses.asdict(g)
                                                            for g in ctl.gaits],
+               directions_deg=list(ctl.directions),
                headings_deg=np.rad2deg(ctl.headings).round(1).tolist(),
+               speeds_mm_per_1000_steps=np.round(ctl.speeds, 1).tolist(),
                device=str(jax.devices()[0].device_kind))
     _walk_protocol(res, env, ctl, over, out, n_goals, seed, max_steps,
                    path_steps if path else 0, radius, spacing, waypoints, progress)
@@ -291,6 +294,8 @@ def main(argv=None):
     p.add_argument("run", nargs="?", default=str(SHIPPED), help="run folder or checkpoint")
     p.add_argument("--controller", choices=["gait"], default=None,
                    help="evaluate the scripted steering baseline instead of a policy")
+    p.add_argument("--directions", type=float, nargs="+", default=None,
+                   help="gait directions (deg) of --controller gait (default: 0, 30, .., 330)")
     p.add_argument("--out", default=None, help="output folder (default: runs/eval-<time>)")
     p.add_argument("--goals", type=int, default=50)
     p.add_argument("--seed", type=int, default=0)
@@ -308,7 +313,7 @@ def main(argv=None):
         if a.controller:
             res = evaluate_controller(out, a.goals, a.seed, a.max_steps, a.path_steps,
                                       a.radius, a.spacing, wp, progress=not a.no_progress,
-                                      path=not a.no_path)
+                                      path=not a.no_path, directions=a.directions)
         else:
             res = evaluate_run(a.run, out, a.goals, a.seed, a.max_steps, a.path_steps,
                                a.radius, a.spacing, wp, progress=not a.no_progress,

@@ -41,7 +41,8 @@ class GaitParams:
       bend_offset_deg: extra rotation of the bending direction (deg).
       lift_steps, place_steps, push_steps: durations (steps of 0.01 s).
       leg_order: ``"lead"`` (the leg nearest the direction first), ``"trail"`` or
-        ``"fixed"`` (legs 0, 1, 2).
+        ``"fixed"`` (legs 0, 1, 2, each index plus ``leg_offset``).
+      leg_offset: turns the ``"fixed"`` order by this many legs (a gait turned by 120°).
       max_command: actuator range (mm).
     """
 
@@ -54,6 +55,7 @@ class GaitParams:
     push_steps: int = 20
     leg_order: str = "lead"
     max_command: float = 25.0
+    leg_offset: int = 0
 
     def __post_init__(self):
         for k in ("amplitude", "lift"):
@@ -80,13 +82,15 @@ def cable_layout(cable_names) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(legs), np.asarray(angles)
 
 
-def leg_sequence(direction_deg: float, order: str) -> list[int]:
+def leg_sequence(direction_deg: float, order: str, offset: int = 0) -> list[int]:
     """Order in which the legs swing."""
     if order == "fixed":
-        return [0, 1, 2]
-    d = np.deg2rad(direction_deg)
-    rel = np.angle(np.exp(1j * (np.deg2rad(LEG_ANGLES_DEG) - d)))
-    k = int(np.argmin(np.abs(rel)))
+        return [(i + offset) % 3 for i in range(3)]
+    # the leading leg is the one within (−60°, +60°] of the direction: a half-open window, so
+    # a tie (direction midway between two legs, e.g. 180°: leg 2) breaks the same way after a
+    # 120° turn of the robot (the three-fold symmetry of :func:`tuned_gait`)
+    window = np.mod(np.asarray(LEG_ANGLES_DEG) - direction_deg + 60.0 - 1e-6, 360.0)
+    k = int(np.argmin(window))
     seq = [k, (k + 1) % 3, (k + 2) % 3]
     return seq if order == "lead" else seq[1:] + seq[:1]
 
@@ -100,7 +104,7 @@ def gait_commands(cable_names, steps: int, gp: GaitParams | None = None) -> np.n
     out: list[np.ndarray] = []
     cur = np.zeros(len(legs))
     while len(out) < steps:
-        for i in leg_sequence(gp.direction_deg, gp.leg_order):
+        for i in leg_sequence(gp.direction_deg, gp.leg_order, gp.leg_offset):
             own = legs == i
             lifted = cur.copy()
             lifted[own] = np.clip(gp.lift + bend[own], 0.0, gp.max_command)
@@ -115,14 +119,33 @@ def gait_commands(cable_names, steps: int, gp: GaitParams | None = None) -> np.n
     return np.clip(np.asarray(out[:steps]), 0.0, gp.max_command)
 
 
+def _searched(direction_deg: float, gait_dir=None) -> tuple[Path | None, float]:
+    """The searched gait file for a direction, or for the direction 120° or 240° before it
+    (the robot's three-fold symmetry, see :func:`tuned_gait`), and the rotation (deg) that
+    maps the searched direction onto the asked one."""
+    d = int(round(direction_deg)) % 360
+    for turn in (0, 120, 240):
+        path = Path(gait_dir or GAIT_DIR) / f"dir{(d - turn) % 360:03d}.json"
+        if path.exists():
+            return path, float(turn)
+    return None, 0.0
+
+
 def tuned_gait(direction_deg: float, gait_dir=None) -> GaitParams:
     """The committed searched parameters for a direction (``experiments/gaits/dirNNN.json``,
-    or ``gait_dir``), or the defaults pointed that way if none was searched."""
-    path = Path(gait_dir or GAIT_DIR) / f"dir{int(round(direction_deg)) % 360:03d}.json"
-    if not path.exists():
+    or ``gait_dir``), or the defaults pointed that way if none was searched.
+
+    The robot is three-fold symmetric (legs and cables repeat every 120°), and every gait
+    parameter is relative to the travel direction (the leading leg is the one nearest it, the
+    bend turns with it), so a gait searched for direction d, pointed at d + 120° or d + 240°,
+    is the same gait on the next leg: where d + 120° or d + 240° was not searched itself, the
+    parameters searched for d are used (4 searched directions give 12, 30° apart)."""
+    path, turn = _searched(direction_deg, gait_dir)
+    if path is None:
         return GaitParams(direction_deg=direction_deg)
     kw = json.loads(path.read_text())["params"]
-    return GaitParams(**{**kw, "direction_deg": direction_deg})
+    return GaitParams(**{**kw, "direction_deg": direction_deg,
+                         "leg_offset": (kw.get("leg_offset", 0) + int(turn) // 120) % 3})
 
 
 def cycle_length(gp: GaitParams) -> int:
@@ -130,32 +153,61 @@ def cycle_length(gp: GaitParams) -> int:
     return 3 * (int(gp.lift_steps) + int(gp.place_steps)) + int(gp.push_steps)
 
 
+def _checks(gait_dir=None) -> dict:
+    """Stored gait checks (``check-robust.json``) by direction (deg, int)."""
+    path = Path(gait_dir or GAIT_DIR) / "check-robust.json"
+    if not path.exists():
+        return {}
+    return {int(round(r["direction_deg"])) % 360: r
+            for r in json.loads(path.read_text())["results"]}
+
+
 def measured_headings(directions, gait_dir=None) -> np.ndarray:
     """Heading (rad, robot frame) each tuned gait actually walks: its direction turned by the
     sideways drift of the committed check (``check-robust.json``: nominal along / side), or
     the nominal direction where no check is stored."""
-    path = Path(gait_dir or GAIT_DIR) / "check-robust.json"
-    found = {}
-    if path.exists():
-        for r in json.loads(path.read_text())["results"]:
-            found[int(round(r["direction_deg"])) % 360] = np.arctan2(r["side_mm"], r["along_mm"])
-    return np.array([np.deg2rad(d) + found.get(int(round(d)) % 360, 0.0) for d in directions])
+    found = _checks(gait_dir)
+    out = []
+    for d in directions:
+        r = found.get(int(round(d)) % 360)
+        out.append(np.deg2rad(d) + (np.arctan2(r["side_mm"], r["along_mm"]) if r else 0.0))
+    return np.array(out)
+
+
+def measured_speeds(directions, gait_dir=None) -> np.ndarray:
+    """Mean distance (mm per 1,000 steps) each tuned gait walks along its direction in the
+    committed check (over its μ-spread copies), or NaN where none is stored."""
+    found = _checks(gait_dir)
+    out = []
+    for d in directions:
+        r = found.get(int(round(d)) % 360)
+        out.append(np.nan if r is None else
+                   r.get("robust", {}).get("along_mm", {}).get("mean", r["along_mm"]))
+    return np.array(out, float)
+
+
+#: The controller's default gait directions: the 4 searched ones and their 120° / 240° turns.
+DIRECTIONS_12 = tuple(float(d) for d in range(0, 360, 30))
 
 
 class GaitController:
     """Closed-loop steering with the tuned open-loop gaits: a scripted goal-reaching baseline.
 
-    At the start of every gait cycle it picks, among the tuned gaits for ``directions``, the one
-    whose measured heading (:func:`measured_headings`, turned by the robot's current yaw) points
-    closest to the goal, and plays that cycle to its end (every cycle starts and ends with all
-    cables released, so switching is smooth). Works on TripodWalk / TripodTrack observations
-    (position x, y at 0:2, yaw at 5, goal at 6:8) and returns their actions (absolute mode,
-    [−1, 1] → 0..``max_shortening`` mm). Pure JAX: ``init(batch)`` gives the controller state,
-    ``apply(state, obs)`` (obs (B, ≥ 8)) → ``(action (B, C), state)``.
+    At the start of every gait cycle it picks, among the tuned gaits for ``directions``
+    (default :data:`DIRECTIONS_12`: the 4 searched ones and their 120°/240° turns), the one
+    that makes the most progress toward the goal: the largest ``speed · cos(bearing −
+    heading)``, with each gait's measured heading (:func:`measured_headings`, turned by the
+    robot's current yaw) and measured speed (:func:`measured_speeds`; ``speed_weighted=False``
+    or no stored check: equal speeds, i.e. the closest heading). It plays that cycle to its
+    end (every cycle starts and ends with all cables released, so switching is smooth).
+    Works on TripodWalk / TripodTrack observations (position x, y at 0:2, yaw at 5, goal at
+    6:8) and returns their actions (absolute mode, [−1, 1] → 0..``max_shortening`` mm). Pure
+    JAX: ``init(batch)`` gives the controller state, ``apply(state, obs)`` (obs (B, ≥ 8)) →
+    ``(action (B, C), state)``.
     """
 
-    def __init__(self, cable_names, directions=(0.0, 90.0, 180.0, 270.0), gait_dir=None,
-                 max_shortening: float = 25.0):
+    def __init__(self, cable_names, directions=DIRECTIONS_12, gait_dir=None,
+                 max_shortening: float = 25.0, speed_weighted: bool = True):
         gps = [tuned_gait(d, gait_dir) for d in directions]
         lengths = np.array([cycle_length(g) for g in gps])
         table = np.zeros((len(gps), lengths.max(), len(cable_names)), np.float32)
@@ -167,18 +219,24 @@ class GaitController:
         self.lengths = lengths.astype(np.int32)
         self.table = table
         self.headings = measured_headings(directions, gait_dir).astype(np.float32)
+        speeds = measured_speeds(directions, gait_dir)
+        if not speed_weighted or not np.isfinite(speeds).all():
+            speeds = np.ones(len(gps))
+        self.speeds = speeds.astype(np.float32)
 
     def init(self, batch: int) -> dict:
         z = np.zeros(batch, np.int32)
         return {"gait": z, "phase": z}
 
     def choose(self, obs):
-        """Index (B,) of the gait heading closest to the goal bearing in the robot frame."""
+        """Index (B,) of the gait with the largest speed · cos(goal bearing − heading), the
+        bearing in the robot frame."""
         import jax.numpy as jnp
 
         d = obs[..., 6:8] - obs[..., 0:2]
         rel = jnp.arctan2(d[..., 1], d[..., 0]) - obs[..., 5]
-        return jnp.argmax(jnp.cos(rel[..., None] - jnp.asarray(self.headings)), axis=-1)
+        gain = jnp.asarray(self.speeds) * jnp.cos(rel[..., None] - jnp.asarray(self.headings))
+        return jnp.argmax(gain, axis=-1)
 
     def apply(self, state: dict, obs):
         import jax.numpy as jnp
