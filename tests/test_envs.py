@@ -232,3 +232,34 @@ def test_nested_vmap_of_the_physics_step_merges_the_copy_axes(leg):
         np.testing.assert_allclose(out.x[k], ref.x, atol=1e-3)
         np.testing.assert_allclose(out.tension[k], ref.tension, rtol=1e-3, atol=1e-2)
     assert float(jnp.max(jnp.abs(out.x - st.x))) > 1.0  # it moved
+
+
+def test_residual_mode_plays_the_gait_controller_plus_the_correction(walk):
+    """action_mode='residual': zero action = the scripted GaitController's commands, step by
+    step (same gait choice, same phase); an action adds ±residual_mm, clipped to 0..25 mm."""
+    from tripod.envs.walk import TripodWalk, WalkConfig
+    from tripod.gait import GaitController
+
+    env = TripodWalk(WalkConfig(action_mode="residual"), scene=walk.scene)
+    assert env.observation_size == 12
+    ctl = GaitController(env.scene.body.cable_names)
+    s = env.reset(jax.random.PRNGKey(3))
+    _check_state(env, s)
+    step = jax.jit(env.step)
+    cs = ctl.init(1)
+    zero = jnp.zeros(9, jnp.float32)
+    for _ in range(3):
+        a_ctl, cs = ctl.apply(cs, s.obs[None])
+        s = step(s, zero)
+        np.testing.assert_allclose(s.info["command"], (np.asarray(a_ctl[0]) + 1) * 12.5,
+                                   atol=1e-5)
+        assert int(s.info["gait_index"]) == int(cs["gait"][0])
+        assert int(s.info["gait_phase"]) == int(cs["phase"][0])
+    _check_state(env, s)
+    ph = 2 * np.pi * int(cs["phase"][0]) / ctl.lengths[int(cs["gait"][0])]
+    np.testing.assert_allclose(s.obs[8:10], [np.cos(ph), np.sin(ph)], atol=1e-5)
+    base = (np.asarray(ctl.apply(cs, s.obs[None])[0][0]) + 1) * 12.5
+    r = step(s, jnp.full(9, 1.0, jnp.float32))
+    np.testing.assert_allclose(r.info["command"], np.minimum(base + 3.0, 25.0), atol=1e-5)
+    with pytest.raises(ValueError, match="control_steps"):
+        WalkConfig(action_mode="residual", control_steps=2)

@@ -8,9 +8,13 @@ kernel, :func:`tripod.fem.pipeline.batching_step`). Constant mesh data lives on 
 Observation (study): platform pose (x, y, z mm; roll, pitch, yaw rad) and goal (x_g, y_g mm),
 optionally followed by the platform velocity (mm/s) and angular velocity (rad/s), the goal in
 the robot's frame (mm), and the previous action. Action: 9 values in [−1, 1] →
-shortenings in [0, ``max_shortening``] mm (``action_mode="absolute"``) or increments of
-``delta_scale`` mm per control step (``"delta"``). Reward (the paper's equation, named terms with
-scales): ``20·(1 − ln(1+d)/ln(1+d_max)) − |roll°| − |pitch°| + v_x·sign(x_g−x) + v_y·sign(y_g−y)``
+shortenings in [0, ``max_shortening``] mm (``action_mode="absolute"``), increments of
+``delta_scale`` mm per control step (``"delta"``), or corrections of ±``residual_mm`` mm on top
+of the scripted steering gait :class:`tripod.gait.GaitController` (``"residual"``: residual
+policy learning; the gait's state rides in ``info``, and the observation gains the gait cycle's
+phase as cos/sin and the playing gait's heading in the robot frame as cos/sin).
+Reward (the paper's equation, named terms with scales):
+``20·(1 − ln(1+d)/ln(1+d_max)) − |roll°| − |pitch°| + v_x·sign(x_g−x) + v_y·sign(y_g−y)``
 (+ an optional success bonus). Terminates when the planar distance < ``success_radius``; ends
 (as failure) when the platform drops ``max_height_drop`` mm, |roll| or |pitch| >
 ``max_tilt_deg``, or the state is not finite; the episode length (1,000) is Brax's
@@ -39,7 +43,8 @@ class WalkConfig:
     Attributes:
       mesh: robot mesh (``tripod_coarse``); cg_iters: CG iterations per physics step.
       control_steps: physics steps (0.01 s) per action.
-      action_mode: ``absolute`` or ``delta``; max_shortening: mm; delta_scale: mm per step.
+      action_mode: ``absolute``, ``delta`` or ``residual``; max_shortening: mm; delta_scale:
+        mm per step; residual_mm: largest correction (mm) of the ``residual`` mode.
       goal_min, goal_max: goal coordinates uniform in goal_min < |x_g|, |y_g| < goal_max (mm).
       success_radius: planar distance that ends an episode as a success (mm).
       d_max: distance scale of the reward's log term (mm).
@@ -59,6 +64,7 @@ class WalkConfig:
     action_mode: str = "absolute"
     max_shortening: float = 25.0
     delta_scale: float = 2.5
+    residual_mm: float = 3.0
     goal_min: float = 40.0
     goal_max: float = 100.0
     success_radius: float = 20.0
@@ -83,9 +89,12 @@ class WalkConfig:
 
     def __post_init__(self):
         check_spreads(self)
-        if self.action_mode not in ("absolute", "delta"):
-            raise ValueError(f"action_mode must be 'absolute' or 'delta', got "
+        if self.action_mode not in ("absolute", "delta", "residual"):
+            raise ValueError(f"action_mode must be 'absolute', 'delta' or 'residual', got "
                              f"{self.action_mode!r}")
+        if self.action_mode == "residual" and self.control_steps != 1:
+            raise ValueError("action_mode='residual' plays the gait one step per action: "
+                             f"needs control_steps=1, got {self.control_steps}")
         if not 0 <= self.goal_min < self.goal_max:
             raise ValueError(f"need 0 <= goal_min < goal_max, got {self.goal_min}, "
                              f"{self.goal_max}")
@@ -93,7 +102,7 @@ class WalkConfig:
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"{k} must be >= 1, got {getattr(self, k)}")
         for k in ("max_shortening", "success_radius", "d_max", "max_tilt_deg",
-                  "max_height_drop", "delta_scale"):
+                  "max_height_drop", "delta_scale", "residual_mm"):
             if not getattr(self, k) > 0:
                 raise ValueError(f"{k} must be positive, got {getattr(self, k)}")
 
@@ -134,13 +143,19 @@ class TripodWalk(Env):
         self._z0 = float(pose0.position[2])
         self._xy0 = np.asarray(pose0.position[:2])
         self._n_cables = self.scene.body.n_cables
+        self._gait = None
+        if config.action_mode == "residual":
+            from tripod.gait import GaitController
+
+            self._gait = GaitController(self.scene.body.cable_names,
+                                        max_shortening=config.max_shortening)
 
     # -- sizes
     @property
     def observation_size(self) -> int:
         c = self.config
         return 8 + 6 * c.obs_velocity + 2 * c.obs_goal_relative + self.action_size * \
-            c.obs_prev_action
+            c.obs_prev_action + 4 * (c.action_mode == "residual")
 
     @property
     def action_size(self) -> int:
@@ -178,6 +193,9 @@ class TripodWalk(Env):
         info["scales"] = {k: h[k] for k in self.SCALE_KEYS}
         info["prev_action"] = jnp.zeros(self.action_size, jnp.float32)
         info["command"] = jnp.zeros(self.action_size, jnp.float32)
+        if self._gait is not None:
+            info["gait_index"] = jnp.zeros((), jnp.int32)
+            info["gait_phase"] = jnp.zeros((), jnp.int32)
         info["rng"] = rng
         ps = self._s0
         pose = self.pose(ps)
@@ -198,12 +216,28 @@ class TripodWalk(Env):
         a = jnp.clip(action, -1.0, 1.0)
         if c.action_mode == "absolute":
             return (a + 1.0) * (0.5 * c.max_shortening)
+        if c.action_mode == "residual":  # info["gait_command"]: this step's gait shortenings
+            return jnp.clip(info["gait_command"] + c.residual_mm * a, 0.0, c.max_shortening)
         return jnp.clip(info["command"] + c.delta_scale * a, 0.0, c.max_shortening)
+
+    def _gait_step(self, obs, info) -> dict:
+        """Residual mode: advance the scripted gait from the step's starting observation; puts
+        its shortenings (C,) mm in ``info["gait_command"]`` and its next state in info."""
+        info = dict(info)
+        base, nxt = self._gait.apply({"gait": info["gait_index"], "phase": info["gait_phase"]},
+                                     obs)
+        info["gait_command"] = ((base + 1.0) * (0.5 * self.config.max_shortening)).astype(
+            jnp.float32)
+        info["gait_index"], info["gait_phase"] = nxt["gait"], nxt["phase"]
+        return info
 
     def step(self, state: State, action: jax.Array) -> State:
         c = self.config
         action = jnp.where(jnp.isfinite(action), action, 0.0)  # a NaN action is a no-op
-        u = self.commands(action, state.info)
+        info = state.info
+        if self._gait is not None:
+            info = self._gait_step(state.obs, info)
+        u = self.commands(action, info)
 
         params = state.info["params"]
 
@@ -211,7 +245,7 @@ class TripodWalk(Env):
             return self._step(params, s, u), None
 
         ps, _ = jax.lax.scan(sub, state.pipeline_state, None, length=c.control_steps)
-        info = dict(state.info)
+        info = {k: v for k, v in info.items() if k != "gait_command"}
         info["prev_action"] = jnp.clip(action, -1.0, 1.0).astype(jnp.float32)
         info["command"] = u.astype(jnp.float32)
         pose = self.pose(ps)  # once per step: goal advance, observation and reward share it
@@ -266,6 +300,11 @@ class TripodWalk(Env):
             parts.append(jnp.stack([cy * d[0] + sy * d[1], -sy * d[0] + cy * d[1]]))
         if c.obs_prev_action:
             parts.append(info["prev_action"])
+        if self._gait is not None:  # the gait's phase in its cycle and its heading (robot frame)
+            g = self._gait
+            ph = 2.0 * jnp.pi * info["gait_phase"] / jnp.asarray(g.lengths)[info["gait_index"]]
+            hd = jnp.asarray(g.headings)[info["gait_index"]]
+            parts.append(jnp.stack([jnp.cos(ph), jnp.sin(ph), jnp.cos(hd), jnp.sin(hd)]))
         return jnp.concatenate(parts).astype(jnp.float32)
 
     @staticmethod

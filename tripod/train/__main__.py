@@ -5,6 +5,7 @@ Examples::
     python -m tripod.train                                   # preset cpu: TripodWalk, ≈ 50 min
     python -m tripod.train --preset smoke                    # TripodLeg in seconds
     python -m tripod.train --preset gpu                      # long GPU run
+    python -m tripod.train --preset residual                 # residual PPO on the scripted gait
     python -m tripod.train --env-set success_bonus=1000 --ppo-set learning_rate=1e-4
     python -m tripod.train --resume runs/train-TripodWalk-…  # restore its latest parameters
     python -m tripod.train --config runs/sweep-…/best_config.json   # a sweep's best config
