@@ -1,9 +1,21 @@
-"""Test configuration: float64 by default (float32 paths are tested with explicit dtypes)."""
+"""Test configuration: float64 by default (float32 paths are tested with explicit dtypes).
 
+Under pytest-xdist (``-n 2``) each worker is pinned to its own core before JAX starts its
+runtime, so XLA sizes its thread pool to one thread and the workers do not oversubscribe
+the CPU (two multi-threaded XLA processes on two cores slow each other far more than 2x).
+"""
+
+import os
 from pathlib import Path
 
-import jax
-import pytest
+_worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+if _worker.startswith("gw") and hasattr(os, "sched_setaffinity"):
+    _cores = sorted(os.sched_getaffinity(0))
+    if len(_cores) > 1:
+        os.sched_setaffinity(0, {_cores[int(_worker[2:]) % len(_cores)]})
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
