@@ -2,10 +2,10 @@
 
 Examples::
 
-    python -m tripod.train                                   # preset cpu: TripodWalk, ≈ 50 min
-    python -m tripod.train --preset smoke                    # TripodLeg in seconds
-    python -m tripod.train --preset gpu                      # long GPU run
-    python -m tripod.train --preset residual                 # residual PPO on the scripted gait
+    python -m tripod.train                   # preset residual: PPO on the scripted gait, ≈ 25 min
+    python -m tripod.train --preset cpu      # the study's raw cable actions, 800k steps, ≈ 50 min
+    python -m tripod.train --preset smoke    # TripodLeg in seconds
+    python -m tripod.train --preset gpu      # long GPU run (raw cable actions)
     python -m tripod.train --env-set success_bonus=1000 --ppo-set learning_rate=1e-4
     python -m tripod.train --resume runs/train-TripodWalk-…  # restore its latest parameters
     python -m tripod.train --config runs/sweep-…/best_config.json   # a sweep's best config
@@ -79,7 +79,7 @@ def main(argv=None):
     if a.seed is not None:
         ppo["seed"] = a.seed
     try:
-        run = train(preset or "cpu", env_name, env_set, ppo, out=a.out,
+        run = train(preset or "residual", env_name, env_set, ppo, out=a.out,
                     resume=a.resume, progress=not a.no_progress, run_name=a.name,
                     evaluate=not a.no_eval)
     except (ValueError, FileNotFoundError, FileExistsError) as err:

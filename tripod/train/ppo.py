@@ -62,13 +62,14 @@ class PPOConfig:
 #: name → (env name, env overrides, PPO overrides, what it is for)
 PRESETS = {
     "cpu": ("TripodWalk", {}, {},
-            "default: TripodWalk on a 2-core CPU, 800k env steps (≈ 50 min at ~300 env-steps/s)"),
+            "the study's raw cable actions on a 2-core CPU, 800k env steps (≈ 50 min at ~300 "
+            "env-steps/s)"),
     "gpu": ("TripodWalk", {}, dict(num_timesteps=50_000_000, num_envs=2048, batch_size=1024,
                                    num_minibatches=16, unroll_length=32, num_evals=20,
                                    num_eval_envs=128), "long GPU run: 50M env steps"),
     "residual": ("TripodWalk", {"action_mode": "residual"}, dict(num_timesteps=400_000),
-                 "residual policy on the scripted steering gait, 400k env steps (≈ 25 min "
-                 "on a 2-core CPU)"),
+                 "default: residual policy on the scripted steering gait, 400k env steps "
+                 "(≈ 25 min on a 2-core CPU)"),
     "smoke": ("TripodLeg", {}, dict(num_timesteps=20_000, num_envs=32, episode_length=50,
                                     unroll_length=10, batch_size=32, num_minibatches=4,
                                     num_evals=2, num_eval_envs=16, learning_rate=1e-3),
@@ -173,7 +174,7 @@ class _Logger:
             self.tb.close()
 
 
-def train(preset: str = "cpu", env: str | None = None, env_overrides: dict | None = None,
+def train(preset: str = "residual", env: str | None = None, env_overrides: dict | None = None,
           ppo_overrides: dict | None = None, out: str | Path = "runs",
           resume: str | Path | None = None, progress: bool = True, run_name: str | None = None,
           evaluate: bool = True) -> Path:
