@@ -238,12 +238,17 @@ class GaitController:
         gain = jnp.asarray(self.speeds) * jnp.cos(rel[..., None] - jnp.asarray(self.headings))
         return jnp.argmax(gain, axis=-1)
 
-    def apply(self, state: dict, obs):
+    def commands(self, state: dict, obs):
+        """This step's cable shortenings (…, C) mm and the next controller state."""
         import jax.numpy as jnp
 
         phase = state["phase"]
         gait = jnp.where(phase == 0, self.choose(obs), state["gait"]).astype(jnp.int32)
         u = jnp.asarray(self.table)[gait, phase]
         nxt = (phase + 1) % jnp.asarray(self.lengths)[gait]
-        action = u / (0.5 * self.max_shortening) - 1.0
-        return action, {"gait": gait, "phase": nxt.astype(jnp.int32)}
+        return u, {"gait": gait, "phase": nxt.astype(jnp.int32)}
+
+    def apply(self, state: dict, obs):
+        """The same as an env action in [−1, 1] (absolute mode) and the next state."""
+        u, nxt = self.commands(state, obs)
+        return u / (0.5 * self.max_shortening) - 1.0, nxt

@@ -224,10 +224,9 @@ class TripodWalk(Env):
         """Residual mode: advance the scripted gait from the step's starting observation; puts
         its shortenings (C,) mm in ``info["gait_command"]`` and its next state in info."""
         info = dict(info)
-        base, nxt = self._gait.apply({"gait": info["gait_index"], "phase": info["gait_phase"]},
+        u, nxt = self._gait.commands({"gait": info["gait_index"], "phase": info["gait_phase"]},
                                      obs)
-        info["gait_command"] = ((base + 1.0) * (0.5 * self.config.max_shortening)).astype(
-            jnp.float32)
+        info["gait_command"] = u.astype(jnp.float32)
         info["gait_index"], info["gait_phase"] = nxt["gait"], nxt["phase"]
         return info
 
