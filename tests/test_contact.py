@@ -257,25 +257,26 @@ def test_contact_slot_correction_is_exact_at_large_batches():
     n, f, m, b = 40, 32, 9, 512
     sc = object.__new__(_SlotCorrection)
     sc.idx = jnp.asarray(np.stack([rng.permutation(n)[:f] for _ in range(b)], 1), jnp.int32)
-    sc.w_inv = jnp.asarray(rng.normal(size=(b, 3 * f, 3 * f)), jnp.float32)
+    sc.l_inv = jnp.asarray(np.tril(rng.normal(size=(b, 3 * f, 3 * f))), jnp.float32)
     sc.proj = jnp.asarray(rng.normal(size=(3, 3, f, b)), jnp.float32)
     sc.rs = jnp.asarray(rng.normal(size=(3, 3, f, b)), jnp.float32)
-    sc.p0 = jnp.asarray(rng.normal(size=(3 * n, 3 * n)) / n, jnp.float32)
+    sc.p0s = jnp.asarray(rng.normal(size=(3 * n, 3 * n)) / n, jnp.float32)
+    sc.loc = sc.idx  # the slot candidates are all n nodes
     R = jnp.asarray(rng.normal(size=(3, 3, n, b)), jnp.float32)
     a = jnp.asarray(rng.normal(size=(3, n, m, b)), jnp.float32)
     out = np.asarray(jax.jit(sc.correction)(a, R))
 
-    A, P, Rs, W, Rn = (np.asarray(t, np.float64) for t in (a, sc.proj, sc.rs, sc.w_inv, R))
+    A, P, Rs, Li, Rn = (np.asarray(t, np.float64) for t in (a, sc.proj, sc.rs, sc.l_inv, R))
     idx = np.asarray(sc.idx)
     ref = np.zeros_like(A)
     for k in range(b):  # one copy at a time, plain numpy
         g = A[..., k][:, idx[:, k]]  # (3, F, M)
         ca = np.einsum("abf,bfm->afm", P[..., k], g).reshape(3 * f, m)
-        y = (W[k] @ ca).reshape(3, f, m)
+        y = (Li[k].T @ (Li[k] @ ca)).reshape(3, f, m)  # W⁻¹ = L⁻ᵀ L⁻¹
         q = np.einsum("baf,bfm->afm", Rs[..., k], np.einsum("abf,bfm->afm", P[..., k], y))
         field = np.zeros((3, n, m))
         np.add.at(field, (slice(None), idx[:, k]), q)
-        z = (np.asarray(sc.p0, np.float64) @ field.reshape(3 * n, m)).reshape(3, n, m)
+        z = (np.asarray(sc.p0s, np.float64) @ field.reshape(3 * n, m)).reshape(3, n, m)
         ref[..., k] = np.einsum("abn,bnm->anm", Rn[..., k], z)
     np.testing.assert_allclose(out, ref, atol=2e-3 * np.abs(ref).max())
 
@@ -301,3 +302,42 @@ def test_robot_copies_are_independent_of_the_batch_size(tripod32):
     np.testing.assert_array_equal(x512[8:16], x512[:8])  # tiled copies stay identical
     assert np.abs(x512[:8] - x8).max() < 1e-3  # mm; float32 round-off only
     assert float(jnp.min(fem.min_volume_ratio(sc.body, jnp.asarray(x512)))) > 0.5
+
+
+def test_slot_corrected_preconditioner_is_the_exact_constrained_inverse():
+    """At the nominal rest state (R = I, A = A0) the preconditioner with the Woodbury slot
+    correction inverts the contact-constrained system exactly when every contact sits in a
+    slot: P_c A p = p for p in the unconstrained space, sticking and sliding contacts alike.
+    Slots are chosen among a static candidate set (the bottom face here, like the robot's
+    feet); a contact outside the set is still constrained, but then P_c is no inverse."""
+    from tripod.fem import pipeline as pl
+
+    m = box_mesh((40.0, 40.0, 20.0), (3, 3, 2))
+    bottom = np.flatnonzero(m.nodes[:, 2] < 1e-9)  # 16 nodes
+    floor = fem.Floor(height=-5.0, distance=5.0)
+    p = fem.Params.create(mass=0.1)
+    body = fem.make_body(m, config=fem.SimConfig(floor=floor), params=p, contact_slots=12,
+                         contact_slot_nodes=bottom)
+    assert body.slot_nodes.shape == (16,) and body.contact_slots == 12
+    n, b = body.n_nodes, 2
+    x = jnp.broadcast_to(body.rest_x.T[:, :, None], (3, n, b))
+    act = np.zeros((n, b))
+    act[bottom[:10], 0] = 1.0  # copy 0: 10 contacts, 6 of them sliding
+    act[bottom[4:15], 1] = 1.0  # copy 1: 11 contacts, all sticking
+    stick = act.copy()
+    stick[bottom[:6], 0] = 0.0
+    zeros = jnp.zeros((3, n, b))
+    cs = fem.contact.ContactSet(normal=floor.normal, act=jnp.asarray(act),
+                                stick=jnp.asarray(stick), slide=jnp.asarray(act - stick),
+                                delta0=zeros, friction=zeros, fric_dir=zeros,
+                                fn_prev=jnp.zeros((n, b)))
+    ops = pl._Ops(body, pl._batched_params(p, b, jnp.float64), x, None, cs)
+    v = ops.keep(jax.random.normal(jax.random.PRNGKey(0), (3, n, b), jnp.float64))
+    back = ops.precond(ops.keep(ops.system(v)))
+    np.testing.assert_allclose(np.asarray(back), np.asarray(v), atol=1e-9 * float(
+        jnp.abs(v).max()))
+    # without the correction it is no inverse on the constrained space
+    plain = dataclasses.replace(body, contact_slots=0)
+    ops0 = pl._Ops(plain, pl._batched_params(p, b, jnp.float64), x, None, cs)
+    assert float(jnp.abs(ops0.precond(ops0.keep(ops0.system(v))) - v).max()) > 1e-3 * float(
+        jnp.abs(v).max())

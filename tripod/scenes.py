@@ -56,6 +56,10 @@ FEET_HEIGHT = 15.0
 #: Contacts per copy the preconditioner is made exact for (``make_body(contact_slots=...)``):
 #: the standing coarse robot touches with 24 nodes.
 CONTACT_SLOTS = 32
+#: The slots are chosen among the surface nodes this close to a leg's bottom (mm): every
+#: contact of the walking and soaked robot happened on the 24 ``feet`` nodes; 30 mm adds the
+#: next ring of the foot for a tilted or strongly bent leg (48 nodes on ``tripod_coarse``).
+SLOT_HEIGHT = 30.0
 
 #: Zero-command steps of the drop-and-settle that produces the reset state (2 s).
 SETTLE_STEPS = 200
@@ -203,6 +207,7 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
     params = params or Params.create(dtype=dtype)
     body = make_body(m, config=config, params=params, anchor_radius=anchor_radius,
                      contact_slots=CONTACT_SLOTS if floor is not None else 0,
+                     contact_slot_nodes=feet_nodes(m, SLOT_HEIGHT),
                      contact_patches=_patches(m, contact_patches),
                      cable_max_outside=cable_max_outside, dtype=dtype)
     return Scene(body=body, params=params, mesh=m, readout="platform", pose_set="platform",

@@ -58,6 +58,10 @@ class Body:
       cable_local: (C, P, K) cable node indices into ``cable_dof_nodes`` (static, sorted node
         ids the cables touch); precond_cols: (3N, 3·n_cd) the columns of the dense
         preconditioner at those nodes' dofs (empty without a dense preconditioner).
+      slot_nodes: (S,) int32 sorted nodes among which the contact slots are chosen (see
+        ``make_body(contact_slot_nodes=...)``); precond_slot_cols: (3N, 3S) the columns of the
+        dense preconditioner at their dofs (component-major: column c·S + j is component c of
+        node ``slot_nodes[j]``). Both empty without slots.
       config: static :class:`SimConfig`.
       node_set_names, cable_names: static names; node_sets: static dict name → tuple(indices).
       dense_precond: static, whether ``precond`` is dense.
@@ -83,6 +87,8 @@ class Body:
     precond_cols: jnp.ndarray
     contact_mask: jnp.ndarray
     contact_patch: jnp.ndarray
+    slot_nodes: jnp.ndarray
+    precond_slot_cols: jnp.ndarray
     config: SimConfig = struct.field(pytree_node=False)
     cable_names: tuple = struct.field(pytree_node=False, default=())
     node_sets: dict = struct.field(pytree_node=False, default_factory=dict)
@@ -166,7 +172,8 @@ def _resolve_fixed(mesh: Mesh, fixed) -> np.ndarray:
 def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] | None = None,
               config: SimConfig | None = None, params: Params | None = None,
               anchor_radius: float = 0.0, contact_nodes="surface", contact_slots: int = 0,
-              contact_patches="body", cable_max_outside: float = 5.0, dtype=None) -> Body:
+              contact_slot_nodes=None, contact_patches="body", cable_max_outside: float = 5.0,
+              dtype=None) -> Body:
     """Build a :class:`Body` from a mesh.
 
     Args:
@@ -189,6 +196,11 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         still exact constraints but CG converges slowly on them, and with a few iterations the
         contact forces come out wrong: size F for the contacts you expect (the standing robot
         has 24). 0: no correction.
+      contact_slot_nodes: the nodes the slots are chosen among (any form ``fixed`` takes;
+        default: every contact node). Each application of the correction is one product with
+        the preconditioner's columns at these nodes, (3N × 3S) per copy, so a small set where
+        contacts happen (the robot's feet) makes it several times cheaper than the full (3N)²
+        product; contacts elsewhere are still exact constraints, but without the correction.
       contact_patches: friction patches of the ``projected`` friction model (each patch sticks
         or slides as a whole, on the cone of its summed normal force, like a foot):
         ``"body"`` (default: one patch), ``"node"`` (every contact node on its own), or a list
@@ -276,7 +288,19 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         raise ValueError("contact_slots needs the dense preconditioner")
     if contact_slots < 0:
         raise ValueError(f"contact_slots must be >= 0, got {contact_slots}")
-    contact_slots = int(min(contact_slots, int(contact.sum())))
+    if contact_slot_nodes is None:
+        slot_nodes = np.flatnonzero(contact > 0)
+    else:
+        slot_nodes = _resolve_fixed(mesh, contact_slot_nodes)
+        slot_nodes = slot_nodes[contact[slot_nodes] > 0]
+        if contact_slots and not len(slot_nodes):
+            raise ValueError("contact_slot_nodes holds no contact node (free surface node "
+                             "or contact_nodes member)")
+    contact_slots = int(min(contact_slots, len(slot_nodes)))
+    if contact_slots:
+        slot_cols = precond[:, (slot_nodes[None, :] + n * np.arange(3)[:, None]).reshape(-1)]
+    else:
+        slot_nodes, slot_cols = np.zeros(0, np.int64), np.zeros((3 * n, 0))
 
     def arr(a):
         return jnp.asarray(a, dtype=dtype)
@@ -297,6 +321,7 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         cable_seg=arr(packed["seg_mask"]), cable_rest=arr(packed["rest_length"]),
         cable_local=jnp.asarray(cable_local, jnp.int32), precond_cols=arr(precond_cols),
         contact_mask=arr(contact), contact_patch=arr(patch), contact_slots=contact_slots,
+        slot_nodes=jnp.asarray(slot_nodes, jnp.int32), precond_slot_cols=arr(slot_cols),
         has_fixed=bool((free3 < 1).any()),
         cable_dof_nodes=tuple(int(i) for i in cd),
         config=config, cable_names=names, node_sets=node_sets, dense_precond=use_dense,

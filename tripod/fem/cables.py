@@ -218,7 +218,10 @@ def jac_transpose_columns(grad, cnodes, cweights, scale, n_nodes: int):
 
 def jac_apply_columns(grad, cnodes, cweights, cols):
     """J applied to every column of (3, N, M, B) → (C, M, B)."""
-    pts = jnp.sum(cols[:, cnodes] * cweights[None, :, :, :, None, None], axis=3)  # (3,C,P,M,B)
+    # unrolled over the K embedding nodes: the broadcast weights of a (3, C, P, K, M, B)
+    # product were materialised by XLA CPU (27 MB at 256 copies)
+    pts = sum(cols[:, cnodes[:, :, k]] * cweights[None, :, :, k, None, None]
+              for k in range(cnodes.shape[2]))  # (3, C, P, M, B)
     return jnp.sum(grad[:, :, :, None, :] * pts, axis=(0, 2))
 
 

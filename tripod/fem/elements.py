@@ -105,19 +105,22 @@ def tmatvec(a, v):
 
 
 def gather_elements(x, tets):
-    """(3, N, B) node field → (3, E, 4, B) element nodes."""
-    return x[:, tets]
+    """(3, N, B) node field → (3, 4, E, B) element nodes, node-of-element major: each
+    (E, B) plane ``[c, i]`` is contiguous. (Element-major (3, E, 4, B) interleaves the four
+    nodes of an element, and XLA CPU then copied every plane it sliced: the whole stiffness
+    product ran 2.3–3.5× slower, tripod_coarse at 256–1024 copies.)"""
+    return x[:, tets.T]
 
 
 def grad_field(xe, grad_n):
-    """Σ_i x_i ⊗ ∇N_i: (3, E, 4, B), (E, 4, 3) → (3, 3, E, B) (deformation gradient for x).
+    """Σ_i x_i ⊗ ∇N_i: (3, 4, E, B), (E, 4, 3) → (3, 3, E, B) (deformation gradient for x).
 
     Unrolled into sums of products of (E, B) planes: XLA fuses the gather and the products into
     one loop (an ``einsum`` here became a batched dot and ran 1.8× slower in the whole kernel).
     """
     g = [[grad_n[:, i, j][:, None] for j in range(3)] for i in range(4)]
-    return jnp.stack([jnp.stack([xe[c, :, 0] * g[0][j] + xe[c, :, 1] * g[1][j]
-                                 + xe[c, :, 2] * g[2][j] + xe[c, :, 3] * g[3][j]
+    return jnp.stack([jnp.stack([xe[c, 0] * g[0][j] + xe[c, 1] * g[1][j]
+                                 + xe[c, 2] * g[2][j] + xe[c, 3] * g[3][j]
                                  for j in range(3)]) for c in range(3)])
 
 
@@ -126,12 +129,12 @@ def rotations(F, xe, rest_frame, method: str = "large"):
 
     Args:
       F: (3, 3, E, B) deformation gradients.
-      xe: (3, E, 4, B) current element node positions.
+      xe: (3, 4, E, B) current element node positions.
       rest_frame: (3, 3, E) rest Gram–Schmidt frames (rows first).
       method: ``"large"`` or ``"polar"`` (see module docstring).
     """
     if method == "large":
-        frame = gram_schmidt_frame(xe[:, :, 1] - xe[:, :, 0], xe[:, :, 2] - xe[:, :, 0])
+        frame = gram_schmidt_frame(xe[:, 1] - xe[:, 0], xe[:, 2] - xe[:, 0])
         return mtm(frame, rest_frame[..., None])
     if method == "polar":
         return polar_rotation(F)
@@ -188,7 +191,7 @@ def corotational_stress_product(G, Q, lam, mu, vol, grad_n, subtract_identity: b
       subtract_identity: see above.
 
     Returns:
-      (3, E, 4, B) nodal vectors (kg·mm/s²), to be summed into nodes.
+      (3, 4, E, B) nodal vectors (kg·mm/s²), to be summed into nodes.
     """
     L = [[Q[0, a] * G[0, j] + Q[1, a] * G[1, j] + Q[2, a] * G[2, j] for j in range(3)]
          for a in range(3)]
@@ -203,7 +206,7 @@ def corotational_stress_product(G, Q, lam, mu, vol, grad_n, subtract_identity: b
           for j in range(3)] for c in range(3)]
     g = [[grad_n[:, i, j][:, None] for j in range(3)] for i in range(4)]
     return jnp.stack([jnp.stack([S[c][0] * g[i][0] + S[c][1] * g[i][1] + S[c][2] * g[i][2]
-                                 for i in range(4)], axis=1) for c in range(3)])
+                                 for i in range(4)]) for c in range(3)])
 
 
 def segment_sum_planes(flat, ids, n_segments: int):
@@ -212,9 +215,9 @@ def segment_sum_planes(flat, ids, n_segments: int):
 
 
 def scatter_nodes(fe, tets, n_nodes: int):
-    """Sum (3, E, 4, B) element nodal vectors into (3, N, B) node vectors."""
+    """Sum (3, 4, E, B) element nodal vectors into (3, N, B) node vectors."""
     flat = fe.reshape(fe.shape[0], -1, fe.shape[-1])
-    return segment_sum_planes(flat, tets.reshape(-1), n_nodes)
+    return segment_sum_planes(flat, tets.T.reshape(-1), n_nodes)
 
 
 def neo_hookean_density(F, lam, mu):

@@ -201,10 +201,12 @@ class _SlotCorrection:
     projector Π: all three components for sticking nodes, the normal for sliding ones),
     ``P − P Cᵀ (C P Cᵀ)⁻¹ C P`` on the unconstrained space is exactly the inverse of the
     constrained system when P is (Schur complement identity). The F slots are chosen per copy
-    each step among the active contacts. ``W = T P0_ss Tᵀ + (I − Π)`` with ``T_k = Π_k R_k``
-    (P0 blocks gathered at the slot nodes) is inverted once per linearisation (Cholesky); each
-    application costs one (3F × 3F) product per copy and one extra product with the shared
-    dense P0. Layout: batch last, 3×3 block products unrolled.
+    each step among the active contacts on the static candidate nodes ``body.slot_nodes``.
+    ``W = T P0_ss Tᵀ + (I − Π)`` with ``T_k = Π_k R_k`` (P0 blocks gathered at the slot nodes)
+    is factored once per linearisation (Cholesky, W = L Lᵀ, L⁻¹ kept); each application
+    costs two (3F × 3F) triangular products per copy and one product with the candidates'
+    columns of the shared P0 (3N × 3S: the robot's feet make that 8× cheaper than all of P0).
+    Layout: batch last, 3×3 block products unrolled; W batch-first.
     """
 
     def __init__(self, body: Body, cs, R):
@@ -212,9 +214,12 @@ class _SlotCorrection:
         n_nodes = body.n_nodes
         dt = R.dtype
         n = cs.normal
-        # slots: the active contacts first (stable order), the rest padding with Π = 0
-        idx = jnp.argsort(-cs.act, axis=0, stable=True)[:f]  # (F, B)
-        self.idx = idx
+        nodes = body.slot_nodes  # (S,) the static candidates
+        s = nodes.shape[0]
+        # slots: the active candidates first (stable order), the rest padding with Π = 0
+        loc = jnp.argsort(-cs.act[nodes], axis=0, stable=True)[:f]  # (F, B) into the set
+        idx = nodes[loc]  # (F, B) node ids
+        self.loc, self.idx = loc, idx
         act = jnp.take_along_axis(cs.act, idx, 0)
         stick = jnp.take_along_axis(cs.stick, idx, 0)
         proj = [[stick * (1.0 if a == b else 0.0) + (act - stick) * (n[a] * n[b])
@@ -222,22 +227,31 @@ class _SlotCorrection:
         self.proj = jnp.stack([jnp.stack(r) for r in proj])  # (3, 3, F, B)
         rs = jnp.take_along_axis(R, idx[None, None], 2)  # (3, 3, F, B)
         self.rs = rs
-        self.p0 = body.precond
         t = el.mm(self.proj, rs)  # T = Π R  (3, 3, F, B)
-        p0r = body.precond.reshape(3, n_nodes, 3, n_nodes)
-        p0 = jax.vmap(lambda i: p0r[:, i][:, :, :, i], in_axes=1, out_axes=-1)(idx)
-        # left: (T P0)[a, k, e, l, B] = Σ_c T[a, c, k] P0[c, k, e, l]
-        left = [sum(t[a, c][:, None, None, :] * p0[c] for c in range(3)) for a in range(3)]
-        # W[a, k, b, l] = Σ_e left[a][k, e, l] T[b, e, l]
-        w = jnp.stack([jnp.stack([sum(left[a][:, e] * t[b, e][None] for e in range(3))
-                                  for b in range(3)], axis=1) for a in range(3)])
-        eye3 = jnp.eye(3, dtype=dt)[:, :, None, None]
-        diag = jnp.einsum("kl,aekb->akelb", jnp.eye(f, dtype=dt), eye3 - self.proj)
-        w = (w + diag).reshape(3 * f, 3 * f, -1)
-        chol = jax.scipy.linalg.cho_factor(jnp.moveaxis(w, -1, 0), lower=True)
-        eye = jnp.broadcast_to(jnp.eye(3 * f, dtype=dt), (w.shape[-1], 3 * f, 3 * f))
-        # batch-leading (B, 3F, 3F): applied as one batched matmul (see ``correction``)
-        self.w_inv = jax.scipy.linalg.cho_solve(chol, eye)
+        self.p0s = body.precond_slot_cols  # (3N, 3S)
+        # W = T P0_ss Tᵀ + (I − Π), built batch-first (B, 3, F, 3, F) from (B, F, F) planes:
+        # P0 blocks at the slot pairs are gathered as contiguous 3×3 blocks
+        p0n = jnp.transpose(body.precond_slot_cols.reshape(3, n_nodes, 3, s)[:, nodes],
+                            (1, 3, 0, 2))  # (S, S, 3, 3): [k, l, c, d]
+        loc_t = loc.T  # (B, F)
+        g = p0n[loc_t[:, :, None], loc_t[:, None, :]]  # (B, F, F, 3, 3)
+        tk = [[t[a, c].T[:, :, None] for c in range(3)] for a in range(3)]  # (B, F, 1)
+        tl = [[t[a, c].T[:, None, :] for c in range(3)] for a in range(3)]  # (B, 1, F)
+        left = [[sum(tk[a][c] * g[..., c, d] for c in range(3)) for d in range(3)]
+                for a in range(3)]  # (T P0)[a, d]: (B, F, F)
+        eye_f = jnp.eye(f, dtype=dt)
+        diag = jnp.transpose(jnp.eye(3, dtype=dt)[:, :, None, None] - self.proj,
+                             (3, 0, 1, 2))  # (B, 3, 3, F)
+        w = jnp.stack([jnp.stack([sum(left[a][d] * tl[e][d] for d in range(3))
+                                  + eye_f * diag[:, a, e, :, None] for e in range(3)], axis=2)
+                       for a in range(3)], axis=1)  # (B, 3, F, 3, F)
+        w = w.reshape(-1, 3 * f, 3 * f)
+        # W = L Lᵀ; keep L⁻¹ (batch-leading (B, 3F, 3F)) and apply W⁻¹ = L⁻ᵀ L⁻¹ as two
+        # batched mat-vecs (see ``correction``): one triangular solve per linearisation
+        # instead of the two of a full inverse
+        chol = jnp.linalg.cholesky(w)
+        eye = jnp.broadcast_to(jnp.eye(3 * f, dtype=dt), w.shape)
+        self.l_inv = jax.lax.linalg.triangular_solve(chol, eye, left_side=True, lower=True)
 
     def correction(self, a, R):
         """``P Cᵀ (C P Cᵀ)⁻¹ C a`` for a = P r' (3, N, B) or (3, N, M, B)."""
@@ -248,12 +262,15 @@ class _SlotCorrection:
         # A batched matmul, not a broadcast multiply-and-sum: under vmap (the 4-D case) XLA CPU
         # in jaxlib 0.10.2 miscompiles that sum for batches of a few hundred copies and more
         # (jax-ml/jax#39103; copies stopped being independent at B >= 400). It is also 3x
-        # faster (tests/test_batch_consistency.py).
-        y = jnp.einsum("bkl,lb->kb", self.w_inv, ca.reshape(3 * f, -1)).reshape(ca.shape)
+        # faster (tests/test_contact.py).
+        y = jnp.einsum("bkl,lb->kb", self.l_inv, ca.reshape(3 * f, -1))
+        y = jnp.einsum("blk,lb->kb", self.l_inv, y).reshape(ca.shape)  # W⁻¹ C a
         q = el.tmatvec(self.rs, el.matvec(self.proj, y))  # Rᵀ Π y at the slot nodes
         bidx = jnp.arange(a.shape[-1])[None, :]
-        field = jnp.zeros_like(a).at[:, self.idx, bidx].add(q)
-        z = (self.p0 @ field.reshape(a.shape[0] * a.shape[1], -1)).reshape(a.shape)
+        s = self.p0s.shape[1] // 3
+        field = jnp.zeros((3, s, a.shape[-1]), a.dtype).at[:, self.loc, bidx].add(q)
+        # only the candidates' columns of P0: (3N × 3S), not (3N)²
+        z = (self.p0s @ field.reshape(3 * s, -1)).reshape(a.shape)
         return el.matvec(R, z)
 
 
@@ -264,7 +281,7 @@ def _node_rotations(body: Body, Q):
     rotation, so the extra polar iterations bought no CG iterations."""
     w = body.vol / 4.0
     flat = (Q * w[:, None]).reshape(9, Q.shape[2], Q.shape[3])  # (9, E, B)
-    s = el.segment_sum_planes(jnp.repeat(flat, 4, axis=1), body.tets.reshape(-1),
+    s = el.segment_sum_planes(jnp.tile(flat, (1, 4, 1)), body.tets.T.reshape(-1),
                               body.n_nodes)
     return s.reshape(3, 3, body.n_nodes, Q.shape[-1]) * body.node_vol_inv[:, None]
 
@@ -352,7 +369,9 @@ def _kkt_solve(ops: _Ops, grad, rhs, c, active, iters: int, delta_c=None):
         return jnp.linalg.solve(W, y.T[..., None])[..., 0].T
 
     def combine(coef):  # Σ_j P Jᵀ_j coef_j → (3, N, B)
-        return jnp.sum(pcols * coef[None, None], axis=2)
+        # unrolled: XLA CPU turned the multiply-and-reduce over the cable axis into an XNNPACK
+        # reduction 25× slower than this fused loop (it was a quarter of the robot's step)
+        return sum(pcols[:, :, j] * coef[j] for j in range(n_c))
 
     def split(r):
         """Residual with its cable-force part removed, the projected preconditioned residual,
@@ -705,7 +724,7 @@ def potential_energy(body: Body, params: Params, x) -> jnp.ndarray:
                                             body.grad_n, subtract_identity=True)
         # ½ Σ_e (Qᵀx − X)·K0(Qᵀx − X) = ½ Σ_e Σ_i (x_i − Q X_i)·g_i with g the elastic gradient
         xe = el.gather_elements(xi, body.tets)
-        xr = el.matvec(ops.Q[:, :, :, None, :], el.gather_elements(
+        xr = el.matvec(ops.Q[:, :, None], el.gather_elements(
             _to_internal(body.rest_x[None]), body.tets))
         elastic = 0.5 * jnp.sum((xe - xr) * fe)
     else:
