@@ -1,13 +1,15 @@
 """Linear tetrahedra: shape-function gradients, rotations, corotational and neo-Hookean forces.
 
 Layout. The hot kernels work on a whole batch of copies at once, *component axes first and the
-copy axis last*: node fields are ``(3, N, B)``, element matrices ``(3, 3, E, B)``. Gathering an
-element's nodes copies contiguous rows of ``B`` numbers, and every 3×3 product is unrolled into
-sums of products of ``(E, B)`` planes that XLA fuses into tight vector loops. (Measured on the
-2-core CI CPU, tripod_coarse × 256 copies: this kernel 6.0 ms per product (47 M
-element-products/s); ``einsum`` contractions 10.7 ms; the same with optimisation barriers between
-stages 11 ms; broadcast-multiply-reduce 3×3 products 40× slower.) Per-copy material parameters
-are ``(B,)`` vectors broadcast along the last axis.
+copy axis last*: node fields are ``(3, N, B)``, element matrices ``(3, 3, E, B)``, element
+nodes ``(3, 4, E, B)`` (node of the element before the element, so every ``(E, B)`` plane is
+contiguous). Gathering an element's nodes copies contiguous rows of ``B`` numbers, and every
+3×3 product is unrolled into sums of products of ``(E, B)`` planes that XLA fuses into tight
+vector loops. (Measured on the 2-core CI CPU, tripod_coarse, the stiffness product without its
+scatter: 5.8 ms for 256 copies (49 M element-products/s), 39 ms for 1,024; with element-major
+``(3, E, 4, B)`` nodes XLA copied every plane it sliced and the product took 20 / 91 ms.
+``einsum`` contractions and broadcast-multiply-reduce 3×3 products were slower still.)
+Per-copy material parameters are ``(B,)`` vectors broadcast along the last axis.
 
 Corotational element (SOFA ``TetrahedronFEMForceField``, method ``"large"``). For element ``e`` with
 rest positions ``X`` and current positions ``x`` the force on its nodes is::

@@ -1,0 +1,76 @@
+"""Where the robot's step spends its time: XLA ops ranked by time per copy-step.
+
+Runs the jitted ``step_batch`` of the full robot scene (floor, contact, cables) under the JAX
+profiler and sums the duration of every XLA op (fusion, dot, Cholesky, …) over a few steps,
+with its output shape, from the compiled HLO. This is how the contact step was taken from
+2,455 to ~1,370 µs per copy-step at 256 copies on the 2-core CPU (see README, Performance).
+Ops of the two CG loops appear once per iteration (``n``); XLA CPU runs some ops concurrently,
+so the op times add up to more than the wall time.
+
+    python experiments/profile_step.py --copies 256 --top 40
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import gzip
+import json
+import re
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--copies", type=int, default=256)
+    p.add_argument("--steps", type=int, default=3, help="profiled steps")
+    p.add_argument("--top", type=int, default=40, help="ops to list")
+    p.add_argument("--mesh", default="tripod_coarse")
+    a = p.parse_args(argv)
+
+    from tripod import fem
+    from tripod.scenes import tripod_scene
+
+    sc = tripod_scene(a.mesh, dtype=jnp.float32)
+    b = a.copies
+    state = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), sc.settled)
+    u = jnp.asarray(np.random.default_rng(0).uniform(0, 25, (b, sc.body.n_cables)), jnp.float32)
+    step = jax.jit(lambda s, u: fem.step_batch(sc.body, sc.params, s, u))
+    out = step(state, u)
+    jax.block_until_ready(out)
+    t0 = time.perf_counter()
+    for _ in range(a.steps):
+        out = step(out, u)
+    jax.block_until_ready(out)
+    wall = (time.perf_counter() - t0) / a.steps
+    with tempfile.TemporaryDirectory() as tmp:
+        jax.profiler.start_trace(tmp, create_perfetto_trace=True)
+        for _ in range(a.steps):
+            out = step(out, u)
+        jax.block_until_ready(out)
+        jax.profiler.stop_trace()
+        trace = next(Path(tmp).rglob("*.trace.json.gz"))
+        events = json.load(gzip.open(trace))["traceEvents"]
+    shapes = {m.group(1): m.group(2) for m in re.finditer(
+        r"^\s*(?:ROOT )?%(\S+) = (\S+) ", step.lower(state, u).compile().as_text(), re.M)}
+    dur, count = collections.Counter(), collections.Counter()
+    for e in events:
+        if e.get("ph") == "X" and e["name"] in shapes:
+            dur[e["name"]] += e["dur"]
+            count[e["name"]] += 1
+    scale = 1.0 / (a.steps * b)  # µs per copy-step
+    print(f"{a.mesh}, {b} copies: wall {1e6 * wall / b:.0f} µs per copy-step; op time "
+          f"{sum(dur.values()) * scale:.0f} µs (ops overlap)")
+    for name, d in dur.most_common(a.top):
+        print(f"{d * scale:8.1f} µs  n={count[name] // a.steps:2d}  {name:34s} {shapes[name]}")
+
+
+if __name__ == "__main__":
+    main()
