@@ -25,6 +25,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+#: ``jax.named_scope`` names in the solver (tripod.fem)
+SCOPES = ("layout", "rotations", "node_frames", "forces", "cable_geometry", "contact",
+          "slot_factor", "slot_correction", "cable_columns", "cg", "rigid_balance")
+
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__,
@@ -58,8 +62,11 @@ def main(argv=None) -> None:
         jax.profiler.stop_trace()
         trace = next(Path(tmp).rglob("*.trace.json.gz"))
         events = json.load(gzip.open(trace))["traceEvents"]
-    shapes = {m.group(1): m.group(2) for m in re.finditer(
-        r"^\s*(?:ROOT )?%(\S+) = (\S+) ", step.lower(state, u).compile().as_text(), re.M)}
+    hlo = step.lower(state, u).compile().as_text()
+    shapes = {m.group(1): m.group(2) for m in re.finditer(r"^\s*(?:ROOT )?%(\S+) = (\S+) ",
+                                                          hlo, re.M)}
+    names = {m.group(1): m.group(2) for m in re.finditer(
+        r"^\s*(?:ROOT )?%(\S+) = .*?op_name=\"([^\"]*)\"", hlo, re.M)}
     dur, count = collections.Counter(), collections.Counter()
     for e in events:
         if e.get("ph") == "X" and e["name"] in shapes:
@@ -68,8 +75,17 @@ def main(argv=None) -> None:
     scale = 1.0 / (a.steps * b)  # µs per copy-step
     print(f"{a.mesh}, {b} copies: wall {1e6 * wall / b:.0f} µs per copy-step; op time "
           f"{sum(dur.values()) * scale:.0f} µs (ops overlap)")
+    by_scope = collections.Counter()
+    for name, d in dur.items():  # innermost named scope of the solver (jax.named_scope)
+        path = names.get(name, "").split("/")
+        by_scope[next((p for p in reversed(path) if p in SCOPES), "other")] += d
+    print("by solver part (named scopes; 'cg' = the CG loops less what is listed apart):")
+    for part, d in by_scope.most_common():
+        print(f"{d * scale:8.1f} µs  {part}")
+    print("top ops:")
     for name, d in dur.most_common(a.top):
-        print(f"{d * scale:8.1f} µs  n={count[name] // a.steps:2d}  {name:34s} {shapes[name]}")
+        print(f"{d * scale:8.1f} µs  n={count[name] // a.steps:2d}  {name:34s} {shapes[name]}  "
+              f"{'/'.join(p for p in names.get(name, '').split('/') if p in SCOPES)}")
 
 
 if __name__ == "__main__":

@@ -150,6 +150,7 @@ def cable_points(x, cnodes, cweights):
     return jnp.sum(x[:, cnodes] * cweights[None, :, :, :, None], axis=3)
 
 
+@jax.named_scope("cable_geometry")
 def lengths_and_tangents(x, cnodes, cweights, seg_mask):
     """Cable lengths (C, B) and point gradients ∂L/∂p (3, C, P, B) at x (3, N, B)."""
     p = cable_points(x, cnodes, cweights)
@@ -164,6 +165,7 @@ def lengths_and_tangents(x, cnodes, cweights, seg_mask):
     return length, grad
 
 
+@jax.named_scope("cable_geometry")
 def segment_frames(x, cnodes, cweights, seg_mask):
     """Unit segment tangents (3, C, P−1, B) and inverse lengths (C, P−1, B) at x (3, N, B);
     masked (padding) segments get zeros."""

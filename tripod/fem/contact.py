@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -211,6 +212,7 @@ def _touchdown_slip(floor: Floor, new, vtn):
     return new & (vtn > floor.touchdown_slip_speed)
 
 
+@jax.named_scope("contact")
 def candidates(floor: Floor, mask, x, v, force, mu, h) -> ContactSet:
     """First pass of a step: contact candidates and their friction modes from the last step.
 
@@ -247,6 +249,7 @@ def candidates(floor: Floor, mask, x, v, force, mu, h) -> ContactSet:
                       fn_prev=jnp.maximum(fn, 0.0))
 
 
+@jax.named_scope("contact")
 def refine(floor: Floor, cs: ContactSet, mask, x, v, v_pred, impulse, h,
            mu=None, patch=None) -> ContactSet:
     """Second pass of a step, from the first pass's result: nodes the first pass left free
@@ -330,6 +333,7 @@ def _project_cone(cs: ContactSet, hit, pn, gap, vn, impulse, mu, patch, floor: F
                       friction=fric_dir * cap, fric_dir=fric_dir, fn_prev=cs.fn_prev)
 
 
+@jax.named_scope("contact")
 def new_forces(cs: ContactSet, impulse, v_new, mu, h):
     """Contact forces (3, N, B) after the final pass, carrying the friction state into the next
     step: sticking nodes store their holding force clipped to the cone (on the cone: they slide

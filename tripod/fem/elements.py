@@ -126,6 +126,7 @@ def grad_field(xe, grad_n):
                                  for j in range(3)]) for c in range(3)])
 
 
+@jax.named_scope("rotations")
 def rotations(F, xe, rest_frame, method: str = "large"):
     """Element rotations Q (3, 3, E, B) at the current configuration.
 

@@ -120,6 +120,7 @@ class _Ops:
             return -el.scatter_nodes(fe, b.tets, self.n)
         return -jax.grad(self._nh_energy)(self.x)
 
+    @jax.named_scope("forces")
     def force_minus_tangent(self, w):
         """f(x) − T w (3, N, B). For the corotational element with its own tangent this is one
         kernel call, ``−Q K0 (Qᵀ(x + w) − X)``, instead of a force and a stiffness product."""
@@ -209,6 +210,7 @@ class _SlotCorrection:
     Layout: batch last, 3×3 block products unrolled; W batch-first.
     """
 
+    @jax.named_scope("slot_factor")
     def __init__(self, body: Body, cs, R):
         f = body.contact_slots
         n_nodes = body.n_nodes
@@ -253,6 +255,7 @@ class _SlotCorrection:
         eye = jnp.broadcast_to(jnp.eye(3 * f, dtype=dt), w.shape)
         self.l_inv = jax.lax.linalg.triangular_solve(chol, eye, left_side=True, lower=True)
 
+    @jax.named_scope("slot_correction")
     def correction(self, a, R):
         """``P Cᵀ (C P Cᵀ)⁻¹ C a`` for a = P r' (3, N, B) or (3, N, M, B)."""
         if a.ndim == 4:
@@ -274,6 +277,7 @@ class _SlotCorrection:
         return el.matvec(R, z)
 
 
+@jax.named_scope("node_frames")
 def _node_rotations(body: Body, Q):
     """Per-node frames (3, 3, N, B) for the preconditioner: the volume-weighted mean of the
     adjacent element rotations. Not re-orthonormalised: ``R P0 Rᵀ`` stays symmetric positive
@@ -286,6 +290,7 @@ def _node_rotations(body: Body, Q):
     return s.reshape(3, 3, body.n_nodes, Q.shape[-1]) * body.node_vol_inv[:, None]
 
 
+@jax.named_scope("rigid_balance")
 def _rigid_balance(ops: _Ops, delta, r):
     """Remove the net force and torque of the unconverged CG residual ``r`` (3, N, B) on the
     free dofs by a rigid velocity correction of ``delta``: ``δ += keep(Δv + Δω × d)`` with
@@ -323,6 +328,33 @@ def _dot(a, b):
 # ----------------------------------------------------------------------------- KKT solve
 
 
+@jax.named_scope("cable_columns")
+def _cable_columns(ops: _Ops, grad, active):
+    """Preconditioned cable columns P Jᵀ (3, N, C, B) of the active cables, and the projector
+    matrix W = J P Jᵀ (B, C, C) (identity rows for inactive cables)."""
+    body = ops.body
+    n_c = body.n_cables
+    eye = jnp.eye(n_c, dtype=grad.dtype)
+    # Jᵀ e_i for every active cable (C, 3, N, B) in one scatter, then P Jᵀ in one batched call.
+    if body.dense_precond:
+        # Jᵀ lives on the few nodes the cables touch: use only those columns of P0.
+        cd = np.asarray(body.cable_dof_nodes)
+        cols = cab.jac_transpose_columns(grad, body.cable_local, body.cable_w, active, len(cd))
+        cols = ops.keep(cols, cd)  # (3, n_cd, C, B)
+        rc = ops.R[:, :, cd][:, :, :, None, :]
+        q = el.tmatvec(rc, cols).reshape(3 * len(cd), -1)
+        z = (body.precond_cols @ q).reshape(3, body.n_nodes, n_c, -1)
+        pcols = ops.finish_precond(el.matvec(ops.R[:, :, :, None, :], z))
+    else:
+        cols = cab.jac_transpose_columns(grad, body.cable_nodes, body.cable_w, active,
+                                         body.n_nodes)
+        pcols = ops.precond(cols)  # (3, N, C, B)
+    W = cab.jac_apply_columns(grad, body.cable_nodes, body.cable_w, pcols)  # J_i P Jᵀ_j
+    W = W * active[:, None] * active[None, :] + eye[:, :, None] * (1.0 - active)[:, None, :]
+    W = jnp.moveaxis(W, -1, 0)  # (B, C, C)
+    return pcols, W
+
+
 def _kkt_solve(ops: _Ops, grad, rhs, c, active, iters: int, delta_c=None):
     """Solve ``A δ = rhs + Jᵀ μ + p, J δ = c`` (active cable rows only), with the components
     constrained by ``ops.keep`` prescribed to ``delta_c`` and ``p`` their reaction impulse,
@@ -346,24 +378,7 @@ def _kkt_solve(ops: _Ops, grad, rhs, c, active, iters: int, delta_c=None):
     if n_c == 0:
         delta, _, r = _pcg(ops, rhs, x0, _plain_split(ops), iters, None)
         return delta, jnp.zeros_like(c), r
-    eye = jnp.eye(n_c, dtype=rhs.dtype)
-    # Jᵀ e_i for every active cable (C, 3, N, B) in one scatter, then P Jᵀ in one batched call.
-    if body.dense_precond:
-        # Jᵀ lives on the few nodes the cables touch: use only those columns of P0.
-        cd = np.asarray(body.cable_dof_nodes)
-        cols = cab.jac_transpose_columns(grad, body.cable_local, body.cable_w, active, len(cd))
-        cols = ops.keep(cols, cd)  # (3, n_cd, C, B)
-        rc = ops.R[:, :, cd][:, :, :, None, :]
-        q = el.tmatvec(rc, cols).reshape(3 * len(cd), -1)
-        z = (body.precond_cols @ q).reshape(3, body.n_nodes, n_c, -1)
-        pcols = ops.finish_precond(el.matvec(ops.R[:, :, :, None, :], z))
-    else:
-        cols = cab.jac_transpose_columns(grad, body.cable_nodes, body.cable_w, active,
-                                         body.n_nodes)
-        pcols = ops.precond(cols)  # (3, N, C, B)
-    W = cab.jac_apply_columns(grad, body.cable_nodes, body.cable_w, pcols)  # J_i P Jᵀ_j
-    W = W * active[:, None] * active[None, :] + eye[:, :, None] * (1.0 - active)[:, None, :]
-    W = jnp.moveaxis(W, -1, 0)  # (B, C, C)
+    pcols, W = _cable_columns(ops, grad, active)
 
     def w_solve(y):  # y (C, B)
         return jnp.linalg.solve(W, y.T[..., None])[..., 0].T
@@ -403,6 +418,7 @@ def _plain_split(ops: _Ops):
     return lambda r: (r, ops.precond(r), None)
 
 
+@jax.named_scope("cg")
 def _pcg(ops: _Ops, rhs, x0, split, iters: int, y0):
     """(Projected) preconditioned CG on ``A x = rhs`` from x0 with a fixed iteration count.
 
@@ -621,10 +637,12 @@ def check_controls(body: Body, u, batch: int | None):
     return u
 
 
+@jax.named_scope("layout")
 def _to_internal(a):  # (B, N, 3) → (3, N, B)
     return jnp.transpose(a, (2, 1, 0))
 
 
+@jax.named_scope("layout")
 def _from_internal(a):  # (3, N, B) → (B, N, 3)
     return jnp.transpose(a, (2, 1, 0))
 
