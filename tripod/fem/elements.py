@@ -97,13 +97,13 @@ def mm(a, b):
 
 
 def matvec(a, v):
-    """``a @ v`` for (3, 3, ...) matrices and (3, ...) vectors."""
-    return jnp.stack([a[i, 0] * v[0] + a[i, 1] * v[1] + a[i, 2] * v[2] for i in range(3)])
+    """``a @ v`` for (3, 3, ...) matrices (or their :func:`planes`) and (3, ...) vectors."""
+    return jnp.stack([a[i][0] * v[0] + a[i][1] * v[1] + a[i][2] * v[2] for i in range(3)])
 
 
 def tmatvec(a, v):
-    """``aᵀ @ v`` for (3, 3, ...) matrices and (3, ...) vectors."""
-    return jnp.stack([a[0, i] * v[0] + a[1, i] * v[1] + a[2, i] * v[2] for i in range(3)])
+    """``aᵀ @ v`` for (3, 3, ...) matrices (or their :func:`planes`) and (3, ...) vectors."""
+    return jnp.stack([a[0][i] * v[0] + a[1][i] * v[1] + a[2][i] * v[2] for i in range(3)])
 
 
 def gather_elements(x, tets):
@@ -112,6 +112,23 @@ def gather_elements(x, tets):
     nodes of an element, and XLA CPU then copied every plane it sliced: the whole stiffness
     product ran 2.3–3.5× slower, tripod_coarse at 256–1024 copies.)"""
     return x[:, tets.T]
+
+
+def grad_planes(xe, grad_n):
+    """Σ_i x_i ⊗ ∇N_i as nested lists ``[c][j]`` of (E, B) planes, for (3, 4, E, B) ``xe``.
+
+    The stiffness product consumes these planes directly: stacking them into an array that
+    the next stage slices again split the kernel into ~10 XLA CPU fusions inside the CG loop,
+    each materialising its planes.
+    """
+    g = [[grad_n[:, i, j][:, None] for j in range(3)] for i in range(4)]
+    return [[xe[c, 0] * g[0][j] + xe[c, 1] * g[1][j] + xe[c, 2] * g[2][j] + xe[c, 3] * g[3][j]
+             for j in range(3)] for c in range(3)]
+
+
+def planes(a):
+    """A (3, 3, ...) array as nested lists ``[i][j]`` of its planes."""
+    return [[a[i, j] for j in range(3)] for i in range(3)]
 
 
 def grad_field(xe, grad_n):
@@ -186,8 +203,9 @@ def corotational_stress_product(G, Q, lam, mu, vol, grad_n, subtract_identity: b
     (``subtract_identity=True``).
 
     Args:
-      G: (3, 3, E, B) gradient field.
-      Q: (3, 3, E, B) element rotations.
+      G: (3, 3, E, B) gradient field, or nested lists ``[c][j]`` of its (E, B) planes
+        (:func:`grad_planes`, the fast form).
+      Q: (3, 3, E, B) element rotations, or their planes (:func:`planes`).
       lam, mu: (B,) Lamé parameters (kPa).
       vol: (E,) rest volumes (mm³).
       grad_n: (E, 4, 3) shape-function gradients (1/mm).
@@ -196,7 +214,7 @@ def corotational_stress_product(G, Q, lam, mu, vol, grad_n, subtract_identity: b
     Returns:
       (3, 4, E, B) nodal vectors (kg·mm/s²), to be summed into nodes.
     """
-    L = [[Q[0, a] * G[0, j] + Q[1, a] * G[1, j] + Q[2, a] * G[2, j] for j in range(3)]
+    L = [[Q[0][a] * G[0][j] + Q[1][a] * G[1][j] + Q[2][a] * G[2][j] for j in range(3)]
          for a in range(3)]
     if subtract_identity:
         for a in range(3):
@@ -205,7 +223,7 @@ def corotational_stress_product(G, Q, lam, mu, vol, grad_n, subtract_identity: b
     sig = [[mu * (L[a][j] + L[j][a]) + (lam * tr if a == j else 0.0) for j in range(3)]
            for a in range(3)]
     v = vol[:, None]
-    S = [[(Q[c, 0] * sig[0][j] + Q[c, 1] * sig[1][j] + Q[c, 2] * sig[2][j]) * v
+    S = [[(Q[c][0] * sig[0][j] + Q[c][1] * sig[1][j] + Q[c][2] * sig[2][j]) * v
           for j in range(3)] for c in range(3)]
     g = [[grad_n[:, i, j][:, None] for j in range(3)] for i in range(4)]
     return jnp.stack([jnp.stack([S[c][0] * g[i][0] + S[c][1] * g[i][1] + S[c][2] * g[i][2]

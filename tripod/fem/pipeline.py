@@ -96,8 +96,10 @@ class _Ops:
         F = el.grad_field(xe, body.grad_n)
         self.x = x
         self.Q = el.rotations(F, xe, body.rest_frame, cfg.rotation)
+        self.Qp = el.planes(self.Q)  # sliced once per linearisation, not per CG iteration
         self.F = F
         self.R = _node_rotations(body, self.Q)
+        self.Rp = el.planes(self.R)
         self.slots = None
         if contact is not None and body.contact_slots and body.dense_precond:
             self.slots = _SlotCorrection(body, contact, self.R)
@@ -126,8 +128,8 @@ class _Ops:
         kernel call, ``−Q K0 (Qᵀ(x + w) − X)``, instead of a force and a stiffness product."""
         if self.cfg.material == "corotational" and self.cfg.tangent == "element":
             b, pb = self.body, self.pb
-            Fw = el.grad_field(el.gather_elements(self.x + w, b.tets), b.grad_n)
-            fe = el.corotational_stress_product(Fw, self.Q, pb["lam"], pb["mu"], b.vol,
+            Fw = el.grad_planes(el.gather_elements(self.x + w, b.tets), b.grad_n)
+            fe = el.corotational_stress_product(Fw, self.Qp, pb["lam"], pb["mu"], b.vol,
                                                 b.grad_n, subtract_identity=True)
             return -el.scatter_nodes(fe, b.tets, self.n)
         return self.elastic_force() - self.tangent(w)
@@ -143,12 +145,12 @@ class _Ops:
         """T p with T = −∂f/∂x (positive semi-definite), p (3, N, B)."""
         b, pb, cfg = self.body, self.pb, self.cfg
         if cfg.tangent == "warped":
-            q = el.tmatvec(self.R, p).reshape(3 * self.n, -1)
+            q = el.tmatvec(self.Rp, p).reshape(3 * self.n, -1)
             kq = pb["lam"] * (b.k_lam @ q) + pb["mu"] * (b.k_mu @ q)
-            return el.matvec(self.R, kq.reshape(3, self.n, -1))
+            return el.matvec(self.Rp, kq.reshape(3, self.n, -1))
         if cfg.material == "corotational":
-            G = el.grad_field(el.gather_elements(p, b.tets), b.grad_n)
-            fe = el.corotational_stress_product(G, self.Q, pb["lam"], pb["mu"], b.vol, b.grad_n,
+            G = el.grad_planes(el.gather_elements(p, b.tets), b.grad_n)
+            fe = el.corotational_stress_product(G, self.Qp, pb["lam"], pb["mu"], b.vol, b.grad_n,
                                                 subtract_identity=False)
             return el.scatter_nodes(fe, b.tets, self.n)
         return jax.jvp(jax.grad(self._nh_energy), (self.x,), (p,))[1]
@@ -178,7 +180,7 @@ class _Ops:
         for M columns per copy: the shared nominal inverse rotated by node rotations, with
         the constrained components filtered out before and after (``S P S``)."""
         b = self.body
-        R = self.R if r.ndim == 3 else self.R[:, :, :, None, :]
+        R = self.Rp if r.ndim == 3 else self.R[:, :, :, None, :]
         q = el.tmatvec(R, self.keep(r))
         if b.dense_precond:
             z = (b.precond @ q.reshape(3 * self.n, -1)).reshape(q.shape)
@@ -191,7 +193,7 @@ class _Ops:
         """From ``a = P r'`` (r' already filtered) to the preconditioned vector: the Woodbury
         correction for contacts on the slot nodes, then the filter."""
         if self.slots is not None:
-            a = a - self.slots.correction(a, self.R)
+            a = a - self.slots.correction(a, self.Rp if a.ndim == 3 else self.R)
         return self.keep(a)
 
 
