@@ -96,14 +96,22 @@ def mm(a, b):
                                  for j in range(3)]) for i in range(3)])
 
 
+def _entry(a, i, j):
+    """a[i, j] of a (3, 3, ...) array or of its nested plane lists. (Indexing an array as
+    ``a[i][j]`` made the warped tangent 3× slower under XLA CPU: keep one indexing op.)"""
+    return a[i][j] if isinstance(a, (list, tuple)) else a[i, j]
+
+
 def matvec(a, v):
     """``a @ v`` for (3, 3, ...) matrices (or their :func:`planes`) and (3, ...) vectors."""
-    return jnp.stack([a[i][0] * v[0] + a[i][1] * v[1] + a[i][2] * v[2] for i in range(3)])
+    return jnp.stack([_entry(a, i, 0) * v[0] + _entry(a, i, 1) * v[1] + _entry(a, i, 2) * v[2]
+                      for i in range(3)])
 
 
 def tmatvec(a, v):
     """``aᵀ @ v`` for (3, 3, ...) matrices (or their :func:`planes`) and (3, ...) vectors."""
-    return jnp.stack([a[0][i] * v[0] + a[1][i] * v[1] + a[2][i] * v[2] for i in range(3)])
+    return jnp.stack([_entry(a, 0, i) * v[0] + _entry(a, 1, i) * v[1] + _entry(a, 2, i) * v[2]
+                      for i in range(3)])
 
 
 def gather_elements(x, tets):
@@ -214,8 +222,8 @@ def corotational_stress_product(G, Q, lam, mu, vol, grad_n, subtract_identity: b
     Returns:
       (3, 4, E, B) nodal vectors (kg·mm/s²), to be summed into nodes.
     """
-    L = [[Q[0][a] * G[0][j] + Q[1][a] * G[1][j] + Q[2][a] * G[2][j] for j in range(3)]
-         for a in range(3)]
+    L = [[_entry(Q, 0, a) * _entry(G, 0, j) + _entry(Q, 1, a) * _entry(G, 1, j)
+          + _entry(Q, 2, a) * _entry(G, 2, j) for j in range(3)] for a in range(3)]
     if subtract_identity:
         for a in range(3):
             L[a][a] = L[a][a] - 1.0
@@ -223,7 +231,8 @@ def corotational_stress_product(G, Q, lam, mu, vol, grad_n, subtract_identity: b
     sig = [[mu * (L[a][j] + L[j][a]) + (lam * tr if a == j else 0.0) for j in range(3)]
            for a in range(3)]
     v = vol[:, None]
-    S = [[(Q[c][0] * sig[0][j] + Q[c][1] * sig[1][j] + Q[c][2] * sig[2][j]) * v
+    S = [[(_entry(Q, c, 0) * sig[0][j] + _entry(Q, c, 1) * sig[1][j]
+           + _entry(Q, c, 2) * sig[2][j]) * v
           for j in range(3)] for c in range(3)]
     g = [[grad_n[:, i, j][:, None] for j in range(3)] for i in range(4)]
     return jnp.stack([jnp.stack([S[c][0] * g[i][0] + S[c][1] * g[i][1] + S[c][2] * g[i][2]
