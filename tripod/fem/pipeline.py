@@ -49,6 +49,8 @@ from tripod.fem.body import Body
 from tripod.fem.types import Params, State
 
 _TINY = 1e-30
+#: From this many copies on, the element kernels run on lists of (E, B) planes.
+_PLANES_MIN_BATCH = 16
 
 
 class SimulationError(RuntimeError):
@@ -96,10 +98,14 @@ class _Ops:
         F = el.grad_field(xe, body.grad_n)
         self.x = x
         self.Q = el.rotations(F, xe, body.rest_frame, cfg.rotation)
-        self.Qp = el.planes(self.Q)  # sliced once per linearisation, not per CG iteration
         self.F = F
         self.R = _node_rotations(body, self.Q)
-        self.Rp = el.planes(self.R)
+        # sliced once per linearisation, not per CG iteration (for a few copies the stacked
+        # arrays are faster: 1 copy of the leg ran 35 % slower on planes)
+        big = x.shape[-1] >= _PLANES_MIN_BATCH
+        self.Qp = el.planes(self.Q) if big else self.Q
+        self.Rp = el.planes(self.R) if big else self.R
+        self.grad = el.grad_planes if big else el.grad_field
         self.slots = None
         if contact is not None and body.contact_slots and body.dense_precond:
             self.slots = _SlotCorrection(body, contact, self.R)
@@ -128,7 +134,7 @@ class _Ops:
         kernel call, ``−Q K0 (Qᵀ(x + w) − X)``, instead of a force and a stiffness product."""
         if self.cfg.material == "corotational" and self.cfg.tangent == "element":
             b, pb = self.body, self.pb
-            Fw = el.grad_planes(el.gather_elements(self.x + w, b.tets), b.grad_n)
+            Fw = self.grad(el.gather_elements(self.x + w, b.tets), b.grad_n)
             fe = el.corotational_stress_product(Fw, self.Qp, pb["lam"], pb["mu"], b.vol,
                                                 b.grad_n, subtract_identity=True)
             return -el.scatter_nodes(fe, b.tets, self.n)
@@ -149,7 +155,7 @@ class _Ops:
             kq = pb["lam"] * (b.k_lam @ q) + pb["mu"] * (b.k_mu @ q)
             return el.matvec(self.Rp, kq.reshape(3, self.n, -1))
         if cfg.material == "corotational":
-            G = el.grad_planes(el.gather_elements(p, b.tets), b.grad_n)
+            G = self.grad(el.gather_elements(p, b.tets), b.grad_n)
             fe = el.corotational_stress_product(G, self.Qp, pb["lam"], pb["mu"], b.vol, b.grad_n,
                                                 subtract_identity=False)
             return el.scatter_nodes(fe, b.tets, self.n)
