@@ -53,10 +53,10 @@ LEG_PATCHES = ("leg0", "leg1", "leg2")
 #: Surface nodes this close to a leg's bottom (mm) form the ``feet`` set.
 FEET_HEIGHT = 15.0
 
-#: Contacts per copy the preconditioner is made exact for (``make_body(contact_slots=...)``),
-#: at most: the scene uses one slot per ``feet`` node up to this many. The standing coarse
-#: robot touches with its 24 feet nodes, and no more than 24 were in contact at once in the
-#: soak or the gaits; the Cholesky factor of the slots costs F³ per copy and solve.
+#: Contacts per copy the preconditioner is made exact for (``make_body(contact_slots=...)``):
+#: the standing coarse robot touches with 24 nodes. (24 slots were tried: the step was 5 %
+#: faster, but the scripted controller then needed 471 instead of 421 steps on the 50 goals,
+#: so more than 24 contacts do occur, and an unslotted contact is inexact.)
 CONTACT_SLOTS = 32
 #: The slots are chosen among the surface nodes this close to a leg's bottom (mm): every
 #: contact of the walking and soaked robot happened on the 24 ``feet`` nodes; 30 mm adds the
@@ -208,8 +208,7 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
     config = (config or ROBOT_CONFIG).replace(floor=floor)
     params = params or Params.create(dtype=dtype)
     body = make_body(m, config=config, params=params, anchor_radius=anchor_radius,
-                     contact_slots=(min(CONTACT_SLOTS, len(m.node_sets["feet"]))
-                                    if floor is not None else 0),
+                     contact_slots=CONTACT_SLOTS if floor is not None else 0,
                      contact_slot_nodes=feet_nodes(m, SLOT_HEIGHT),
                      contact_patches=_patches(m, contact_patches),
                      cable_max_outside=cable_max_outside, dtype=dtype)
