@@ -192,10 +192,11 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         never take part.
       contact_slots: how many contacting nodes per copy (at most) the dense preconditioner is
         made exact for, by a Woodbury correction of size 3·F per copy (F = ``contact_slots``,
-        chosen every step among the active contacts, wherever they are). Contacts beyond F are
-        still exact constraints but CG converges slowly on them, and with a few iterations the
-        contact forces come out wrong: size F for the contacts you expect (the standing robot
-        has 24). 0: no correction.
+        chosen every step among the active contacts on ``contact_slot_nodes``). Contacts beyond
+        F, or off those nodes, are still exact constraints but CG converges slowly on them, and
+        with a few iterations the contact forces come out wrong: size F for the contacts you
+        expect (the standing robot has 24; 24 slots changed the walking results, 32 did not).
+        0: no correction.
       contact_slot_nodes: the nodes the slots are chosen among (any form ``fixed`` takes;
         default: every contact node). Each application of the correction is one product with
         the preconditioner's columns at these nodes, (3N × 3S) per copy, so a small set where
