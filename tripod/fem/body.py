@@ -61,7 +61,9 @@ class Body:
       slot_nodes: (S,) int32 sorted nodes among which the contact slots are chosen (see
         ``make_body(contact_slot_nodes=...)``); precond_slot_cols: (3N, 3S) the columns of the
         dense preconditioner at their dofs (component-major: column c·S + j is component c of
-        node ``slot_nodes[j]``). Both empty without slots.
+        node ``slot_nodes[j]``); precond_slot_blocks: (S, S, 3, 3) its 3×3 blocks between
+        candidate pairs, ``[k, l, c, d]`` = P0 entry (component c of node k, component d of
+        node l), gathered per copy for the slot matrix. All empty without slots.
       config: static :class:`SimConfig`.
       node_set_names, cable_names: static names; node_sets: static dict name → tuple(indices).
       dense_precond: static, whether ``precond`` is dense.
@@ -89,6 +91,7 @@ class Body:
     contact_patch: jnp.ndarray
     slot_nodes: jnp.ndarray
     precond_slot_cols: jnp.ndarray
+    precond_slot_blocks: jnp.ndarray
     config: SimConfig = struct.field(pytree_node=False)
     cable_names: tuple = struct.field(pytree_node=False, default=())
     node_sets: dict = struct.field(pytree_node=False, default_factory=dict)
@@ -300,8 +303,11 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
     contact_slots = int(min(contact_slots, len(slot_nodes)))
     if contact_slots:
         slot_cols = precond[:, (slot_nodes[None, :] + n * np.arange(3)[:, None]).reshape(-1)]
+        slot_blocks = slot_cols.reshape(3, n, 3, len(slot_nodes))[:, slot_nodes].transpose(
+            1, 3, 0, 2)
     else:
         slot_nodes, slot_cols = np.zeros(0, np.int64), np.zeros((3 * n, 0))
+        slot_blocks = np.zeros((0, 0, 3, 3))
 
     def arr(a):
         return jnp.asarray(a, dtype=dtype)
@@ -323,6 +329,7 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         cable_local=jnp.asarray(cable_local, jnp.int32), precond_cols=arr(precond_cols),
         contact_mask=arr(contact), contact_patch=arr(patch), contact_slots=contact_slots,
         slot_nodes=jnp.asarray(slot_nodes, jnp.int32), precond_slot_cols=arr(slot_cols),
+        precond_slot_blocks=arr(slot_blocks),
         has_fixed=bool((free3 < 1).any()),
         cable_dof_nodes=tuple(int(i) for i in cd),
         config=config, cable_names=names, node_sets=node_sets, dense_precond=use_dense,

@@ -221,11 +221,9 @@ class _SlotCorrection:
     @jax.named_scope("slot_factor")
     def __init__(self, body: Body, cs, R):
         f = body.contact_slots
-        n_nodes = body.n_nodes
         dt = R.dtype
         n = cs.normal
         nodes = body.slot_nodes  # (S,) the static candidates
-        s = nodes.shape[0]
         # slots: the active candidates first (stable order), the rest padding with Π = 0
         loc = jnp.argsort(-cs.act[nodes], axis=0, stable=True)[:f]  # (F, B) into the set
         idx = nodes[loc]  # (F, B) node ids
@@ -241,10 +239,8 @@ class _SlotCorrection:
         self.p0s = body.precond_slot_cols  # (3N, 3S)
         # W = T P0_ss Tᵀ + (I − Π), built batch-first (B, 3, F, 3, F) from (B, F, F) planes:
         # P0 blocks at the slot pairs are gathered as contiguous 3×3 blocks
-        p0n = jnp.transpose(body.precond_slot_cols.reshape(3, n_nodes, 3, s)[:, nodes],
-                            (1, 3, 0, 2))  # (S, S, 3, 3): [k, l, c, d]
         loc_t = loc.T  # (B, F)
-        g = p0n[loc_t[:, :, None], loc_t[:, None, :]]  # (B, F, F, 3, 3)
+        g = body.precond_slot_blocks[loc_t[:, :, None], loc_t[:, None, :]]  # (B, F, F, 3, 3)
         tk = [[t[a, c].T[:, :, None] for c in range(3)] for a in range(3)]  # (B, F, 1)
         tl = [[t[a, c].T[:, None, :] for c in range(3)] for a in range(3)]  # (B, 1, F)
         left = [[sum(tk[a][c] * g[..., c, d] for c in range(3)) for d in range(3)]
@@ -272,8 +268,8 @@ class _SlotCorrection:
         ca = el.matvec(self.proj, jnp.take_along_axis(a, self.idx[None], 1))  # (3, F, B)
         # A batched matmul, not a broadcast multiply-and-sum: under vmap (the 4-D case) XLA CPU
         # in jaxlib 0.10.2 miscompiles that sum for batches of a few hundred copies and more
-        # (jax-ml/jax#39103; copies stopped being independent at B >= 400). It is also 3x
-        # faster (tests/test_contact.py).
+        # (jax-ml/jax#39103; copies stopped being independent at B >= 400; tested in
+        # tests/test_contact.py). It was also 3x faster.
         y = jnp.einsum("bkl,lb->kb", self.l_inv, ca.reshape(3 * f, -1))
         y = jnp.einsum("blk,lb->kb", self.l_inv, y).reshape(ca.shape)  # W⁻¹ C a
         q = el.tmatvec(self.rs, el.matvec(self.proj, y))  # Rᵀ Π y at the slot nodes
