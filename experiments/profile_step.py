@@ -37,12 +37,14 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=3, help="profiled steps")
     p.add_argument("--top", type=int, default=40, help="ops to list")
     p.add_argument("--mesh", default="tripod_coarse")
+    p.add_argument("--cg-iters", type=int, default=None, help="override the scene's CG iterations")
     a = p.parse_args(argv)
 
     from tripod import fem
-    from tripod.scenes import tripod_scene
+    from tripod.scenes import ROBOT_CONFIG, tripod_scene
 
-    sc = tripod_scene(a.mesh, dtype=jnp.float32)
+    cfg = ROBOT_CONFIG if a.cg_iters is None else ROBOT_CONFIG.replace(cg_iters=a.cg_iters)
+    sc = tripod_scene(a.mesh, dtype=jnp.float32, config=cfg)
     b = a.copies
     state = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), sc.settled)
     u = jnp.asarray(np.random.default_rng(0).uniform(0, 25, (b, sc.body.n_cables)), jnp.float32)

@@ -341,3 +341,37 @@ def test_slot_corrected_preconditioner_is_the_exact_constrained_inverse():
     ops0 = pl._Ops(plain, pl._batched_params(p, b, jnp.float64), x, None, cs)
     assert float(jnp.abs(ops0.precond(ops0.keep(ops0.system(v))) - v).max()) > 1e-3 * float(
         jnp.abs(v).max())
+
+
+def test_cable_columns_from_per_cable_blocks_match_the_full_preconditioner(tripod32):
+    """P Jᵀ of the nine cables, computed from each cable's own block of P0 columns, equals the
+    preconditioner applied to the full Jᵀ columns (filter, rotation, shared P0, slot
+    correction), with contacts on the feet where the cables are anchored, for a settled copy
+    and one turned by 30° (node frames ≠ I)."""
+    from tripod.fem import cables as cab
+    from tripod.fem import contact as con
+    from tripod.fem import pipeline as pl
+
+    sc = tripod32
+    body, s = sc.body, sc.settled
+    c, si = np.cos(np.pi / 6), np.sin(np.pi / 6)
+    rot = jnp.asarray([[c, -si, 0.0], [si, c, 0.0], [0.0, 0.0, 1.0]], jnp.float32)
+    x = jnp.stack([s.x.T, (s.x @ rot.T).T], -1)  # (3, N, 2)
+    f = jnp.stack([s.contact.T, (s.contact @ rot.T).T], -1)
+    pb = pl._batched_params(sc.params, 2, jnp.float32)
+    cs = con.candidates(body.config.floor, body.contact_mask, x, jnp.zeros_like(x), f,
+                        pb["friction"], body.config.dt)
+    act_nodes = np.flatnonzero(np.asarray(cs.act).max(1))
+    assert len(np.intersect1d(act_nodes, np.asarray(body.cable_block_nodes))) >= 6
+    ops = pl._Ops(body, pb, x, None, cs)
+    _, grad = cab.lengths_and_tangents(x, body.cable_nodes, body.cable_w, body.cable_seg)
+    active = jnp.ones((body.n_cables, 2), jnp.float32)
+    pcols, w = pl._cable_columns(ops, grad, active)
+    full = cab.jac_transpose_columns(grad, body.cable_nodes, body.cable_w, active,
+                                     body.n_nodes)
+    ref = ops.precond(full)  # (3, N, C, B)
+    scale = float(jnp.abs(ref).max())
+    np.testing.assert_allclose(np.asarray(pcols), np.asarray(ref), atol=2e-5 * scale)
+    w_ref = jnp.moveaxis(cab.jac_apply_columns(grad, body.cable_nodes, body.cable_w, ref), -1, 0)
+    np.testing.assert_allclose(np.asarray(w), np.asarray(w_ref), rtol=2e-4,
+                               atol=2e-5 * float(jnp.abs(w_ref).max()))

@@ -55,9 +55,14 @@ class Body:
       contact_patch: (P, N) 1.0 where a contact node belongs to friction patch p (each contact
         node in exactly one); (0, N) for per-node friction. Used by the ``projected`` friction
         model (see :class:`tripod.fem.contact.Floor`).
-      cable_local: (C, P, K) cable node indices into ``cable_dof_nodes`` (static, sorted node
-        ids the cables touch); precond_cols: (3N, 3·n_cd) the columns of the dense
-        preconditioner at those nodes' dofs (empty without a dense preconditioner).
+      cable_block_nodes: (C, n_b) int32 the nodes each cable touches (its embedding nodes,
+        padded by repeating the first); cable_block_local: (C, P, K) int32 each cable point's
+        embedding nodes as indices into its row of ``cable_block_nodes``;
+        precond_cable_blocks: (C, 3N, 3·n_b) the dense preconditioner's columns at each
+        cable's dofs (column a·n_b + j: component a of node ``cable_block_nodes[c, j]``; zero
+        for padding), so P Jᵀ costs one (3N × 3·n_b) product per cable (n_b ≈ 31 nodes on
+        the coarse tripod, against 207 for the union of the nine). Empty without a dense
+        preconditioner.
       slot_nodes: (S,) int32 sorted nodes among which the contact slots are chosen (see
         ``make_body(contact_slot_nodes=...)``); precond_slot_cols: (3N, 3S) the columns of the
         dense preconditioner at their dofs (component-major: column c·S + j is component c of
@@ -85,8 +90,9 @@ class Body:
     cable_w: jnp.ndarray
     cable_seg: jnp.ndarray
     cable_rest: jnp.ndarray
-    cable_local: jnp.ndarray
-    precond_cols: jnp.ndarray
+    cable_block_nodes: jnp.ndarray
+    cable_block_local: jnp.ndarray
+    precond_cable_blocks: jnp.ndarray
     contact_mask: jnp.ndarray
     contact_patch: jnp.ndarray
     slot_nodes: jnp.ndarray
@@ -96,7 +102,6 @@ class Body:
     cable_names: tuple = struct.field(pytree_node=False, default=())
     node_sets: dict = struct.field(pytree_node=False, default_factory=dict)
     dense_precond: bool = struct.field(pytree_node=False, default=True)
-    cable_dof_nodes: tuple = struct.field(pytree_node=False, default=())
     name: str = struct.field(pytree_node=False, default="body")
     contact_slots: int = struct.field(pytree_node=False, default=0)
     has_fixed: bool = struct.field(pytree_node=False, default=False)
@@ -278,16 +283,8 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         a0 = a0 * fr[:, :, None] * fr[:, None, :] + np.eye(3) * (1.0 - fr)[:, :, None]
         precond = np.linalg.inv(a0).transpose(1, 2, 0)  # (3, 3, N)
 
-    cnodes = packed["nodes"]
-    cd = np.unique(cnodes[packed["weights"] != 0]) if cnodes.size else np.zeros(0, np.int64)
-    local = np.zeros(n, np.int64)
-    local[cd] = np.arange(len(cd))
-    cable_local = local[cnodes] if cnodes.size else cnodes
-    if use_dense and len(cd):
-        dof_cols = (cd[None, :] + n * np.arange(3)[:, None]).reshape(-1)
-        precond_cols = precond[:, dof_cols]
-    else:
-        precond_cols = np.zeros((0, 0))
+    block_nodes, block_local, cable_blocks = _cable_blocks(
+        packed["nodes"], packed["weights"], precond if use_dense else None)
     if contact_slots and not use_dense:
         raise ValueError("contact_slots needs the dense preconditioner")
     if contact_slots < 0:
@@ -326,14 +323,37 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         k_lam=bcsr(kl), k_mu=bcsr(km), precond=arr(precond),
         cable_nodes=jnp.asarray(packed["nodes"], jnp.int32), cable_w=arr(packed["weights"]),
         cable_seg=arr(packed["seg_mask"]), cable_rest=arr(packed["rest_length"]),
-        cable_local=jnp.asarray(cable_local, jnp.int32), precond_cols=arr(precond_cols),
+        cable_block_nodes=jnp.asarray(block_nodes, jnp.int32),
+        cable_block_local=jnp.asarray(block_local, jnp.int32),
+        precond_cable_blocks=arr(cable_blocks),
         contact_mask=arr(contact), contact_patch=arr(patch), contact_slots=contact_slots,
         slot_nodes=jnp.asarray(slot_nodes, jnp.int32), precond_slot_cols=arr(slot_cols),
         precond_slot_blocks=arr(slot_blocks),
         has_fixed=bool((free3 < 1).any()),
-        cable_dof_nodes=tuple(int(i) for i in cd),
         config=config, cable_names=names, node_sets=node_sets, dense_precond=use_dense,
         name=mesh.name)
+
+
+def _cable_blocks(cnodes, weights, precond):
+    """Per-cable node lists, local point indices and preconditioner columns (see ``Body``)."""
+    n_c = cnodes.shape[0]
+    if not n_c:
+        return np.zeros((0, 0), np.int64), cnodes, np.zeros((0, 0, 0))
+    sets = [np.unique(cnodes[c][weights[c] != 0]) for c in range(n_c)]
+    n_b = max(len(s) for s in sets)
+    nodes = np.stack([np.pad(s, (0, n_b - len(s)), constant_values=s[0]) for s in sets])
+    local = np.zeros(cnodes.shape, np.int64)  # weight-0 padding points at local node 0
+    for c, s in enumerate(sets):
+        hit = weights[c] != 0
+        local[c][hit] = np.searchsorted(s, cnodes[c][hit])
+    if precond is None:
+        return nodes, local, np.zeros((0, 0, 0))
+    n = precond.shape[0] // 3
+    real = np.stack([np.arange(n_b) < len(s) for s in sets])  # (C, n_b)
+    dofs = nodes[:, None, :] + n * np.arange(3)[None, :, None]  # (C, 3, n_b)
+    cols = precond[:, dofs.reshape(n_c, -1)]  # (3N, C, 3·n_b)
+    cols = cols * np.tile(real, (1, 3))[None]
+    return nodes, local, cols.transpose(1, 0, 2)
 
 
 def _contact_patches(mesh: Mesh, contact: np.ndarray, spec) -> np.ndarray:

@@ -341,13 +341,20 @@ def _cable_columns(ops: _Ops, grad, active):
     eye = jnp.eye(n_c, dtype=grad.dtype)
     # Jᵀ e_i for every active cable (C, 3, N, B) in one scatter, then P Jᵀ in one batched call.
     if body.dense_precond:
-        # Jᵀ lives on the few nodes the cables touch: use only those columns of P0.
-        cd = np.asarray(body.cable_dof_nodes)
-        cols = cab.jac_transpose_columns(grad, body.cable_local, body.cable_w, active, len(cd))
-        cols = ops.keep(cols, cd)  # (3, n_cd, C, B)
-        rc = ops.R[:, :, cd][:, :, :, None, :]
-        q = el.tmatvec(rc, cols).reshape(3 * len(cd), -1)
-        z = (body.precond_cols @ q).reshape(3, body.n_nodes, n_c, -1)
+        # Jᵀ e_i lives on the ~30 nodes cable i touches: one (3N × 3·n_b) block of P0 per
+        # cable (6.6× fewer products than the columns of all cable-touched nodes)
+        n_b = body.cable_block_nodes.shape[1]
+        nodes = body.cable_block_nodes.T.reshape(-1)  # (n_b·C,) node of (j, i)
+        # Jᵀ e_i on cable i's own node list: (3, n_b, C, B), [:, j, i] at node (j, i)
+        cols = cab.jac_transpose_columns(grad, body.cable_block_local, body.cable_w, active,
+                                         n_b)
+        cols = ops.keep(cols.reshape(3, n_b * n_c, -1), nodes)  # (3, n_b·C, B)
+        q = el.tmatvec(ops.R[:, :, nodes], cols).reshape(3, n_b, n_c, -1)
+        q = jnp.transpose(q, (2, 0, 1, 3)).reshape(n_c, 3 * n_b, -1)  # (C, 3·n_b, B)
+        # copies stay the minor axis of the product (a (C, B, 3N) result was transposed
+        # element by element, 50 µs per copy-step)
+        z = jnp.einsum("cnk,ckb->cnb", body.precond_cable_blocks, q)  # (C, 3N, B)
+        z = jnp.transpose(z.reshape(n_c, 3, body.n_nodes, -1), (1, 2, 0, 3))  # (3, N, C, B)
         pcols = ops.finish_precond(el.matvec(ops.R[:, :, :, None, :], z))
     else:
         cols = cab.jac_transpose_columns(grad, body.cable_nodes, body.cable_w, active,
