@@ -231,3 +231,17 @@ def test_divergence_is_reported():
                      t=jnp.zeros(2), tension=jnp.zeros((2, 0)), contact=jnp.zeros((2, 1, 3)))
     with pytest.raises(fem.SimulationError, match="step 1"):
         fem.check_finite(traj)
+
+
+@pytest.mark.parametrize("n", [3, 12, 36, 96])
+def test_lower_triangular_inverse_matches_numpy(n):
+    """The contact-slot factor's triangular inverse (closed-form 3×3 blocks merged level by
+    level; 36 is padded to 48) against numpy, float64, for two matrices at once."""
+    from tripod.fem.pipeline import _lower_inverse
+
+    rng = np.random.default_rng(n)
+    low = np.tril(rng.normal(size=(2, n, n))) + 3.0 * np.eye(n)
+    got = np.asarray(_lower_inverse(jnp.asarray(low, jnp.float64)))
+    np.testing.assert_allclose(got, np.linalg.inv(low), atol=1e-12)
+    with pytest.raises(ValueError, match="multiple of 3"):
+        _lower_inverse(jnp.zeros((1, 4, 4)))

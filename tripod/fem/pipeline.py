@@ -253,11 +253,9 @@ class _SlotCorrection:
                        for a in range(3)], axis=1)  # (B, 3, F, 3, F)
         w = w.reshape(-1, 3 * f, 3 * f)
         # W = L Lᵀ; keep L⁻¹ (batch-leading (B, 3F, 3F)) and apply W⁻¹ = L⁻ᵀ L⁻¹ as two
-        # batched mat-vecs (see ``correction``): one triangular solve per linearisation
-        # instead of the two of a full inverse
-        chol = jnp.linalg.cholesky(w)
-        eye = jnp.broadcast_to(jnp.eye(3 * f, dtype=dt), w.shape)
-        self.l_inv = jax.lax.linalg.triangular_solve(chol, eye, left_side=True, lower=True)
+        # batched mat-vecs (see ``correction``): one triangular inverse per linearisation
+        # instead of the two triangular solves of a full inverse
+        self.l_inv = _lower_inverse(jnp.linalg.cholesky(w))
 
     @jax.named_scope("slot_correction")
     def correction(self, a, R):
@@ -279,6 +277,51 @@ class _SlotCorrection:
         # only the candidates' columns of P0: (3N × 3S), not (3N)²
         z = (self.p0s @ field.reshape(3 * s, -1)).reshape(a.shape)
         return el.matvec(R, z)
+
+
+def _diagonal_blocks(m, s: int):
+    """The diagonal (s × s) blocks of batch-leading matrices (B, n, n) → (B, n/s, s, s)."""
+    q = m.shape[-1] // s
+    i = jnp.arange(q)
+    return jnp.moveaxis(m.reshape(m.shape[0], q, s, q, s)[:, i, :, i, :], 0, 1)
+
+
+def _lower_inverse(low):
+    """Inverses of batch-leading lower-triangular matrices (B, n, n), n a multiple of 3.
+
+    Bottom-up over block sizes 3, 6, 12, …: the 3 × 3 diagonal blocks are inverted in closed
+    form, then pairs of neighbouring diagonal blocks are merged with
+    ``[[A, 0], [C, D]]⁻¹ = [[A⁻¹, 0], [−D⁻¹ C A⁻¹, D⁻¹]]``, all blocks of a level in one
+    batched product. Sizes other than 3·2ᵏ are padded with an identity block. This replaces
+    LAPACK's ``trsm`` against an identity, which took ~190 µs per copy-step and
+    factorisation inside the robot's step on XLA CPU (jaxlib 0.10.2; 30–40 µs alone)."""
+    b, n = low.shape[0], low.shape[-1]
+    if n % 3:
+        raise ValueError(f"matrix size {n} is not a multiple of 3")
+    size = 3
+    while size < n:
+        size *= 2
+    if size > n:
+        pad = jnp.broadcast_to(jnp.eye(size - n, dtype=low.dtype), (b, size - n, size - n))
+        low = jnp.concatenate([jnp.pad(low, ((0, 0), (0, 0), (0, size - n))),
+                               jnp.pad(pad, ((0, 0), (0, 0), (n, 0)))], axis=1)
+    d = _diagonal_blocks(low, 3)  # (B, q, 3, 3): [[a, 0, 0], [b, c, 0], [d, e, f]]
+    ia, ic, i_f = 1.0 / d[..., 0, 0], 1.0 / d[..., 1, 1], 1.0 / d[..., 2, 2]
+    z = jnp.zeros_like(ia)
+    x = jnp.stack([jnp.stack([ia, z, z], -1),
+                   jnp.stack([-d[..., 1, 0] * ia * ic, ic, z], -1),
+                   jnp.stack([(d[..., 1, 0] * d[..., 2, 1] - d[..., 1, 1] * d[..., 2, 0])
+                              * ia * ic * i_f, -d[..., 2, 1] * ic * i_f, i_f], -1)], -2)
+    s = 3
+    while s < size:
+        q2 = size // (2 * s)
+        i = jnp.arange(q2)
+        c = jnp.moveaxis(low.reshape(b, q2, 2, s, q2, 2, s)[:, i, 1, :, i, 0, :], 0, 1)
+        xa, xd = x[:, 0::2], x[:, 1::2]  # (B, q2, s, s) inverses of the A and D blocks
+        top = jnp.concatenate([xa, jnp.zeros_like(xa)], -1)
+        x = jnp.concatenate([top, jnp.concatenate([-(xd @ (c @ xa)), xd], -1)], -2)
+        s *= 2
+    return x[:, 0, :n, :n]
 
 
 @jax.named_scope("node_frames")
