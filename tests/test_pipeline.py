@@ -245,3 +245,22 @@ def test_lower_triangular_inverse_matches_numpy(n):
     np.testing.assert_allclose(got, np.linalg.inv(low), atol=1e-12)
     with pytest.raises(ValueError, match="multiple of 3"):
         _lower_inverse(jnp.zeros((1, 4, 4)))
+
+
+def test_materialise_is_the_identity_with_identity_derivative():
+    """The fusion-boundary helper returns its inputs unchanged (NaN and inf included), under jit
+    and vmap, and differentiates as the identity."""
+    a = jnp.asarray([[1.0, -2.0], [np.inf, 3.5]])
+    b = jnp.asarray([np.nan, 4.0])
+    for fn in (pl._materialise, jax.jit(pl._materialise)):
+        out = fn((a, {"b": b}))
+        np.testing.assert_array_equal(np.asarray(out[0]), np.asarray(a))
+        np.testing.assert_array_equal(np.asarray(out[1]["b"]), np.asarray(b))
+    nan_first = jnp.asarray([np.nan, 1.0])  # trip count 0: values still pass through
+    np.testing.assert_array_equal(np.asarray(pl._materialise((nan_first,))[0]),
+                                  np.asarray(nan_first))
+    x = jnp.asarray([0.5, -1.5, 2.0])
+    np.testing.assert_allclose(np.asarray(jax.vmap(lambda r: pl._materialise((r,))[0])(
+        jnp.stack([x, 2 * x]))), np.asarray(jnp.stack([x, 2 * x])))
+    g = jax.grad(lambda y: jnp.sum(pl._materialise((y ** 2,))[0] * x))(x)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(2 * x * x))

@@ -305,7 +305,9 @@ def _project_cone(cs: ContactSet, hit, pn, gap, vn, impulse, mu, patch, floor: F
     prev = cs.fn_prev * act0
     pos = jnp.maximum(pn, 0.0) * act0 / h  # first-solve normal force (kg·mm/s²)
     if patch is not None and patch.shape[0] > 0:  # sum over each patch, spread back
-        pt_p = jnp.einsum("pn,cnb->cpb", patch, pt)
+        # per component: (P, N) @ (N, B) keeps the copies minor (an einsum over (3, N, B) was
+        # transposed to (3B, N) first, 37 µs per copy-step at 1,024 copies)
+        pt_p = jnp.stack([patch @ pt[c] for c in range(3)])
         prev_p = patch @ prev
         had = prev_p > 0  # (P, B)
         load_p = jnp.where(had, prev_p, jnp.maximum(patch @ (pn * act0), 0.0) / h)
@@ -314,7 +316,7 @@ def _project_cone(cs: ContactSet, hit, pn, gap, vn, impulse, mu, patch, floor: F
         weight = jnp.where(patch.T @ had.astype(dt) > 0, prev, pos)
         weight_p = patch @ weight
         cap = mu_b * weight * (patch.T @ (load_p / jnp.where(weight_p > 0, weight_p, 1.0)))
-        dir_ = jnp.einsum("pn,cpb->cnb", patch, pt_p / ptn_p)
+        dir_ = jnp.stack([patch.T @ (pt_p[c] / ptn_p) for c in range(3)])
     else:
         load = jnp.where(prev > 0, prev, pos)
         ptn = jnp.sqrt(ndot(pt, pt) + 1e-30)

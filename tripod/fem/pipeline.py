@@ -36,6 +36,7 @@ public functions take and return per-copy ``(N, 3)`` states or batched ``(B, N, 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import functools
 
 import jax
@@ -55,6 +56,44 @@ _PLANES_MIN_BATCH = 16
 
 class SimulationError(RuntimeError):
     """A rollout produced non-finite values or inverted elements."""
+
+
+@jax.custom_jvp
+def _materialise(tree):
+    """``tree`` (of float arrays) unchanged, but computed once into memory.
+
+    XLA CPU fuses cheap elementwise producers into each of their consumers and recomputes them
+    there, and drops optimisation barriers before fusion (jaxlib 0.10.2). The contact sets are
+    derived from the (B, N, 3) state through strided transposing reads; they were recomputed
+    inside every 9-column cable fusion and the output transposes (at 1,024 copies 1,477 →
+    1,045 µs per copy-step with this). A while loop whose trip count XLA cannot know (1, from
+    the data; 0 for a NaN, which leaves the values as they are) is a fusion boundary; its
+    body adds zero. Derivative: the identity."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    first = leaves[0].reshape(-1)[0]
+    trips = (first == first).astype(jnp.int32)
+
+    def body(carry):  # k · 0.0 in floating point is not folded away (an integer k · 0 is)
+        k, vals = carry
+        return k + 1, [v + k.astype(v.dtype) * 0.0 for v in vals]
+
+    _, out = jax.lax.while_loop(lambda c: c[0] < trips, body, (jnp.int32(0), leaves))
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
+@_materialise.defjvp
+def _materialise_jvp(primals, tangents):
+    return _materialise(primals[0]), tangents[0]
+
+
+_CONTACT_ARRAYS = ("act", "stick", "slide", "delta0", "friction", "fric_dir", "fn_prev")
+
+
+def _materialise_contact(cs):
+    """A :class:`tripod.fem.contact.ContactSet` with its arrays computed once (see
+    :func:`_materialise`)."""
+    vals = _materialise(tuple(getattr(cs, k) for k in _CONTACT_ARRAYS))
+    return dataclasses.replace(cs, **dict(zip(_CONTACT_ARRAYS, vals, strict=True)))
 
 
 # ----------------------------------------------------------------------------- batch context
@@ -523,8 +562,8 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
     target = body.cable_rest[:, None] - u if mode != "force" else None
     cs = None
     if cfg.floor is not None:
-        cs = con.candidates(cfg.floor, body.contact_mask, x, v, contact_force, pb["friction"],
-                            h)
+        cs = _materialise_contact(con.candidates(cfg.floor, body.contact_mask, x, v,
+                                                 contact_force, pb["friction"], h))
     v_k = v
     mu_acc = jnp.zeros_like(u) if n_c else jnp.zeros((0, x.shape[-1]), x.dtype)
     p_acc = jnp.zeros_like(x)
@@ -580,8 +619,9 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
             # second pass: add unpredicted floor hits, release adhesive contacts, and turn
             # cables beyond the actuator's force limit into force-controlled ones; re-solve
             if contact_pass:
-                cs = con.refine(cfg.floor, cs, body.contact_mask, x, v, v + delta,
-                                cs.constrained(r), h, pb["friction"], body.contact_patch)
+                cs = _materialise_contact(con.refine(
+                    cfg.floor, cs, body.contact_mask, x, v, v + delta, cs.constrained(r), h,
+                    pb["friction"], body.contact_patch))
                 ops = ops.with_contact(cs)
                 delta_c = cs.delta0 * body.free[:, :, None]
             rhs2 = rhs0 + (h * cs.friction if cs is not None else 0.0)
@@ -717,8 +757,10 @@ def step_batch(body: Body, params: Params, state: State, u) -> State:
     batch = state.x.shape[0]
     u = check_controls(body, u, batch)
     pb = _batched_params(params, batch, body.rest_x.dtype)
-    x, v, ten, fc = _step_core(body, pb, _to_internal(state.x), _to_internal(state.v),
-                               state.tension.T, u.T, _to_internal(state.contact))
+    # transposed once into memory, not inside every consumer (see ``_materialise``)
+    x, v, fc = _materialise((_to_internal(state.x), _to_internal(state.v),
+                             _to_internal(state.contact)))
+    x, v, ten, fc = _step_core(body, pb, x, v, state.tension.T, u.T, fc)
     return State(x=_from_internal(x), v=_from_internal(v), t=state.t + body.config.dt,
                  tension=ten.T, contact=_from_internal(fc))
 
