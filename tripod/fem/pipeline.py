@@ -421,7 +421,7 @@ def _cable_columns(ops: _Ops, grad, active):
     body = ops.body
     n_c = body.n_cables
     eye = jnp.eye(n_c, dtype=grad.dtype)
-    # Jᵀ e_i for every active cable (C, 3, N, B) in one scatter, then P Jᵀ in one batched call.
+    # Jᵀ e_i for every active cable in one scatter, then P Jᵀ in one batched call
     if body.dense_precond:
         # Jᵀ e_i lives on the ~30 nodes cable i touches: one (3N × 3·n_b) block of P0 per
         # cable (6.6× fewer products than the columns of all cable-touched nodes)
