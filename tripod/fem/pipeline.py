@@ -757,9 +757,11 @@ def step_batch(body: Body, params: Params, state: State, u) -> State:
     batch = state.x.shape[0]
     u = check_controls(body, u, batch)
     pb = _batched_params(params, batch, body.rest_x.dtype)
-    # transposed once into memory, not inside every consumer (see ``_materialise``)
-    x, v, fc = _materialise((_to_internal(state.x), _to_internal(state.v),
-                             _to_internal(state.contact)))
+    x, v, fc = _to_internal(state.x), _to_internal(state.v), _to_internal(state.contact)
+    if body.config.floor is not None:
+        # transposed once into memory, not again inside every consumer of the contact sets
+        # (see ``_materialise``); bodies without a floor have no such consumers
+        x, v, fc = _materialise((x, v, fc))
     x, v, ten, fc = _step_core(body, pb, x, v, state.tension.T, u.T, fc)
     return State(x=_from_internal(x), v=_from_internal(v), t=state.t + body.config.dt,
                  tension=ten.T, contact=_from_internal(fc))
