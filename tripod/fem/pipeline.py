@@ -562,6 +562,10 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
     target = body.cable_rest[:, None] - u if mode != "force" else None
     cs = None
     if cfg.floor is not None:
+        # the (transposed) state and the contact sets computed once into memory, not again
+        # inside every consumer (see ``_materialise``); without a floor there are no such
+        # consumers, and the free leg's round-off then changed with the batch size
+        x, v, contact_force = _materialise((x, v, contact_force))
         cs = _materialise_contact(con.candidates(cfg.floor, body.contact_mask, x, v,
                                                  contact_force, pb["friction"], h))
     v_k = v
@@ -757,12 +761,8 @@ def step_batch(body: Body, params: Params, state: State, u) -> State:
     batch = state.x.shape[0]
     u = check_controls(body, u, batch)
     pb = _batched_params(params, batch, body.rest_x.dtype)
-    x, v, fc = _to_internal(state.x), _to_internal(state.v), _to_internal(state.contact)
-    if body.config.floor is not None:
-        # transposed once into memory, not again inside every consumer of the contact sets
-        # (see ``_materialise``); bodies without a floor have no such consumers
-        x, v, fc = _materialise((x, v, fc))
-    x, v, ten, fc = _step_core(body, pb, x, v, state.tension.T, u.T, fc)
+    x, v, ten, fc = _step_core(body, pb, _to_internal(state.x), _to_internal(state.v),
+                               state.tension.T, u.T, _to_internal(state.contact))
     return State(x=_from_internal(x), v=_from_internal(v), t=state.t + body.config.dt,
                  tension=ten.T, contact=_from_internal(fc))
 
