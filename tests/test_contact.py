@@ -160,7 +160,7 @@ def test_contact_jit_vmap_and_gradient(rollout_fn):
 
 def test_tripod_gradient_through_50_steps_with_contact(tripod32):
     sc = tripod32
-    u = jnp.zeros((50, 9), jnp.float32).at[:, 0].set(jnp.linspace(0, 5.0, 50))
+    u = jnp.zeros((50, 9), jnp.float32).at[:, 0].set(jnp.linspace(0, 5.0, 50, dtype=jnp.float32))
 
     def height(E):
         fin, _ = fem.rollout(sc.body, sc.params.replace(E=E), sc.settled, u, save_every=50)
