@@ -112,6 +112,28 @@ def test_corotational_force_matches_autodiff_oracle(cube):
         gravity=jnp.zeros(3)), x)), float(energy2(x)), rtol=1e-10)
 
 
+def test_warped_tangent_equals_element_tangent_when_the_body_turns_rigidly(cube):
+    """The warped tangent R K0 Rᵀ (one shared sparse rest stiffness, rotated per node) equals
+    the element tangent Σ Q K0ₑ Qᵀ when every element and node turns by the same R (and at
+    rest), for every copy of batches of 1, 3, 8, 12 and 16 copies: the sparse product pads its
+    columns to a multiple of 8, and from 16 copies on the kernels use plane lists."""
+    warped = fem.make_body(cube, config=fem.SimConfig(tangent="warped"))
+    element = fem.make_body(cube, config=fem.SimConfig(tangent="element"))
+    rng = np.random.default_rng(3)
+    for r in (np.eye(3), _rotation([1.0, -2.0, 0.5], 1.1)):
+        x = cube.nodes @ r.T + np.array([5.0, -3.0, 2.0])
+        for b in (1, 3, 8, 12, 16):
+            p = fem.Params.create(E=jnp.asarray(rng.uniform(0.5, 2.0, b) * E), nu=NU)
+            pb = pl._batched_params(p, b, jnp.float64)
+            xi = pl._to_internal(jnp.broadcast_to(jnp.asarray(x), (b,) + x.shape))
+            v = jnp.asarray(rng.normal(size=(3, cube.nodes.shape[0], b)))
+            tw = pl._Ops(warped, pb, xi).tangent(v)
+            te = pl._Ops(element, pb, xi).tangent(v)
+            assert tw.shape == te.shape == v.shape
+            np.testing.assert_allclose(np.asarray(tw), np.asarray(te),
+                                       atol=1e-10 * float(jnp.abs(te).max()))
+
+
 def _static(body, params, x0, steps=40):
     """Quasi-static solve: a large implicit step with Newton iterations, repeated."""
     s = fem.init_state(body, x=x0)

@@ -19,6 +19,8 @@ Examples::
     python -m tripod.bench                       # default sweep → runs/bench/bench-<host>.json
     python -m tripod.bench --quick               # a small sweep for a smoke check
     python -m tripod.bench --meshes tripod_coarse --copies 256 1024 --tangents element warped
+    python -m tripod.bench --floor --meshes tripod_coarse --copies 1024 --tangents element \
+        --floor-passes 1 --max-cable-tension 0 --cg-iters 2   # a cheaper solver variant
 """
 
 from __future__ import annotations
@@ -52,14 +54,15 @@ def _machine() -> dict:
     return info
 
 
-def _scene(mesh_name: str, cfg, floor: bool = False):
+def _scene(mesh_name: str, cfg, floor: bool = False, floor_passes: int = 2,
+           max_cable_tension: float | None = 1.0e5):
     """(body, params, initial state) of the benchmarked scene."""
     from tripod import fem
-    from tripod.scenes import ANCHOR_RADIUS, LEG_MASS, tripod_scene
+    from tripod.scenes import ANCHOR_RADIUS, LEG_MASS, study_floor, tripod_scene
 
     if floor and not mesh_name.startswith("leg"):
-        sc = tripod_scene(mesh_name, config=cfg.replace(max_cable_tension=1.0e5),
-                          dtype=jnp.float32)
+        sc = tripod_scene(mesh_name, config=cfg.replace(max_cable_tension=max_cable_tension),
+                          floor=study_floor(floor_passes), dtype=jnp.float32)
         return sc.body, sc.params, sc.settled
 
     mesh = fem.load_mesh(mesh_name)
@@ -76,12 +79,18 @@ def _scene(mesh_name: str, cfg, floor: bool = False):
 
 def bench_one(mesh_name: str, copies: int, tangent: str, cg_iters: int, steps: int,
               repeats: int = 3, max_cable_speed: float | None = 500.0,
-              floor: bool = False) -> dict:
-    """Time ``steps`` jitted steps (one ``lax.scan``) for ``copies`` copies; best of repeats."""
+              floor: bool = False, floor_passes: int = 2,
+              max_cable_tension: float | None = 1.0e5) -> dict:
+    """Time ``steps`` jitted steps (one ``lax.scan``) for ``copies`` copies; best of repeats.
+
+    ``floor_passes`` (contact solves per step: 2 = projected friction, the scene default; 1 =
+    lagged friction) and ``max_cable_tension`` (mN, None = no limit and no clamp re-solve) set
+    the floor scene's solver variant; both are ignored without ``floor``.
+    """
     from tripod import fem
 
     cfg = fem.SimConfig(tangent=tangent, cg_iters=cg_iters, max_cable_speed=max_cable_speed)
-    body, params, s0 = _scene(mesh_name, cfg, floor)
+    body, params, s0 = _scene(mesh_name, cfg, floor, floor_passes, max_cable_tension)
     state = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (copies,) + a.shape), s0)
     rng = np.random.default_rng(0)
     controls = jnp.asarray(rng.uniform(0, 25, (steps, copies, body.n_cables)), jnp.float32)
@@ -109,7 +118,12 @@ def bench_one(mesh_name: str, copies: int, tangent: str, cg_iters: int, steps: i
     return {
         "mesh": mesh_name, "n_nodes": body.n_nodes, "n_tets": body.n_tets,
         "n_cables": body.n_cables, "floor": body.config.floor is not None,
-        "contact_slots": body.contact_slots, "copies": copies, "tangent": tangent,
+        "contact_slots": body.contact_slots,
+        "contact_passes": body.config.floor.passes if body.config.floor is not None else None,
+        "friction_model": (body.config.floor.friction_model if body.config.floor is not None
+                           else None),
+        "max_cable_tension_mN": body.config.max_cable_tension,
+        "copies": copies, "tangent": tangent,
         "cg_iters": cg_iters,
         "max_cable_speed_mm_s": max_cable_speed,
         "preconditioner": "dense" if body.dense_precond else "block_jacobi",
@@ -132,6 +146,12 @@ def main(argv=None) -> None:
                    help="actuator speed limit (mm/s) for the random commands; 0 = none")
     p.add_argument("--floor", action="store_true",
                    help="tripod meshes stand on the floor (contact, friction) from rest")
+    p.add_argument("--floor-passes", type=int, choices=(1, 2), default=2,
+                   help="contact solves per step on the floor (2: projected friction, the "
+                        "scene default; 1: lagged friction, one solve)")
+    p.add_argument("--max-cable-tension", type=float, default=1.0e5,
+                   help="actuator force limit (mN) of the floor scene; 0 = none (no clamp "
+                        "re-solve)")
     p.add_argument("--quick", action="store_true", help="1 and 64 copies, leg only")
     p.add_argument("--out", default=None, help="JSON path (default runs/bench/bench-<dev>.json)")
     a = p.parse_args(argv)
@@ -150,7 +170,9 @@ def main(argv=None) -> None:
           f"{'Melem-it/s':>11s} {'us/copy-step':>12s} {'compile s':>9s}")
     for mesh, copies, tangent in tqdm(jobs, desc="bench", leave=False):
         r = bench_one(mesh, copies, tangent, a.cg_iters, a.steps,
-                      max_cable_speed=a.max_cable_speed or None, floor=a.floor)
+                      max_cable_speed=a.max_cable_speed or None, floor=a.floor,
+                      floor_passes=a.floor_passes,
+                      max_cable_tension=a.max_cable_tension or None)
         rows.append(r)
         tqdm.write(f"{mesh:14s} {r['n_tets']:6d} {tangent:8s} {copies:6d} "
                    f"{r['env_steps_per_s']:12.0f} {r['element_iterations_per_s'] / 1e6:11.2f} "

@@ -191,7 +191,7 @@ class _Ops:
         b, pb, cfg = self.body, self.pb, self.cfg
         if cfg.tangent == "warped":
             q = el.tmatvec(self.Rp, p).reshape(3 * self.n, -1)
-            kq = pb["lam"] * (b.k_lam @ q) + pb["mu"] * (b.k_mu @ q)
+            kq = pb["lam"] * _sparse_matmul(b.k_lam, q) + pb["mu"] * _sparse_matmul(b.k_mu, q)
             return el.matvec(self.Rp, kq.reshape(3, self.n, -1))
         if cfg.material == "corotational":
             G = self.grad(el.gather_elements(p, b.tets), b.grad_n)
@@ -240,6 +240,17 @@ class _Ops:
         if self.slots is not None:
             a = a - self.slots.correction(a, self.Rp if a.ndim == 3 else self.R)
         return self.keep(a)
+
+
+def _sparse_matmul(k, q):
+    """``k @ q`` for a shared sparse (BCSR) matrix k (n, n) and q (n, m), with m padded to a
+    multiple of 8: XLA CPU's BCSR product took 4–5× longer for 1, 2, 4 or 12 columns than for
+    8 or 16 (tripod rest stiffness, 3n = 1,188: ~390 µs for 1 column, ~90 µs for 16)."""
+    m = q.shape[-1]
+    pad = -m % 8
+    if not pad:
+        return k @ q
+    return (k @ jnp.pad(q, ((0, 0), (0, pad))))[:, :m]
 
 
 class _SlotCorrection:
