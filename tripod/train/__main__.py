@@ -2,7 +2,7 @@
 
 Examples::
 
-    python -m tripod.train                   # preset residual: PPO on the scripted gait, ≈ 25 min
+    python -m tripod.train                   # preset residual: PPO on the scripted gait, ≈ 10 min
     python -m tripod.train --preset cpu      # the study's raw cable actions, 800k steps, ≈ 50 min
     python -m tripod.train --preset smoke    # TripodLeg in seconds
     python -m tripod.train --preset gpu      # long GPU run (raw cable actions)
