@@ -86,14 +86,12 @@ def _materialise_jvp(primals, tangents):
     return _materialise(primals[0]), tangents[0]
 
 
-_CONTACT_ARRAYS = ("act", "stick", "slide", "delta0", "friction", "fric_dir", "fn_prev")
-
-
 def _materialise_contact(cs):
-    """A :class:`tripod.fem.contact.ContactSet` with its arrays computed once (see
-    :func:`_materialise`)."""
-    vals = _materialise(tuple(getattr(cs, k) for k in _CONTACT_ARRAYS))
-    return dataclasses.replace(cs, **dict(zip(_CONTACT_ARRAYS, vals, strict=True)))
+    """A :class:`tripod.fem.contact.ContactSet` with all its arrays (every field but the
+    static ``normal``) computed once (see :func:`_materialise`)."""
+    names = [f.name for f in dataclasses.fields(cs) if f.name != "normal"]
+    vals = _materialise(tuple(getattr(cs, k) for k in names))
+    return dataclasses.replace(cs, **dict(zip(names, vals, strict=True)))
 
 
 # ----------------------------------------------------------------------------- batch context
