@@ -35,6 +35,7 @@ VARIANTS = {
     "projected_cg_iters_12": ({"cg_iters": 12}, {"friction_model": "projected"}, {}),
     "projected_friction_1": ({}, {"friction_model": "projected"}, {"friction": 1.0}),
     "projected_node": ({}, {"friction_model": "projected"}, {}, {"contact_patches": "node"}),
+    "smooth": ({}, {"friction_model": "smooth", "passes": 1}, {}),
 }
 
 

@@ -38,13 +38,20 @@ def main(argv=None) -> None:
     p.add_argument("--top", type=int, default=40, help="ops to list")
     p.add_argument("--mesh", default="tripod_coarse")
     p.add_argument("--cg-iters", type=int, default=None, help="override the scene's CG iterations")
+    p.add_argument("--friction-model", default=None,
+                   help="Floor.friction_model (default: the scene's)")
+    p.add_argument("--max-cable-tension", type=float, default=None,
+                   help="actuator force limit (mN; 0 = none; default: the scene's)")
     a = p.parse_args(argv)
 
     from tripod import fem
-    from tripod.scenes import ROBOT_CONFIG, tripod_scene
+    from tripod.scenes import ROBOT_CONFIG, STUDY_FLOOR, study_floor, tripod_scene
 
     cfg = ROBOT_CONFIG if a.cg_iters is None else ROBOT_CONFIG.replace(cg_iters=a.cg_iters)
-    sc = tripod_scene(a.mesh, dtype=jnp.float32, config=cfg)
+    if a.max_cable_tension is not None:
+        cfg = cfg.replace(max_cable_tension=a.max_cable_tension or None)
+    floor = STUDY_FLOOR if a.friction_model is None else study_floor(model=a.friction_model)
+    sc = tripod_scene(a.mesh, dtype=jnp.float32, config=cfg, floor=floor)
     b = a.copies
     state = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), sc.settled)
     u = jnp.asarray(np.random.default_rng(0).uniform(0, 25, (b, sc.body.n_cables)), jnp.float32)

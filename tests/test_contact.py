@@ -220,7 +220,7 @@ def test_friction_patches():
 
 def test_bad_floor_config_is_rejected():
     with pytest.raises(ValueError, match="friction_model"):
-        fem.Floor(friction_model="smooth")
+        fem.Floor(friction_model="sticky")
     with pytest.raises(ValueError, match="passes=2"):
         fem.Floor(passes=1)
     with pytest.raises(ValueError, match="normal"):
@@ -262,6 +262,7 @@ def test_contact_slot_correction_is_exact_at_large_batches():
     sc.rs = jnp.asarray(rng.normal(size=(3, 3, f, b)), jnp.float32)
     sc.p0s = jnp.asarray(rng.normal(size=(3 * n, 3 * n)) / n, jnp.float32)
     sc.loc = sc.idx  # the slot candidates are all n nodes
+    sc.static = False  # slots chosen per copy (F < S)
     R = jnp.asarray(rng.normal(size=(3, 3, n, b)), jnp.float32)
     a = jnp.asarray(rng.normal(size=(3, n, m, b)), jnp.float32)
     out = np.asarray(jax.jit(sc.correction)(a, R))

@@ -35,6 +35,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tripod.fem.contact import FRICTION_MODELS
+
 
 def _machine() -> dict:
     dev = jax.devices()[0]
@@ -55,14 +57,14 @@ def _machine() -> dict:
 
 
 def _scene(mesh_name: str, cfg, floor: bool = False, floor_passes: int = 2,
-           max_cable_tension: float | None = 1.0e5):
+           max_cable_tension: float | None = 1.0e5, friction_model: str | None = None):
     """(body, params, initial state) of the benchmarked scene."""
     from tripod import fem
     from tripod.scenes import ANCHOR_RADIUS, LEG_MASS, study_floor, tripod_scene
 
     if floor and not mesh_name.startswith("leg"):
         sc = tripod_scene(mesh_name, config=cfg.replace(max_cable_tension=max_cable_tension),
-                          floor=study_floor(floor_passes), dtype=jnp.float32)
+                          floor=study_floor(floor_passes, friction_model), dtype=jnp.float32)
         return sc.body, sc.params, sc.settled
 
     mesh = fem.load_mesh(mesh_name)
@@ -80,17 +82,20 @@ def _scene(mesh_name: str, cfg, floor: bool = False, floor_passes: int = 2,
 def bench_one(mesh_name: str, copies: int, tangent: str, cg_iters: int, steps: int,
               repeats: int = 3, max_cable_speed: float | None = 500.0,
               floor: bool = False, floor_passes: int = 2,
-              max_cable_tension: float | None = 1.0e5) -> dict:
+              max_cable_tension: float | None = 1.0e5,
+              friction_model: str | None = None) -> dict:
     """Time ``steps`` jitted steps (one ``lax.scan``) for ``copies`` copies; best of repeats.
 
     ``floor_passes`` (contact solves per step: 2 = projected friction, the scene default; 1 =
-    lagged friction) and ``max_cable_tension`` (mN, None = no limit and no clamp re-solve) set
-    the floor scene's solver variant; both are ignored without ``floor``.
+    lagged friction), ``friction_model`` (``Floor.friction_model``; None: chosen by the
+    passes) and ``max_cable_tension`` (mN, None = no limit and no clamp re-solve) set the
+    floor scene's solver variant; they are ignored without ``floor``.
     """
     from tripod import fem
 
     cfg = fem.SimConfig(tangent=tangent, cg_iters=cg_iters, max_cable_speed=max_cable_speed)
-    body, params, s0 = _scene(mesh_name, cfg, floor, floor_passes, max_cable_tension)
+    body, params, s0 = _scene(mesh_name, cfg, floor, floor_passes, max_cable_tension,
+                              friction_model)
     state = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (copies,) + a.shape), s0)
     rng = np.random.default_rng(0)
     controls = jnp.asarray(rng.uniform(0, 25, (steps, copies, body.n_cables)), jnp.float32)
@@ -149,6 +154,9 @@ def main(argv=None) -> None:
     p.add_argument("--floor-passes", type=int, choices=(1, 2), default=2,
                    help="contact solves per step on the floor (2: projected friction, the "
                         "scene default; 1: lagged friction, one solve)")
+    p.add_argument("--friction-model", choices=FRICTION_MODELS, default=None,
+                   help="floor friction model (default: by --floor-passes; 'smooth' is one "
+                        "solve with penalty contact and regularised friction)")
     p.add_argument("--max-cable-tension", type=float, default=1.0e5,
                    help="actuator force limit (mN) of the floor scene; 0 = none (no clamp "
                         "re-solve)")
@@ -172,7 +180,8 @@ def main(argv=None) -> None:
         r = bench_one(mesh, copies, tangent, a.cg_iters, a.steps,
                       max_cable_speed=a.max_cable_speed or None, floor=a.floor,
                       floor_passes=a.floor_passes,
-                      max_cable_tension=a.max_cable_tension or None)
+                      max_cable_tension=a.max_cable_tension or None,
+                      friction_model=a.friction_model)
         rows.append(r)
         tqdm.write(f"{mesh:14s} {r['n_tets']:6d} {tangent:8s} {copies:6d} "
                    f"{r['env_steps_per_s']:12.0f} {r['element_iterations_per_s'] / 1e6:11.2f} "

@@ -41,11 +41,14 @@ LEG_MASS = 2.0 * 3.4361e5 / 4.159e6
 STUDY_FLOOR = Floor(height=-200.0, normal=(0.0, 0.0, 1.0), distance=5.0)
 
 
-def study_floor(passes: int = 2) -> Floor:
-    """The study's floor with ``passes`` contact solves per step (1: the lagged friction
-    model, the only one a single solve supports; 2: the projected one, the default)."""
-    return dataclasses.replace(STUDY_FLOOR, passes=passes,
-                               friction_model="projected" if passes == 2 else "lagged")
+def study_floor(passes: int = 2, model: str | None = None) -> Floor:
+    """The study's floor with friction ``model`` (``Floor.friction_model``), or by the number
+    of contact solves per step: ``passes`` 1 = the lagged model, 2 = the projected one. The
+    ``"smooth"`` model is one solve whatever ``passes`` says."""
+    if model is None:
+        model = "projected" if passes == 2 else "lagged"
+    return dataclasses.replace(STUDY_FLOOR, passes=1 if model == "smooth" else passes,
+                               friction_model=model)
 
 
 #: Friction patches of the robot: each leg sticks or slides as a whole, the platform too.
@@ -207,9 +210,13 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
     m = m.with_node_sets(feet=feet_nodes(m))
     config = (config or ROBOT_CONFIG).replace(floor=floor)
     params = params or Params.create(dtype=dtype)
+    # smooth contact: every foot node is its own slot (a static layout, no per-copy choice);
+    # a contact elsewhere is a force the preconditioner does not see, not an inexact constraint
+    smooth = floor is not None and floor.smooth
+    slot_nodes = feet_nodes(m, FEET_HEIGHT if smooth else SLOT_HEIGHT)
+    slots = 0 if floor is None else (len(slot_nodes) if smooth else CONTACT_SLOTS)
     body = make_body(m, config=config, params=params, anchor_radius=anchor_radius,
-                     contact_slots=CONTACT_SLOTS if floor is not None else 0,
-                     contact_slot_nodes=feet_nodes(m, SLOT_HEIGHT),
+                     contact_slots=slots, contact_slot_nodes=slot_nodes,
                      contact_patches=_patches(m, contact_patches),
                      cable_max_outside=cable_max_outside, dtype=dtype)
     return Scene(body=body, params=params, mesh=m, readout="platform", pose_set="platform",

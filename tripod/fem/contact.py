@@ -57,6 +57,8 @@ import jax.numpy as jnp
 import numpy as np
 
 _EPS_V = 1e-6  # mm/s: slip speeds below this have no direction
+#: ``Floor.friction_model`` choices (see :class:`Floor`).
+FRICTION_MODELS = ("projected", "lagged", "smooth")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,7 +96,26 @@ class Floor:
         that step. ``"lagged"``: stick or slide per node is decided from the previous step's
         force (on the cone: slide) and slip (reversed: stick); the only choice with
         ``passes = 1``. Walking under ``"lagged"`` is chaotic at rounding level
-        (``experiments/gait_chaos.py``).
+        (``experiments/gait_chaos.py``). ``"smooth"``: one linear solve per step, no active
+        set and no constraints (see :func:`smooth_terms`): a C² penalty below the contact
+        surface and regularised Coulomb friction with a lagged normal force, both entering
+        the implicit matrix as a PSD 3×3 term per node; ``passes`` is ignored.
+      stiffness: (``"smooth"``) penalty coefficient κ (kg/(mm·s²)): a node ``d`` mm below the
+        contact surface is pushed out with ``κ d²`` (kg·mm/s²) up to ``stiff_depth``, linearly
+        beyond it (slope ``2 κ stiff_depth``). The default rests the coarse robot's feet
+        ≈ 0.4 mm below the 5 mm contact distance; its stiffness there, ~2e3 kg/s², is
+        well below the elements' (~1e5), so one linearised solve is accurate.
+      stiff_depth: (``"smooth"``) depth (mm) where the penalty force turns linear, so a node
+        found deep below the surface is pushed out with a bounded stiffness.
+      slip_speed: (``"smooth"``) ε_v (mm/s) of the friction regularisation
+        ``f_t = −μ fₙ v_t / √(|v_t|² + ε_v²)``: below it friction acts as a viscous
+        stiction of coefficient μ fₙ / ε_v, so a node under a tangential load of a fraction
+        r of its cone creeps at ≈ r ε_v (the study's μ = 5 on a 25° slope: r = 0.09, ≈ 0.2
+        mm/s); far above it, Coulomb's μ fₙ.
+      newton_margin: (``"smooth"``) c ≥ 0: slips faster than c times the speed a slide
+        loses per step turn the friction's linearisation from the fixed-point step to
+        Newton's (see :func:`smooth_terms`); 0 is Newton's everywhere (unstable for sticking
+        contacts), a large value the fixed-point step everywhere.
     """
 
     height: float = -200.0
@@ -104,6 +125,10 @@ class Floor:
     depenetration_speed: float = 200.0
     passes: int = 2
     friction_model: str = "projected"
+    stiffness: float = 5000.0
+    stiff_depth: float = 2.0
+    slip_speed: float = 2.0
+    newton_margin: float = 1.0
 
     def __post_init__(self):
         n = np.asarray(self.normal, dtype=float)
@@ -116,9 +141,13 @@ class Floor:
             raise ValueError(f"Floor.distance must be >= 0, got {self.distance}")
         if self.passes not in (1, 2):
             raise ValueError(f"Floor.passes must be 1 or 2, got {self.passes}")
-        if self.friction_model not in ("lagged", "projected"):
-            raise ValueError(f"Floor.friction_model must be 'lagged' or 'projected', got "
+        if self.friction_model not in FRICTION_MODELS:
+            raise ValueError(f"Floor.friction_model must be one of {FRICTION_MODELS}, got "
                              f"{self.friction_model!r}")
+        for k in ("stiffness", "stiff_depth", "slip_speed", "newton_margin"):
+            v = getattr(self, k)
+            if not (np.isfinite(v) and (v > 0 or (k == "newton_margin" and v == 0))):
+                raise ValueError(f"Floor.{k} must be finite and > 0, got {v}")
         if self.friction_model == "projected" and self.passes != 2:
             raise ValueError("Floor.friction_model='projected' needs passes=2 (the second "
                              "solve applies the cone)")
@@ -128,6 +157,13 @@ class Floor:
         object.__setattr__(self, "normal", tuple(float(c) for c in n / np.linalg.norm(n)))
         object.__setattr__(self, "height", float(self.height))
         object.__setattr__(self, "distance", float(self.distance))
+        for k in ("stiffness", "stiff_depth", "slip_speed", "newton_margin"):
+            object.__setattr__(self, k, float(getattr(self, k)))
+
+    @property
+    def smooth(self) -> bool:
+        """One-solve smooth contact (``friction_model == "smooth"``)."""
+        return self.friction_model == "smooth"
 
     @property
     def level(self) -> float:
@@ -352,3 +388,146 @@ def new_forces(cs: ContactSet, impulse, v_new, mu, h):
     reversed_ = ndot(vt, cs.fric_dir) > 0.0
     ft_slide = cs.fric_dir * (cap * jnp.where(reversed_, 0.5, 1.0)) * cs.slide
     return (nvec(n, fn) + ft_stick + ft_slide) * (fn > 0)
+
+
+@dataclasses.dataclass(frozen=True)
+class SmoothContact:
+    """Linearised smooth contact of one step (``Floor.friction_model = "smooth"``), internal
+    layout. The contact force as a function of the step's velocity change Δv is
+    ``f(Δv) = force0 − D Δv / h``, with D a PSD 3×3 matrix per node (kg)::
+
+        D = kn n nᵀ + ka (I − n nᵀ) − kb v̄ v̄ᵀ
+
+    the normal part the penalty's secant stiffness, the tangential part the linearised
+    friction at the lagged slip v̄ (see :func:`smooth_terms`).
+
+    Attributes:
+      normal: python (3,) floor normal.
+      force0: (3, N, B) the contact force at Δv = 0 (kg·mm/s²).
+      kn: (N, B) h² × the penalty's secant stiffness (kg).
+      ka: (N, B) h × the friction coefficient μ fₙ / s (kg).
+      kb: (N, B) the reduction along the slip (kg·s²/mm²), ``0 ≤ kb |v̄|² < ka``.
+      slip: (3, N, B) the lagged slip velocity v̄ (mm/s).
+      root_c: (N, B) √D's coefficient on v̄ v̄ᵀ (see :meth:`root_at`).
+      act: (N, B) 1.0 where the node carries a contact force (D ≠ 0).
+    """
+
+    normal: tuple
+    force0: jnp.ndarray
+    kn: jnp.ndarray
+    ka: jnp.ndarray
+    kb: jnp.ndarray
+    slip: jnp.ndarray
+    root_c: jnp.ndarray
+    act: jnp.ndarray
+
+    def keep(self, p, nodes=None):
+        """No constrained components (the contact is a force): p unchanged."""
+        return p
+
+    def constrained(self, p):
+        return jnp.zeros_like(p)
+
+    def apply(self, p):
+        """D p for a node field p (3, N, B) (kg·mm/s)."""
+        n = self.normal
+        return (nvec(n, (self.kn - self.ka) * ndot(n, p)) + self.ka * p
+                - self.slip * (self.kb * ndot(self.slip, p)))
+
+    def force(self, dv, h):
+        """Contact force (3, N, B) for the step's velocity change dv (3, N, B)."""
+        return self.force0 - self.apply(dv) / h
+
+    def root_at(self, idx):
+        """√D = √kn n nᵀ + √ka (I − n nᵀ) − root_c v̄ v̄ᵀ, (3, 3, F, B), at node indices idx
+        (F, B)."""
+        n = self.normal
+
+        def take(a):
+            return jnp.take_along_axis(a, idx, 0)
+
+        rn, rt, rc = _safe_sqrt(take(self.kn)), _safe_sqrt(take(self.ka)), take(self.root_c)
+        sl = [take(self.slip[a]) for a in range(3)]
+        rows = [[(rn - rt) * (n[a] * n[b]) + rt * (1.0 if a == b else 0.0) - rc * sl[a] * sl[b]
+                 for b in range(3)] for a in range(3)]
+        return jnp.stack([jnp.stack(r) for r in rows])
+
+
+def _safe_sqrt(a):
+    """√a for a ≥ 0 with a zero (not infinite) derivative where a = 0."""
+    pos = a > 0.0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, a, 1.0)), 0.0)
+
+
+def penalty_force(floor: Floor, depth):
+    """Normal penalty force (kg·mm/s²) and its secant stiffness force/depth (kg/s²) at
+    ``depth`` (mm, ≥ 0) below the contact surface: ``κ d²`` up to ``stiff_depth``, then
+    linear (C¹ force, C² energy)."""
+    k, d1 = floor.stiffness, floor.stiff_depth
+    deep = depth > d1
+    f = jnp.where(deep, k * d1 * (2.0 * depth - d1), k * depth * depth)
+    sec = jnp.where(deep, k * d1 * (2.0 - d1 / jnp.where(deep, depth, 1.0)), k * depth)
+    return f, sec
+
+
+@jax.named_scope("contact")
+def smooth_terms(floor: Floor, mask, x, v, mu, mass, h) -> SmoothContact:
+    """Smooth contact of one step from its start state: one linear solve, no active set.
+
+    * **Normal**: the penalty (:func:`penalty_force`) evaluated at the depth predicted from
+      the approach speed, ``d̃ = −gap + h a(vₙ)`` with ``a`` a smooth negative part of the
+      normal velocity (a node about to land is caught in the step it lands, so a falling
+      body does not cross the surface unopposed; a rising node keeps its current depth:
+      predicting its rise too released the contact for a step and left a resting block in
+      a limit cycle), and linearised there with its secant stiffness k = f(d̃)/d̃:
+      ``fₙ = k d⁺``, d⁺ the end-of-step depth, i.e. ``f(d̃) − k h Δvₙ``. It is exact at the
+      linearisation point and vanishes at the contact surface, so a node that stays in
+      contact is never pulled towards the floor (the tangent f'(d̃) = 2k would turn the
+      force adhesive once a node rises by d̃/2 within a step: on the robot it held the
+      lifting foot down with up to 8 N). Resting nodes converge to their equilibrium depth
+      in a few steps (the damping of the implicit step; 1e-7 mm after 30 steps for a block).
+    * **Friction**: ``f_t(v) = −μ fₙ v_t / √(|v_t|² + ε_v²)`` with the normal force ``fₙ =
+      f(d̃)`` lagged (fixed within the step, as Drake's lagged Hunt–Crossley and IPC's
+      lagged friction), linearised at the start-of-step slip v̄ (s̄ = √(|v̄|² + ε_v²)):
+      ``f_t ≈ f_t(v̄) − J Δv_t`` with ``J = μ fₙ / s̄ (I − n nᵀ − w v̄ v̄ᵀ / s̄²)``. The weight
+      ``w = |v̄|² / (|v̄|² + V² + ε_v²)`` blends two linearisations. V = c h μ Σfₙ / M
+      (c = ``Floor.newton_margin``) is c times the speed a rigid body's slide loses in one
+      step under Coulomb friction with this step's total normal force. A slip that may stop
+      within the step (|v̄| ≲ V) gets w ≈ 0, the fixed-point (IRLS) step ``f_t = −(μ fₙ /
+      s̄) v_t⁺``, which always opposes the new slip, so a sticking or stopping node is never
+      thrown backwards (the pure Newton step, nearly constant along the slip, overshoots
+      such nodes into growing oscillations: a stuck block on a slope diverged, and so did a
+      block landing on a 25° slope with μ = 5). A slide too fast to stop (|v̄| ≫ V) gets
+      w → 1, Newton's step, which keeps Coulomb's μ fₙ while the slide decelerates (the
+      fixed-point step alone under-brakes by ≈ h·decel/|v̄|: a block sliding at 300 mm/s
+      on μ = 0.5 braked at 0.76 μ g).
+
+    Both are smooth functions of the state (the penalty force is C¹ in the gap, its
+    stiffness Lipschitz), so the step is too: no stick/slide switch, no released contacts.
+
+    Args:
+      mask: (N,) 1.0 for nodes that may touch the floor.
+      x, v: (3, N, B) positions (mm) and velocities (mm/s) at the start of the step.
+      mu: (B,) friction coefficient; mass: (B,) total mass (kg); h: step (s).
+    """
+    n = floor.normal
+    gap, vn, vt, _ = _kinematics(floor, x, v)
+    eps = floor.slip_speed
+    # approach speed (≥ 0): a smooth negative part of vₙ (kink-free at vₙ = 0)
+    approach = 0.5 * (jnp.sqrt(vn * vn + eps * eps) - vn - eps)
+    depth = jnp.maximum(h * approach - gap, 0.0) * mask[:, None]
+    fn, stiff = penalty_force(floor, depth)
+    s2 = ndot(vt, vt) + eps * eps
+    s = jnp.sqrt(s2)
+    a = mu[None, :] * fn / s  # kg/s
+    ka = h * a
+    v2 = ndot(vt, vt)
+    # the speed a rigid body's slide loses in one step under Coulomb friction (per copy)
+    stop = h * mu * jnp.sum(fn, axis=0) / mass  # (B,) mm/s
+    vs = floor.newton_margin * stop[None, :]
+    w = v2 / (v2 + vs * vs + eps * eps)  # 0 (fixed point) … 1 (Newton)
+    q = w * v2 / s2  # the relative reduction of D along the slip, < 1
+    kb = ka * w / s2
+    root_c = _safe_sqrt(ka) * (w / s2) / (1.0 + jnp.sqrt(1.0 - q))
+    return SmoothContact(normal=n, force0=nvec(n, fn) - a * vt, kn=h * h * stiff, ka=ka,
+                         kb=kb, slip=vt, root_c=root_c, act=(fn > 0.0).astype(x.dtype))

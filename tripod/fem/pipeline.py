@@ -199,7 +199,8 @@ class _Ops:
         return jax.jvp(jax.grad(self._nh_energy), (self.x,), (p,))[1]
 
     def system(self, p):
-        """A p = (1 + hα) M p + h (h + β) T p on free dofs, identity on fixed ones."""
+        """A p = (1 + hα) M p + h (h + β) T p (+ the cables' geometric stiffness and the
+        smooth contact's D) on free dofs, identity on fixed ones."""
         h, pb = self.h, self.pb
         pf = p * self.free
         ap = (1.0 + h * pb["alpha"]) * self.m * pf + h * (h + pb["beta"]) * self.tangent(pf)
@@ -207,6 +208,8 @@ class _Ops:
             b = self.body
             ap = ap + h * h * cab.hessian_apply(self.cable_segments, b.cable_nodes, b.cable_w,
                                                 self.cable_tension, pf, self.n)
+        if isinstance(self.contact, con.SmoothContact):
+            ap = ap + self.contact.apply(pf)
         return ap * self.free + p * (1.0 - self.free)
 
     def keep(self, p, nodes=None):
@@ -264,38 +267,55 @@ class _SlotCorrection:
     costs two (3F × 3F) triangular products per copy and one product with the candidates'
     columns of the shared P0 (3N × 3S: the robot's feet make that 8× cheaper than all of P0).
     Layout: batch last, 3×3 block products unrolled; W batch-first.
+
+    The same identity serves smooth contact (:class:`tripod.fem.contact.SmoothContact`), a
+    PSD stiffness ``Cᵀ D C`` added to the matrix instead of a constraint: with ``G = √D``,
+    ``(A + Cᵀ G G C)⁻¹ = P − P Cᵀ G (G C P Cᵀ G + I)⁻¹ G C P``, i.e. Π replaced by G and
+    ``I − Π`` by I (a node with D = 0 in a slot changes nothing).
     """
 
     @jax.named_scope("slot_factor")
     def __init__(self, body: Body, cs, R):
         f = body.contact_slots
         dt = R.dtype
-        n = cs.normal
         nodes = body.slot_nodes  # (S,) the static candidates
-        # slots: the active candidates first (stable order), the rest padding with Π = 0
-        loc = jnp.argsort(-cs.act[nodes], axis=0, stable=True)[:f]  # (F, B) into the set
+        batch = R.shape[-1]
+        # every candidate its own slot (F = S): a static layout, no per-copy selection
+        self.static = f == nodes.shape[0]
+        if self.static:
+            loc = jnp.broadcast_to(jnp.arange(f)[:, None], (f, batch))
+        else:  # slots: the active candidates first (stable order), the rest padding (Π = 0)
+            loc = jnp.argsort(-cs.act[nodes], axis=0, stable=True)[:f]  # (F, B) into the set
         idx = nodes[loc]  # (F, B) node ids
-        self.loc, self.idx = loc, idx
-        act = jnp.take_along_axis(cs.act, idx, 0)
-        stick = jnp.take_along_axis(cs.stick, idx, 0)
-        proj = [[stick * (1.0 if a == b else 0.0) + (act - stick) * (n[a] * n[b])
-                 for b in range(3)] for a in range(3)]
-        self.proj = jnp.stack([jnp.stack(r) for r in proj])  # (3, 3, F, B)
-        rs = jnp.take_along_axis(R, idx[None, None], 2)  # (3, 3, F, B)
+        self.loc, self.idx, self.body_nodes = loc, idx, nodes
+        if isinstance(cs, con.SmoothContact):
+            self.proj = cs.root_at(idx)  # G = √D (3, 3, F, B)
+            rest = jnp.broadcast_to(jnp.eye(3, dtype=dt)[:, :, None, None], self.proj.shape)
+        else:
+            n = cs.normal
+            act = jnp.take_along_axis(cs.act, idx, 0)
+            stick = jnp.take_along_axis(cs.stick, idx, 0)
+            proj = [[stick * (1.0 if a == b else 0.0) + (act - stick) * (n[a] * n[b])
+                     for b in range(3)] for a in range(3)]
+            self.proj = jnp.stack([jnp.stack(r) for r in proj])  # (3, 3, F, B)
+            rest = jnp.eye(3, dtype=dt)[:, :, None, None] - self.proj
+        rs = R[:, :, nodes] if self.static else jnp.take_along_axis(R, idx[None, None], 2)
         self.rs = rs
         t = el.mm(self.proj, rs)  # T = Π R  (3, 3, F, B)
         self.p0s = body.precond_slot_cols  # (3N, 3S)
         # W = T P0_ss Tᵀ + (I − Π), built batch-first (B, 3, F, 3, F) from (B, F, F) planes:
         # P0 blocks at the slot pairs are gathered as contiguous 3×3 blocks
-        loc_t = loc.T  # (B, F)
-        g = body.precond_slot_blocks[loc_t[:, :, None], loc_t[:, None, :]]  # (B, F, F, 3, 3)
+        if self.static:
+            g = body.precond_slot_blocks  # (F, F, 3, 3), shared
+        else:
+            loc_t = loc.T  # (B, F)
+            g = body.precond_slot_blocks[loc_t[:, :, None], loc_t[:, None, :]]  # (B, F, F, 3, 3)
         tk = [[t[a, c].T[:, :, None] for c in range(3)] for a in range(3)]  # (B, F, 1)
         tl = [[t[a, c].T[:, None, :] for c in range(3)] for a in range(3)]  # (B, 1, F)
         left = [[sum(tk[a][c] * g[..., c, d] for c in range(3)) for d in range(3)]
                 for a in range(3)]  # (T P0)[a, d]: (B, F, F)
         eye_f = jnp.eye(f, dtype=dt)
-        diag = jnp.transpose(jnp.eye(3, dtype=dt)[:, :, None, None] - self.proj,
-                             (3, 0, 1, 2))  # (B, 3, 3, F)
+        diag = jnp.transpose(rest, (3, 0, 1, 2))  # (B, 3, 3, F)
         w = jnp.stack([jnp.stack([sum(left[a][d] * tl[e][d] for d in range(3))
                                   + eye_f * diag[:, a, e, :, None] for e in range(3)], axis=2)
                        for a in range(3)], axis=1)  # (B, 3, F, 3, F)
@@ -311,7 +331,8 @@ class _SlotCorrection:
         if a.ndim == 4:
             return jax.vmap(lambda col: self.correction(col, R), in_axes=2, out_axes=2)(a)
         f = self.idx.shape[0]
-        ca = el.matvec(self.proj, jnp.take_along_axis(a, self.idx[None], 1))  # (3, F, B)
+        at = a[:, self.body_nodes] if self.static else jnp.take_along_axis(a, self.idx[None], 1)
+        ca = el.matvec(self.proj, at)  # (3, F, B)
         # A batched matmul, not a broadcast multiply-and-sum: under vmap (the 4-D case) XLA CPU
         # in jaxlib 0.10.2 miscompiles that sum for batches of a few hundred copies and more
         # (jax-ml/jax#39103; copies stopped being independent at B >= 400; tested in
@@ -321,7 +342,10 @@ class _SlotCorrection:
         q = el.tmatvec(self.rs, el.matvec(self.proj, y))  # Rᵀ Π y at the slot nodes
         bidx = jnp.arange(a.shape[-1])[None, :]
         s = self.p0s.shape[1] // 3
-        field = jnp.zeros((3, s, a.shape[-1]), a.dtype).at[:, self.loc, bidx].add(q)
+        if self.static:
+            field = q
+        else:
+            field = jnp.zeros((3, s, a.shape[-1]), a.dtype).at[:, self.loc, bidx].add(q)
         # only the candidates' columns of P0: (3N × 3S), not (3N)²
         z = (self.p0s @ field.reshape(3 * s, -1)).reshape(a.shape)
         return el.matvec(R, z)
@@ -570,13 +594,19 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
     n_c = body.n_cables
     target = body.cable_rest[:, None] - u if mode != "force" else None
     cs = None
+    smooth = cfg.floor is not None and cfg.floor.smooth
     if cfg.floor is not None:
         # the (transposed) state and the contact sets computed once into memory, not again
         # inside every consumer (see ``_materialise``); without a floor there are no such
         # consumers, and the free leg's round-off then changed with the batch size
         x, v, contact_force = _materialise((x, v, contact_force))
-        cs = _materialise_contact(con.candidates(cfg.floor, body.contact_mask, x, v,
-                                                 contact_force, pb["friction"], h))
+        if smooth:
+            cs = con.smooth_terms(cfg.floor, body.contact_mask, x, v, pb["friction"],
+                                  pb["mass"], h)
+        else:
+            cs = con.candidates(cfg.floor, body.contact_mask, x, v, contact_force,
+                                pb["friction"], h)
+        cs = _materialise_contact(cs)
     v_k = v
     mu_acc = jnp.zeros_like(u) if n_c else jnp.zeros((0, x.shape[-1]), x.dtype)
     p_acc = jnp.zeros_like(x)
@@ -603,13 +633,17 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
                                        - pb["alpha"] * m * v_k)
             rhs = -res + (jac_t(mu_acc) if n_c else 0.0) + p_acc
         # prescribed contact velocity changes (first solve only; later ones keep them)
-        delta_c = cs.delta0 * body.free[:, :, None] if (cs is not None and k == 0) else None
+        delta_c = (cs.delta0 * body.free[:, :, None]
+                   if (cs is not None and not smooth and k == 0) else None)
         rhs0 = rhs
-        if cs is not None:
+        if smooth:  # the linearised contact force at the current iterate (D Δv in the matrix)
+            rhs = rhs + h * cs.force0 - (cs.apply(v_k - v) if k else 0.0)
+        elif cs is not None:
             rhs = rhs + h * cs.friction  # kinetic friction on sliding nodes
         rhs = rhs * ops.free
         # commanded tensions u pull: force = −T ∂L/∂x (force mode)
         cable_force = h * jac_t(u) if (mode == "force" and n_c) else None
+        c = None
         if mode == "force" or n_c == 0:
             delta, r = _plain_solve(ops, rhs, delta_c, cable_force, cfg.cg_iters)
             dmu = jnp.zeros_like(mu_acc)
@@ -624,49 +658,90 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
                 delta, dmu, r = _kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters, delta_c)
                 active = active * ((-(mu_acc + dmu)) > 0).astype(c.dtype)
                 delta, dmu, r = _kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters, delta_c)
-        contact_pass = cs is not None and k == 0 and cfg.floor.passes == 2
+        contact_pass = cs is not None and not smooth and k == 0 and cfg.floor.passes == 2
         clamp_pass = (cfg.max_cable_tension is not None and k == 0 and n_c
                       and mode != "force")
-        saturated = None
-        if contact_pass or clamp_pass:
-            # second pass: add unpredicted floor hits, release adhesive contacts, and turn
-            # cables beyond the actuator's force limit into force-controlled ones; re-solve
-            if contact_pass:
-                cs = _materialise_contact(con.refine(
-                    cfg.floor, cs, body.contact_mask, x, v, v + delta, cs.constrained(r), h,
-                    pb["friction"], body.contact_patch))
-                ops = ops.with_contact(cs)
-                delta_c = cs.delta0 * body.free[:, :, None]
-            rhs2 = rhs0 + (h * cs.friction if cs is not None else 0.0)
-            if mode == "force" or n_c == 0:
-                delta, r = _plain_solve(ops, rhs2 * ops.free, delta_c, cable_force,
-                                        cfg.cg_iters)
-            else:
-                if clamp_pass:
-                    t1 = -dmu / h
-                    tmax = cfg.max_cable_tension
-                    saturated = (jnp.abs(t1) > tmax).astype(t1.dtype) * active
-                    t_fixed = jnp.clip(t1, -tmax, tmax) * saturated
-                    active = active * (1.0 - saturated)
-                    rhs2 = rhs2 - h * jac_t(t_fixed)
-                delta, dmu, r = _kkt_solve(ops, grad, rhs2 * ops.free, c, active, cfg.cg_iters,
-                                           delta_c)
-                if saturated is not None:
-                    dmu = dmu - h * t_fixed  # report the limited tension as −μ/h
+        if contact_pass:
+            cs, ops, delta, dmu, r = _second_pass(
+                body, pb, ops, cs, grad, rhs0, c, None if c is None else active,
+                bool(clamp_pass), (delta, dmu, r), x, v, cable_force)
+        elif clamp_pass:
+            delta, dmu, r = _force_limit_pass(ops, grad, rhs, c, active, (delta, dmu, r),
+                                              delta_c)
         if cfg.rigid_balance and not body.has_fixed:
             delta = _rigid_balance(ops, delta, r)
         v_k = (v_k + delta) * body.free[:, :, None]
         mu_acc = mu_acc + dmu
-        if cs is not None:
+        if cs is not None and not smooth:
             p_acc = p_acc + cs.constrained(r)
     x_new = x + h * v_k
     if mode == "force":
         new_tension = u
     else:
         new_tension = -mu_acc / h
-    if cs is not None:
+    if smooth:
+        contact_force = cs.force(v_k - v, h)
+    elif cs is not None:
         contact_force = con.new_forces(cs, p_acc, v_k, pb["friction"], h)
     return x_new, v_k, new_tension, contact_force
+
+
+def _limit_tensions(ops: _Ops, dmu, active):
+    """Cables whose first-solve tension −μ/h exceeds the actuator limit: (saturated (C, B),
+    their tensions held at the limit (C, B))."""
+    h, tmax = ops.h, ops.cfg.max_cable_tension
+    t1 = -dmu / h
+    saturated = (jnp.abs(t1) > tmax).astype(t1.dtype) * active
+    return saturated, jnp.clip(t1, -tmax, tmax) * saturated
+
+
+def _resolve_limited(ops: _Ops, grad, rhs, c, active, dmu, delta_c):
+    """Re-solve with the saturated cables force-controlled at the limit → (δ, μ, r); μ reports
+    the limited tensions as −μ/h. ``rhs`` is masked to the free dofs."""
+    body, h = ops.body, ops.h
+    saturated, t_fixed = _limit_tensions(ops, dmu, active)
+    jac_t = functools.partial(cab.jac_transpose_apply, grad, body.cable_nodes, body.cable_w,
+                              n_nodes=body.n_nodes)
+    rhs2 = (rhs - h * jac_t(t_fixed)) * ops.free
+    delta, dmu2, r = _kkt_solve(ops, grad, rhs2, c, active * (1.0 - saturated),
+                                ops.cfg.cg_iters, delta_c)
+    return delta, dmu2 - h * t_fixed, r
+
+
+def _force_limit_pass(ops: _Ops, grad, rhs, c, active, first, delta_c):
+    """The actuator force limit without a contact re-solve: the re-solve runs only when a cable
+    of some copy exceeds the limit (``lax.cond`` on the whole batch; in walking none does, and
+    the step stays one linear solve). Inside an outer ``vmap`` of :func:`step_batch` the
+    condition becomes a select and both branches run (same results)."""
+    delta, dmu, r = first
+    saturated, _ = _limit_tensions(ops, dmu, active)
+    return jax.lax.cond(jnp.any(saturated > 0),
+                        lambda: _resolve_limited(ops, grad, rhs, c, active, dmu, delta_c),
+                        lambda: (delta, dmu, r))
+
+
+def _second_pass(body: Body, pb, ops: _Ops, cs, grad, rhs0, c, active, clamp: bool, first,
+                 x, v, cable_force):
+    """Second solve of the projected / lagged contact models: add unpredicted floor hits,
+    release adhesive contacts, clip the friction patches to their cones, and (``clamp``) hold
+    cables of the first solve's ``active`` set beyond the actuator's force limit at it.
+    Returns ``(cs, ops, δ, μ, r)``."""
+    cfg, h = body.config, body.config.dt
+    delta, dmu, r = first
+    cs = _materialise_contact(con.refine(
+        cfg.floor, cs, body.contact_mask, x, v, v + delta, cs.constrained(r), h,
+        pb["friction"], body.contact_patch))
+    ops = ops.with_contact(cs)
+    delta_c = cs.delta0 * body.free[:, :, None]
+    rhs2 = (rhs0 + h * cs.friction) * ops.free
+    if c is None:  # force mode or no cables
+        delta, r = _plain_solve(ops, rhs2, delta_c, cable_force, cfg.cg_iters)
+        return cs, ops, delta, dmu, r
+    if clamp:
+        delta, dmu, r = _resolve_limited(ops, grad, rhs2, c, active, dmu, delta_c)
+    else:
+        delta, dmu, r = _kkt_solve(ops, grad, rhs2, c, active, cfg.cg_iters, delta_c)
+    return cs, ops, delta, dmu, r
 
 
 def _explicit_core(body: Body, pb, x, v, u):
