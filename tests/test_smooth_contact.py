@@ -241,3 +241,22 @@ def test_smooth_robot_stands_at_the_contact_distance_and_holds_a_25_degree_slope
     x = np.asarray(traj.x)
     assert np.abs(x[-1, tips, :2] - x[4, tips, :2]).max() < 1.0
     assert np.isfinite(x).all()
+
+
+def test_smooth_robot_force_limit_is_decided_from_the_last_step(smooth_robot, rollout_fn):
+    """One solve per step: a cable beyond the actuator's force limit exceeds it for one step
+    (the reported tension says so), is then held at exactly the limit while short of its
+    target, and returns to length control once its command is released."""
+    sc = smooth_robot
+    tmax = sc.body.config.max_cable_tension
+    u = np.zeros((60, 9), np.float32)
+    u[:, 0:3] = 25.0  # leg 0 contracts as hard as it can: far beyond 100 N
+    u[30:, 0] = 0.0
+    _, traj = rollout_fn(sc.body, sc.params, sc.settled, jnp.asarray(u))
+    t = np.asarray(traj.tension)
+    over = np.abs(t) > tmax * (1 + 1e-5)
+    assert over[0, :3].all() and over.sum() == 3  # the first step only
+    np.testing.assert_allclose(t[1:30, :3], tmax, rtol=1e-6)
+    assert np.all(np.abs(t[31:, 0]) < tmax)  # released: length control again
+    np.testing.assert_allclose(t[31:, 1:3], tmax, rtol=1e-6)
+    assert np.isfinite(np.asarray(traj.x)).all()

@@ -5,7 +5,10 @@ warm-up (compile time reported apart) and reports:
 
 * ``env_steps_per_s`` — copies × steps per second (one env-step = one 0.01 s step of one copy),
 * ``element_iterations_per_s`` — tetrahedra × CG iterations × copies per second (the hot loop),
-* ``us_per_copy_step`` and ``ns_per_element_iteration`` — cost per copy and per element.
+* ``us_per_copy_step`` and ``ns_per_element_iteration`` — cost per copy and per element,
+* ``residual_max`` / ``residual_median`` and ``cable_error_max_mm`` — the last step's solver
+  diagnostics over the copies (:class:`tripod.fem.Diagnostics`): how converged the fixed CG
+  count left the solve.
 
 Scenes: the leg (fixed top, 3 cables) and the whole tripod (9 cables), free-falling or, with
 ``--floor``, standing on the floor with contact and friction (the full robot scene of
@@ -136,6 +139,10 @@ def bench_one(mesh_name: str, copies: int, tangent: str, cg_iters: int, steps: i
         "s_per_batch_step": per_step, "env_steps_per_s": copies / per_step,
         "element_iterations_per_s": elem_it, "us_per_copy_step": 1e6 * per_step / copies,
         "ns_per_element_iteration": 1e9 / elem_it, "finite": finite,
+        # the last step's solver diagnostics over the copies (see fem.Diagnostics)
+        "residual_max": float(jnp.max(out.diag.residual)),
+        "residual_median": float(jnp.median(out.diag.residual)),
+        "cable_error_max_mm": float(jnp.max(out.diag.cable_error)),
     }
 
 
@@ -175,7 +182,7 @@ def main(argv=None) -> None:
     jobs = [(m, c, t) for m in a.meshes for t in a.tangents for c in a.copies]
     print(f"device: {machine['device']} ({machine['platform']}), cpu: {machine.get('cpu')}")
     print(f"{'mesh':14s} {'tets':>6s} {'tangent':8s} {'copies':>6s} {'env-steps/s':>12s} "
-          f"{'Melem-it/s':>11s} {'us/copy-step':>12s} {'compile s':>9s}")
+          f"{'Melem-it/s':>11s} {'us/copy-step':>12s} {'compile s':>9s} {'residual':>9s}")
     for mesh, copies, tangent in tqdm(jobs, desc="bench", leave=False):
         r = bench_one(mesh, copies, tangent, a.cg_iters, a.steps,
                       max_cable_speed=a.max_cable_speed or None, floor=a.floor,
@@ -185,7 +192,8 @@ def main(argv=None) -> None:
         rows.append(r)
         tqdm.write(f"{mesh:14s} {r['n_tets']:6d} {tangent:8s} {copies:6d} "
                    f"{r['env_steps_per_s']:12.0f} {r['element_iterations_per_s'] / 1e6:11.2f} "
-                   f"{r['us_per_copy_step']:12.1f} {r['compile_plus_first_run_s']:9.1f}"
+                   f"{r['us_per_copy_step']:12.1f} {r['compile_plus_first_run_s']:9.1f} "
+                   f"{r['residual_max']:9.1e}"
                    + ("" if r["finite"] else "  NON-FINITE STATE"))
     out = Path(a.out) if a.out else Path("runs/bench") / (
         f"bench-{machine['platform']}-{machine['device'].replace(' ', '_')}.json")

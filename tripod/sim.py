@@ -7,7 +7,8 @@ folder ``runs/sim-<scene>-<time>/`` with
 * ``config.json``  — every setting (scene, mesh, solver config, parameters, pattern),
 * ``trajectory.npz`` — times (T,), commands (T, C), node positions (T', N, 3), tip (T, 3),
   cable tensions (T, C), element connectivity,
-* ``summary.json`` — tip excursion, cable-length errors, wall time, steps/s,
+* ``summary.json`` — tip excursion, cable-length errors, the solver's residuals (largest and
+  median relative residual, largest cable length error), wall time, steps/s,
 * ``leg.png`` — tip path and cable commands/tensions over time,
 * ``vtk/step_*.vtu`` (+ ``series.vtu.series``) — the deforming mesh for ParaView (``--vtk-every``).
 
@@ -188,7 +189,7 @@ def main(argv=None) -> Path:
     every = a.vtk_every if a.vtk_every > 0 else chunk
     run_chunk = jax.jit(lambda s, u: fem.rollout(body, params, s, u, save_every=1))
     state = scene.settled if a.scene == "tripod" else fem.init_state(body)
-    xs, vs, tens = [], [], []
+    xs, vs, tens, diags = [], [], [], []
     cmds = jnp.asarray(commands, body.rest_x.dtype)
     t0 = time.perf_counter()
     with tqdm(total=steps, desc="simulating", unit="step") as bar:
@@ -202,6 +203,8 @@ def main(argv=None) -> Path:
             if a.scene == "tripod":
                 vs.append(np.asarray(traj.v[:n]))
             tens.append(np.asarray(traj.tension[:n]))
+            diags.append(np.stack([np.asarray(traj.diag.residual[:n]),
+                                   np.asarray(traj.diag.cable_error[:n])], 1))
             state = state_next if n == chunk else jax.tree_util.tree_map(
                 lambda a, n=n: a[n - 1], traj)
             bar.update(n)
@@ -209,9 +212,13 @@ def main(argv=None) -> Path:
     x_all = np.concatenate(xs)
     fem.check_finite(fem.State(x=x_all, v=x_all, t=None, tension=None, contact=None))
     tension = np.concatenate(tens)
+    diag = np.concatenate(diags)  # (T, 2): relative residual, cable length error (mm)
+    solver = {"max_solver_residual": float(diag[:, 0].max()),
+              "median_solver_residual": float(np.median(diag[:, 0])),
+              "max_cable_length_error_mm": float(diag[:, 1].max())}
     if a.scene == "tripod":
         return _finish_tripod(run, scene, commands, x_all, np.concatenate(vs), tension, every,
-                              wall, a.vtk_every, state)
+                              wall, a.vtk_every, state, solver)
     tip_idx = body.node_set(scene.readout)
     tip = np.concatenate([np.asarray(body.rest_x)[tip_idx].mean(0)[None],
                           x_all[:, tip_idx].mean(1)])[1:]
@@ -231,13 +238,14 @@ def main(argv=None) -> Path:
                "max_tip_lateral_mm": float(np.hypot(d[:, 0], d[:, 1]).max()),
                "max_tip_rise_mm": float(d[:, 2].max()),
                "final_cable_length_error_mm": final_err.tolist(),
-               "max_tension_N": float(np.abs(tension).max() / 1e3)}
+               "max_tension_N": float(np.abs(tension).max() / 1e3), **solver}
     (run / "summary.json").write_text(json.dumps(summary, indent=1))
     print(json.dumps(summary, indent=1))
     return run
 
 
-def _finish_tripod(run, scene, commands, x_all, v_all, tension, every, wall, vtk_every, s0):
+def _finish_tripod(run, scene, commands, x_all, v_all, tension, every, wall, vtk_every, s0,
+                   solver):
     body = scene.body
     dt = body.config.dt
     steps = len(commands)
@@ -265,7 +273,7 @@ def _finish_tripod(run, scene, commands, x_all, v_all, tension, every, wall, vtk
                "final_yaw_deg": float(np.degrees(rpy[-1, 2])),
                "max_penetration_mm": float(max(0.0, -float(floor.gap(x_all).min()))),
                "fell": bool(np.degrees(np.abs(rpy[:, :2]).max()) > 40.0),
-               "max_tension_N": float(np.abs(tension).max() / 1e3)}
+               "max_tension_N": float(np.abs(tension).max() / 1e3), **solver}
     (run / "summary.json").write_text(json.dumps(summary, indent=1))
     print(json.dumps(summary, indent=1))
     return run

@@ -104,7 +104,8 @@ class TripodLeg(Env):
         return "tripod-fem"
 
     def metric_names(self):
-        return ("reward", "reward_distance", "reward_success", "distance", "success")
+        return ("reward", "reward_distance", "reward_success", "distance", "success",
+                "solver_residual")
 
     def reset(self, rng, hyper: dict | None = None):
         """New episode: a random reachable target; the copy's physical parameters (drawn when
@@ -145,6 +146,7 @@ class TripodLeg(Env):
         reward = jnp.where(finite, sum(terms.values()), 0.0).astype(jnp.float32)
         metrics = {k: v.astype(jnp.float32) for k, v in terms.items()}
         metrics.update(distance=d.astype(jnp.float32), success=success.astype(jnp.float32),
-                       reward=reward)
+                       reward=reward, solver_residual=jnp.where(
+                           finite, ps.diag.residual, 0.0).astype(jnp.float32))
         return state.replace(pipeline_state=ps, obs=self._observe(ps, info), reward=reward,
                              done=(~finite).astype(jnp.float32), metrics=metrics, info=info)

@@ -27,10 +27,11 @@ from tripod.fem.pipeline import (
     step,
     step_batch,
 )
-from tripod.fem.types import Params, SimConfig, State
+from tripod.fem.types import Diagnostics, Params, SimConfig, State
 
 __all__ = [
-    "Body", "Floor", "Mesh", "MeshError", "Params", "SimConfig", "SimulationError", "State",
+    "Body", "Diagnostics", "Floor", "Mesh", "MeshError", "Params", "SimConfig",
+    "SimulationError", "State",
     "check_finite", "elastic_forces", "init_state", "kinetic_energy", "load_mesh",
     "load_surface", "make_body", "min_volume_ratio",
     "potential_energy", "rollout", "step", "step_batch",

@@ -47,7 +47,7 @@ from tripod.fem import cables as cab
 from tripod.fem import contact as con
 from tripod.fem import elements as el
 from tripod.fem.body import Body
-from tripod.fem.types import Params, State
+from tripod.fem.types import Diagnostics, Params, State
 
 _TINY = 1e-30
 #: From this many copies on, the element kernels run on lists of (E, B) planes.
@@ -127,6 +127,9 @@ class _Ops:
         self.cable_segments = (None if cable_tension is None else cab.segment_frames(
             x, body.cable_nodes, body.cable_w, body.cable_seg))
         self.body, self.pb, self.cfg = body, pb, cfg
+        self.cg_tol = (None if cfg.cg_tol is None or (cfg.cg_tol == "auto" and body.dense_precond)
+                       else 1e-4 if cfg.cg_tol == "auto" else float(cfg.cg_tol))
+        self.res_scale_sq = None  # (B,) the residual's scale² (tolerance mode; see _step_core)
         self.n = body.n_nodes
         self.h = cfg.dt
         self.m = body.mass_w[:, None] * pb["mass"][None, :]  # (N, B)
@@ -574,7 +577,24 @@ def _pcg(ops: _Ops, rhs, x0, split, iters: int, y0):
         beta = jnp.where(ok, rz_new / jnp.where(ok, rz, 1.0), 0.0)
         return x, r, jnp.where(ok, -z + beta * d, d), jnp.where(ok, rz_new, rz), ys
 
-    x, r, _, _, ysum = jax.lax.fori_loop(0, iters, body_fn, (x0, r, d, rz, ysum))
+    tol = ops.cg_tol
+    if tol is None:
+        x, r, _, _, ysum = jax.lax.fori_loop(0, iters, body_fn, (x0, r, d, rz, ysum))
+        return x, ysum, r
+    # tolerance mode: at least ``iters``, then until every copy's relative residual is ≤ tol
+    bound = tol * tol * ops.res_scale_sq
+    cap = max(iters, ops.cfg.cg_max_iters)
+
+    def unconverged(r):
+        rk = ops.keep(r) * ops.free
+        return jnp.any(_dot(rk, rk) > bound)
+
+    def cond(c):
+        i, carry = c
+        return (i < iters) | ((i < cap) & unconverged(carry[1]))
+
+    _, (x, r, _, _, ysum) = jax.lax.while_loop(
+        cond, lambda c: (c[0] + 1, body_fn(c[0], c[1])), (0, (x0, r, d, rz, ysum)))
     return x, ysum, r
 
 
@@ -588,7 +608,12 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
     """
     cfg = body.config
     if cfg.integrator == "explicit":
-        return _explicit_core(body, pb, x, v, u) + (contact_force,)
+        x_new, v_new, ten = _explicit_core(body, pb, x, v, u)
+        held = (None if cfg.cable_mode == "force" else
+                jnp.ones_like(u) if cfg.cable_mode == "two_sided" else (ten > 0).astype(u.dtype))
+        target = body.cable_rest[:, None] - u
+        return (x_new, v_new, ten, contact_force, jnp.zeros((x.shape[-1],), x.dtype),
+                _cable_error(body, x_new, target, held, ten))
     h = cfg.dt
     mode = cfg.cable_mode
     n_c = body.n_cables
@@ -607,6 +632,10 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
             cs = con.candidates(cfg.floor, body.contact_mask, x, v, contact_force,
                                 pb["friction"], h)
         cs = _materialise_contact(cs)
+    # smooth contact keeps the step one solve: the force limit is decided from the last step
+    lagged_limit = bool(smooth and cfg.max_cable_tension is not None and n_c
+                        and mode != "force")
+    held = t_fixed = None
     v_k = v
     mu_acc = jnp.zeros_like(u) if n_c else jnp.zeros((0, x.shape[-1]), x.dtype)
     p_acc = jnp.zeros_like(x)
@@ -641,6 +670,9 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
         elif cs is not None:
             rhs = rhs + h * cs.friction  # kinetic friction on sliding nodes
         rhs = rhs * ops.free
+        b_sq = _dot(ops.keep(rhs), ops.keep(rhs))
+        weight = h * fext * ops.free
+        ops.res_scale_sq = jax.lax.stop_gradient(b_sq + _dot(weight, weight) + _TINY)
         # commanded tensions u pull: force = −T ∂L/∂x (force mode)
         cable_force = h * jac_t(u) if (mode == "force" and n_c) else None
         c = None
@@ -649,18 +681,27 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
             dmu = jnp.zeros_like(mu_acc)
         else:
             c = (target - length) / h - (jac(v) if k == 0 else 0.0)
+            free_rows = jnp.ones_like(c)
+            if lagged_limit:
+                if k == 0:
+                    held, t_fixed = _held_cables(cfg.max_cable_tension, tension, length,
+                                                 target)
+                    rhs = rhs - h * jac_t(t_fixed) * ops.free
+                free_rows = 1.0 - held
             if mode == "two_sided":
-                active = jnp.ones_like(c)
+                active = free_rows
                 delta, dmu, r = _kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters, delta_c)
             else:  # pull_only: two-pass active set on the sign of the tension
                 pred = length + h * jac(v_k)
-                active = ((pred > target) | (tension > 0)).astype(c.dtype)
+                active = ((pred > target) | (tension > 0)).astype(c.dtype) * free_rows
                 delta, dmu, r = _kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters, delta_c)
                 active = active * ((-(mu_acc + dmu)) > 0).astype(c.dtype)
                 delta, dmu, r = _kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters, delta_c)
+            if lagged_limit and k == 0:
+                dmu = dmu - h * t_fixed  # held cables report their limited tension
         contact_pass = cs is not None and not smooth and k == 0 and cfg.floor.passes == 2
         clamp_pass = (cfg.max_cable_tension is not None and k == 0 and n_c
-                      and mode != "force")
+                      and mode != "force" and not lagged_limit)
         if contact_pass:
             cs, ops, delta, dmu, r = _second_pass(
                 body, pb, ops, cs, grad, rhs0, c, None if c is None else active,
@@ -683,7 +724,37 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
         contact_force = cs.force(v_k - v, h)
     elif cs is not None:
         contact_force = con.new_forces(cs, p_acc, v_k, pb["friction"], h)
-    return x_new, v_k, new_tension, contact_force
+    # diagnostics only: no derivative (√ at a zero residual would send NaN into gradients)
+    rk = jax.lax.stop_gradient(ops.keep(r) * ops.free)
+    residual = jnp.sqrt(_dot(rk, rk) / ops.res_scale_sq)
+    length_rows = None if (mode == "force" or not n_c) else active
+    return (x_new, v_k, new_tension, contact_force, residual,
+            _cable_error(body, x_new, target, length_rows, new_tension))
+
+
+def _cable_error(body: Body, x, target, held, tension):
+    """Largest |L(x) − target| (mm) per copy (B,) over the cables in ``held`` (C, B) 0/1 (None:
+    none, force mode), less those at the actuator's force limit."""
+    batch = x.shape[-1]
+    if held is None or not body.n_cables:
+        return jnp.zeros((batch,), x.dtype)
+    x, target, held, tension = jax.lax.stop_gradient((x, target, held, tension))
+    length, _ = cab.lengths_and_tangents(x, body.cable_nodes, body.cable_w, body.cable_seg)
+    if body.config.max_cable_tension is not None:
+        held = held * (jnp.abs(tension) < body.config.max_cable_tension * (1 - 1e-6))
+    return jnp.max(jnp.abs(length - target) * held, axis=0)
+
+
+def _held_cables(tmax, tension, length, target):
+    """The actuator force limit decided from the last step (one solve per step): a cable whose
+    last tension reached the limit, pulling (pushing) while still longer (shorter) than its
+    target, is held at ±limit this step instead of its length. A cable first exceeding the
+    limit does so for one step (its reported tension then shows it) and is held from the
+    next. Returns ``(held (C, B) 0/1, held tensions (C, B))``."""
+    pull = (tension >= tmax) & (length > target)
+    push = (tension <= -tmax) & (length < target)
+    held = (pull | push).astype(tension.dtype)
+    return held, jnp.where(pull, tmax, -tmax) * held
 
 
 def _limit_tensions(ops: _Ops, dmu, active):
@@ -799,8 +870,9 @@ def init_state(body: Body, x=None, v=None) -> State:
     for name, a in (("x", x), ("v", v)):
         if a.shape != body.rest_x.shape:
             raise ValueError(f"{name} must have shape {body.rest_x.shape}, got {a.shape}")
-    return State(x=x, v=v, t=jnp.zeros((), x.dtype),
-                 tension=jnp.zeros((body.n_cables,), x.dtype), contact=jnp.zeros_like(x))
+    zero = jnp.zeros((), x.dtype)
+    return State(x=x, v=v, t=zero, tension=jnp.zeros((body.n_cables,), x.dtype),
+                 contact=jnp.zeros_like(x), diag=Diagnostics(residual=zero, cable_error=zero))
 
 
 def _is_concrete(a) -> bool:
@@ -845,10 +917,12 @@ def step_batch(body: Body, params: Params, state: State, u) -> State:
     batch = state.x.shape[0]
     u = check_controls(body, u, batch)
     pb = _batched_params(params, batch, body.rest_x.dtype)
-    x, v, ten, fc = _step_core(body, pb, _to_internal(state.x), _to_internal(state.v),
-                               state.tension.T, u.T, _to_internal(state.contact))
+    x, v, ten, fc, res, err = _step_core(body, pb, _to_internal(state.x),
+                                         _to_internal(state.v), state.tension.T, u.T,
+                                         _to_internal(state.contact))
     return State(x=_from_internal(x), v=_from_internal(v), t=state.t + body.config.dt,
-                 tension=ten.T, contact=_from_internal(fc))
+                 tension=ten.T, contact=_from_internal(fc),
+                 diag=Diagnostics(residual=res, cable_error=err))
 
 
 def step(body: Body, params: Params, state: State, u) -> State:
@@ -885,6 +959,9 @@ def rollout(body: Body, params: Params, state: State, controls, *, batched: bool
     if len(controls) % save_every:
         raise ValueError(f"save_every={save_every} must divide the number of steps "
                          f"{len(controls)}")
+    if state.diag is None:  # a state built by hand: the scan carries the step's diagnostics
+        zero = jnp.zeros(state.t.shape, state.x.dtype)
+        state = state.replace(diag=Diagnostics(residual=zero, cable_error=zero))
     fn = step_batch if batched else step
     one = jax.checkpoint(fn) if remat else fn
 

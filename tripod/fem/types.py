@@ -90,6 +90,25 @@ def _check_param(name: str, v: np.ndarray) -> None:
 
 
 @struct.dataclass
+class Diagnostics:
+    """Solver diagnostics of the last step of one copy (a batch adds a leading axis); reported,
+    not differentiated (their derivative is zero).
+
+    Attributes:
+      residual: () relative residual of the step's last linear solve on its unconstrained
+        dofs, ``‖r‖ / √(‖b‖² + ‖h M g‖²)`` (b the solve's right-hand side; the weight's
+        impulse keeps the ratio meaningful at rest, where b → 0). The fixed CG iteration
+        count leaves it; ~1e-7 is float32 round-off. 0 for the explicit integrator.
+      cable_error: () largest |L − L_target| (mm) at the end of the step over the cables held
+        to a length (not force-controlled, slack or held at the force limit): the linearised
+        constraint is met exactly, this is its nonlinear remainder.
+    """
+
+    residual: jnp.ndarray
+    cable_error: jnp.ndarray
+
+
+@struct.dataclass
 class State:
     """State of one copy (a batch of copies has a leading axis on every field).
 
@@ -100,6 +119,8 @@ class State:
       tension: (C,) cable tensions from the last step (kg·mm/s²); positive pulls.
       contact: (N, 3) floor contact forces on the nodes from the last step (kg·mm/s²); zero
         without a floor. They also carry the friction state (stick / slide) into the next step.
+      diag: :class:`Diagnostics` of the last step (``init_state`` sets zeros; None only in
+        states built by hand, which ``step`` then fills).
     """
 
     x: jnp.ndarray
@@ -107,6 +128,7 @@ class State:
     t: jnp.ndarray
     tension: jnp.ndarray
     contact: jnp.ndarray
+    diag: Diagnostics | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,6 +142,14 @@ class SimConfig:
       newton_iters: linear solves per step; 1 is SOFA's linearised step, more are Newton
         iterations of nonlinear backward Euler (rotations and forces re-evaluated).
       cg_iters: preconditioned CG iterations per linear solve (fixed, so it jits and vmaps).
+      cg_tol: tolerance mode: after ``cg_iters`` iterations, go on until the relative residual
+        (:class:`Diagnostics`, of every copy of the batch) is at most this, or
+        ``cg_max_iters``. A while loop: forward-mode derivatives only, no ``jax.grad``.
+        ``None``: fixed count. ``"auto"`` (default): None with the dense preconditioner,
+        1e-4 with block-Jacobi (meshes above ``dense_max_dofs``), whose few fixed
+        iterations leave a large part of each solve undone: a clamped beam of ~10k
+        tetrahedra swung at a fraction of its bending frequency instead of settling.
+      cg_max_iters: iteration cap of the tolerance mode (at least ``cg_iters`` run).
       tangent: stiffness used in the implicit matrix: ``"element"`` (default) is SOFA's
         per-element corotational tangent ``Σ Q K0 Qᵀ``; ``"warped"`` rotates one shared sparse
         rest stiffness by per-node rotations ``R K0 Rᵀ`` (Müller et al. 2002), cheaper per CG
@@ -147,6 +177,11 @@ class SimConfig:
         reaching its length (a second solve in the same step), like a servo at stall torque.
         One re-solve: a cable below the limit in the first solve can end above it in the
         second (seen under random 25 mm jumps), and that re-solve is sensitive to round-off.
+        Without a floor, or with the projected / lagged contact, the re-solve runs only when
+        some copy of the batch saturates. With the smooth floor contact (one solve per step)
+        the limit is decided from the last step instead: a cable whose last tension reached
+        it is held at it while still short of its target length; a cable first exceeding it
+        does so for that one step.
       rigid_balance: after each linear solve, remove the net force and torque of the CG
         residual by a rigid velocity correction (momentum balance despite the fixed
         iteration count; see ``pipeline._rigid_balance``). Bodies with fixed nodes skip it.
@@ -156,6 +191,8 @@ class SimConfig:
     integrator: str = "implicit"
     newton_iters: int = 1
     cg_iters: int = 4
+    cg_tol: float | str | None = "auto"
+    cg_max_iters: int = 1000
     tangent: str = "element"
     preconditioner: str = "auto"
     dense_max_dofs: int = 6000
@@ -189,6 +226,10 @@ class SimConfig:
                 raise ValueError(f"SimConfig.floor must be a Floor or None, got {self.floor!r}")
             if self.integrator != "implicit":
                 raise ValueError("SimConfig.floor (contact) needs integrator='implicit'")
+        if not (self.cg_tol is None or self.cg_tol == "auto" or (
+                isinstance(self.cg_tol, (int, float)) and 0 < self.cg_tol < 1)):
+            raise ValueError(f"SimConfig.cg_tol must be None, 'auto' or a number in (0, 1), "
+                             f"got {self.cg_tol!r}")
         for k in ("newton_iters", "cg_iters", "substeps"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"SimConfig.{k} must be >= 1, got {getattr(self, k)}")
