@@ -39,7 +39,8 @@ VARIANTS = {
 }
 
 
-def spread(variant: str, copies: int, steps: int, noise: float, direction: float, seed: int):
+def spread(variant: str, copies: int, steps: int, noise: float, direction: float, seed: int,
+           gait_dir=None):
     cfg_kw, floor_kw, par_kw, *scene_kw = VARIANTS[variant]
     scene_kw = scene_kw[0] if scene_kw else {}
     floor = Floor(**{**{f: getattr(STUDY_FLOOR, f) for f in STUDY_FLOOR.__dataclass_fields__},
@@ -48,7 +49,7 @@ def spread(variant: str, copies: int, steps: int, noise: float, direction: float
                       params=Params.create(dtype=jnp.float32, **par_kw), dtype=jnp.float32,
                       **scene_kw)
     body, s0 = sc.body, sc.settled
-    u = gait_commands(body.cable_names, steps, tuned_gait(direction))
+    u = gait_commands(body.cable_names, steps, tuned_gait(direction, gait_dir))
     u = np.repeat(u[:, None], copies, 1)
     rng = np.random.default_rng(seed)
     dx = rng.normal(0.0, noise, (copies,) + s0.x.shape).astype(np.float32)
@@ -83,17 +84,21 @@ def main(argv=None):
     p.add_argument("--noise", type=float, default=1e-4)
     p.add_argument("--direction", type=float, default=0.0)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--gait-dir", default=None,
+                   help="searched gaits to walk (default: the committed experiments/gaits; "
+                        "experiments/gaits/smooth holds those searched on the smooth contact)")
     p.add_argument("--out", default="runs/gait_chaos.json")
     a = p.parse_args(argv)
     res = []
     for v in a.variants:
-        r = spread(v, a.copies, a.steps, a.noise, a.direction, a.seed)
+        r = spread(v, a.copies, a.steps, a.noise, a.direction, a.seed, a.gait_dir)
         print(json.dumps(r), flush=True)
         res.append(r)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"copies": a.copies, "noise_mm": a.noise, "steps": a.steps,
-                               "direction_deg": a.direction, "results": res}, indent=1))
+                               "direction_deg": a.direction, "gait_dir": a.gait_dir,
+                               "results": res}, indent=1))
 
 
 if __name__ == "__main__":

@@ -56,12 +56,13 @@ def to_vector(gp: GaitParams) -> np.ndarray:
 
 
 def search_many(directions, pop=24, generations=6, steps=1000, seed=0, warm=False, passes=2,
-                robust=1, spread=0.05):
+                robust=1, spread=0.05, model=None):
     """CEM for several directions in one batch (``pop`` candidates per direction per
     generation). With ``robust`` = R > 1 every candidate runs on R copies whose friction μ
     spans ±``spread``/2 around the study's, and scores its worst copy. Returns, per
-    direction, (best score, best GaitParams, history)."""
-    sc = tripod_scene(floor=study_floor(passes), dtype=jnp.float32)
+    direction, (best score, best GaitParams, history). ``model``: the floor's friction model
+    (default: by ``passes``)."""
+    sc = tripod_scene(floor=study_floor(passes, model), dtype=jnp.float32)
     body, s0 = sc.body, sc.settled
     p0 = np.asarray(sc.pose(s0.x).position)
     nd = len(directions)
@@ -122,6 +123,8 @@ def main(argv=None):
     p.add_argument("--out-dir", default=None, help="write dirNNN.json per direction here")
     p.add_argument("--passes", type=int, default=2,
                    help="contact solves per step (Floor); 1 = the lagged friction model")
+    p.add_argument("--friction-model", default=None,
+                   help="Floor.friction_model (default: by --passes)")
     p.add_argument("--robust", type=int, default=1,
                    help="score each candidate's worst of R copies with μ spread ±2.5 %%")
     p.add_argument("--pop", type=int, default=40)
@@ -130,15 +133,16 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/gait_search.json")
     a = p.parse_args(argv)
-    if len(a.direction) > 1 or a.out_dir or a.warm:
+    if len(a.direction) > 1 or a.out_dir or a.warm or a.friction_model:
         res = search_many(a.direction, a.pop, a.generations, a.steps, a.seed, a.warm,
-                          a.passes, a.robust)
+                          a.passes, a.robust, model=a.friction_model)
         out_dir = Path(a.out_dir or "runs")
         out_dir.mkdir(parents=True, exist_ok=True)
         for d, (score, gp, hist) in zip(a.direction, res, strict=True):
             f = out_dir / f"dir{int(round(d)) % 360:03d}.json"
             f.write_text(json.dumps({"direction_deg": d, "score": score, "steps": a.steps,
                                      "passes": a.passes, "robust": a.robust,
+                                     "friction_model": a.friction_model,
                                      "params": dataclasses.asdict(gp), "history": hist},
                                     indent=1))
             print(f"dir {d}: best {score:.1f}: {gp} → {f}")

@@ -7,6 +7,7 @@ progress bar), checks every saved state, writes JSON::
     python experiments/soak.py                                  # 1024 × 1000 (long on a CPU)
     python experiments/soak.py --copies 64 --steps 1000 --out experiments/soak-64.json
     python experiments/soak.py --max-cable-speed 0 --max-cable-tension 0   # SOFA's semantics
+    python experiments/soak.py --friction-model smooth          # the one-solve smooth contact
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from tripod import fem
-from tripod.scenes import ROBOT_CONFIG, tripod_scene
+from tripod.scenes import ROBOT_CONFIG, STUDY_FLOOR, study_floor, tripod_scene
 
 
 def main(argv=None) -> dict:
@@ -39,6 +40,8 @@ def main(argv=None) -> dict:
                    help="mN; 0 = none (SOFA); default: the robot scene's")
     p.add_argument("--cg-iters", type=int, default=4)
     p.add_argument("--newton-iters", type=int, default=1)
+    p.add_argument("--friction-model", default=None,
+                   help="Floor.friction_model (default: the scene's, projected)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/soak.json")
     a = p.parse_args(argv)
@@ -47,7 +50,8 @@ def main(argv=None) -> dict:
     cfg = ROBOT_CONFIG.replace(cg_iters=a.cg_iters, max_cable_speed=a.max_cable_speed or None,
                                max_cable_tension=a.max_cable_tension or None,
                                newton_iters=a.newton_iters)
-    sc = tripod_scene(a.mesh, config=cfg, dtype=jnp.float32)
+    floor = STUDY_FLOOR if a.friction_model is None else study_floor(model=a.friction_model)
+    sc = tripod_scene(a.mesh, config=cfg, floor=floor, dtype=jnp.float32)
     body, params = sc.body, sc.params
     s = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (a.copies,) + x.shape), sc.settled)
     key = jax.random.PRNGKey(a.seed)

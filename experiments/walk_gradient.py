@@ -1,0 +1,96 @@
+"""Gradients through walking: the distance the robot's platform travels along a gait's
+direction in T steps, differentiated with respect to the cable commands (a random direction in
+command space), E and μ, against central differences in float64; then the gradient's norm as
+the horizon grows. Written for the smooth contact (``Floor.friction_model = "smooth"``), whose
+step is smooth in the state; ``--friction-model projected`` runs the constraint model for
+comparison (piecewise smooth: finite differences straddle its jumps)::
+
+    python experiments/walk_gradient.py --out experiments/gaits/smooth/walk-gradient.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tripod import fem
+from tripod.gait import gait_commands, tuned_gait
+from tripod.scenes import study_floor, tripod_scene
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--friction-model", default="smooth")
+    p.add_argument("--gait-dir", default="experiments/gaits/smooth")
+    p.add_argument("--direction", type=float, default=90.0)
+    p.add_argument("--steps", type=int, default=200, help="horizon of the FD check")
+    p.add_argument("--horizons", type=int, nargs="+", default=[100, 200, 500, 1000])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="runs/walk_gradient.json")
+    a = p.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+
+    sc = tripod_scene(floor=study_floor(model=a.friction_model), dtype=jnp.float64)
+    body, s0 = sc.body, sc.settled
+    gp = tuned_gait(a.direction, a.gait_dir)
+    r = np.deg2rad(a.direction)
+    fwd = jnp.asarray([np.cos(r), np.sin(r)])
+    p0 = sc.pose(s0.x).position[:2]
+    rng = np.random.default_rng(a.seed)
+
+    def make(steps):
+        u0 = jnp.asarray(gait_commands(body.cable_names, steps, gp), jnp.float64)
+        du = jnp.asarray(rng.normal(0.0, 1.0, u0.shape))  # a direction in command space
+        du = du / jnp.linalg.norm(du)
+
+        def walked(eps_u, E, mu):
+            u = jnp.clip(u0 + eps_u * du, 0.0, 25.0)
+            par = sc.params.replace(E=E, friction=mu)
+            fin, _ = fem.rollout(body, par, s0, u, save_every=steps)
+            return (sc.pose(fin.x).position[:2] - p0) @ fwd
+
+        return walked
+
+    args = (0.0, float(sc.params.E), float(sc.params.friction))
+    steps_fd = (1e-3, 1.0, 1e-4)  # mm of command, kPa, μ
+    walked = make(a.steps)
+    f = jax.jit(walked)
+    t0 = time.perf_counter()
+    grads = jax.jit(jax.grad(walked, argnums=(0, 1, 2)))(*args)
+    rows = []
+    for name, g, h, i in zip(("commands", "E", "mu"), grads, steps_fd, range(3), strict=True):
+        hi, lo = list(args), list(args)
+        hi[i] += h
+        lo[i] -= h
+        fd = float((f(*hi) - f(*lo)) / (2 * h))
+        rows.append({"wrt": name, "grad": float(g), "central_difference": fd, "step": h,
+                     "rel_err": abs(float(g) - fd) / max(abs(fd), 1e-30)})
+        print(json.dumps(rows[-1]), flush=True)
+    out = {"friction_model": a.friction_model, "direction_deg": a.direction,
+           "gait": gp.__dict__, "steps": a.steps, "distance_mm": float(f(*args)),
+           "fd_check": rows, "fd_wall_s": round(time.perf_counter() - t0, 1), "horizon": []}
+    for t in a.horizons:
+        w = make(t)
+        t0 = time.perf_counter()
+        g = jax.jit(jax.grad(w, argnums=(0, 1, 2)))(*args)
+        row = {"steps": t, "distance_mm": float(jax.jit(w)(*args)),
+               "d_commands": float(g[0]), "d_E": float(g[1]), "d_mu": float(g[2]),
+               "finite": bool(all(np.isfinite(float(x)) for x in g)),
+               "wall_s": round(time.perf_counter() - t0, 1)}
+        out["horizon"].append(row)
+        print(json.dumps(row), flush=True)
+    path = Path(a.out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=1))
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
