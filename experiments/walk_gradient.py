@@ -77,12 +77,22 @@ def main(argv=None):
            "gait": gp.__dict__, "steps": a.steps, "distance_mm": float(f(*args)),
            "fd_check": rows, "fd_wall_s": round(time.perf_counter() - t0, 1), "horizon": []}
     for t in a.horizons:
-        w = make(t)
+        u0 = jnp.asarray(gait_commands(body.cable_names, t, gp), jnp.float64)
+
+        def dist(u, E, mu, t=t):
+            par = sc.params.replace(E=E, friction=mu)
+            fin, _ = fem.rollout(body, par, s0, u, save_every=t)
+            return (sc.pose(fin.x).position[:2] - p0) @ fwd
+
         t0 = time.perf_counter()
-        g = jax.jit(jax.grad(w, argnums=(0, 1, 2)))(*args)
-        row = {"steps": t, "distance_mm": float(jax.jit(w)(*args)),
-               "d_commands": float(g[0]), "d_E": float(g[1]), "d_mu": float(g[2]),
-               "finite": bool(all(np.isfinite(float(x)) for x in g)),
+        val, g = jax.jit(jax.value_and_grad(dist, argnums=(0, 1, 2)))(u0, *args[1:])
+        gu = np.asarray(g[0])
+        row = {"steps": t, "distance_mm": float(val),
+               "grad_commands_norm": float(np.linalg.norm(gu)),  # mm per mm, all T × 9
+               "grad_commands_max": float(np.abs(gu).max()),
+               "d_E": float(g[1]), "d_mu": float(g[2]),
+               "finite": bool(np.isfinite(gu).all() and np.isfinite(float(g[1]))
+                              and np.isfinite(float(g[2]))),
                "wall_s": round(time.perf_counter() - t0, 1)}
         out["horizon"].append(row)
         print(json.dumps(row), flush=True)
