@@ -28,3 +28,13 @@ def reference_dir():
     if not (REFERENCE / "robot_50mm.vtk").exists():
         pytest.skip(f"study reference assets not found at {REFERENCE}")
     return REFERENCE
+
+
+@pytest.fixture(scope="session")
+def smooth_robot():
+    """The robot scene on the smooth floor contact (float32), settled once per worker."""
+    import jax.numpy as jnp
+
+    from tripod.scenes import study_floor, tripod_scene
+
+    return tripod_scene("tripod_coarse", floor=study_floor(model="smooth"), dtype=jnp.float32)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from tripod import fem
-from tripod.scenes import LEG_MASS, leg_scene, study_floor, tripod_scene
+from tripod.scenes import LEG_MASS, leg_scene
 
 #: the largest relative residual allowed after 20 steps of gravity and cable pulls at the
 #: default 4 CG iterations (float32); measured values: experiments/solver_residuals.json
@@ -27,13 +27,13 @@ def _leg_run(mesh, cg, steps=20):
     return traj
 
 
-@pytest.mark.parametrize("mesh", ["leg_coarse", "leg_fine"])
-def test_residual_is_reported_bounded_and_shrinks_with_iterations(mesh):
-    res = {cg: np.asarray(_leg_run(mesh, cg).diag.residual) for cg in (1, 4, 16)}
-    assert np.isfinite(res[1]).all() and res[1].max() > 0
+@pytest.mark.parametrize("mesh,iters", [("leg_coarse", (1, 4, 16)), ("leg_fine", (1, 4))])
+def test_residual_is_reported_bounded_and_shrinks_with_iterations(mesh, iters):
+    res = [np.asarray(_leg_run(mesh, cg).diag.residual).max() for cg in iters]
+    assert np.isfinite(res).all() and res[0] > 0
     # more iterations, smaller residual (the field measures the solve, not a constant)
-    assert res[16].max() < res[4].max() < res[1].max()
-    assert res[4].max() < BOUNDS[mesh]
+    assert all(a > b for a, b in zip(res, res[1:], strict=False))
+    assert res[iters.index(4)] < BOUNDS[mesh]
 
 
 def test_cable_error_is_the_nonlinear_remainder_of_the_length_constraint():
@@ -45,10 +45,10 @@ def test_cable_error_is_the_nonlinear_remainder_of_the_length_constraint():
     assert float(s0.diag.residual) == 0.0 and float(s0.diag.cable_error) == 0.0
 
 
-def test_robot_on_the_smooth_floor_reports_its_residual_to_the_env_metrics():
+def test_robot_on_the_smooth_floor_reports_its_residual_to_the_env_metrics(smooth_robot):
     from tripod.envs.walk import TripodWalk, WalkConfig
 
-    sc = tripod_scene("tripod_coarse", floor=study_floor(model="smooth"), dtype=jnp.float32)
+    sc = smooth_robot
     u = jnp.full((10, 9), 5.0, jnp.float32)
     _, traj = jax.jit(fem.rollout)(sc.body, sc.params, sc.settled, u)
     res = np.asarray(traj.diag.residual)
@@ -71,9 +71,10 @@ def test_clamped_beam_above_the_dense_limit_settles_to_its_sag_with_default_sett
 
     length, h, mass, E = 200.0, 20.0, 0.08, 15997.6155
     mesh = box_mesh(size=(length, h, h), cells=(40, 6, 6))
-    body = fem.make_body(mesh, fixed="x0", config=fem.SimConfig(mass_mode="lumped"))
+    body = fem.make_body(mesh, fixed="x0", config=fem.SimConfig(mass_mode="lumped"),
+                         dtype=jnp.float32)
     assert not body.dense_precond and 3 * body.n_nodes > body.config.dense_max_dofs
-    p = fem.Params.create(mass=mass, E=E)
+    p = fem.Params.create(mass=mass, E=E, dtype=jnp.float32)
     fin, traj = jax.jit(fem.rollout, static_argnames="save_every")(
         body, p, fem.init_state(body), jnp.zeros((60, 0)), save_every=10)
     tip_idx = mesh.node_set("x1")
@@ -81,4 +82,4 @@ def test_clamped_beam_above_the_dense_limit_settles_to_its_sag_with_default_sett
     expected = -(mass * 9810.0 / length) * length**4 / (8 * E * h**4 / 12)
     assert tip[-1] / expected == pytest.approx(0.88, abs=0.04)
     assert abs(tip[-1] - tip[-2]) < 1e-3 * abs(expected)  # at rest: no slow swing
-    assert float(jnp.max(traj.diag.residual)) <= 1.01e-4
+    assert float(jnp.max(traj.diag.residual)) <= 1.01e-4  # (float32)

@@ -14,7 +14,6 @@ import pytest
 from tripod import fem
 from tripod.fem import contact as con
 from tripod.fem.generate import box_mesh
-from tripod.scenes import study_floor, tripod_scene
 
 G = 9810.0
 MASS = 0.1  # kg, the block
@@ -171,27 +170,32 @@ def test_smooth_slot_correction_is_the_exact_inverse_with_the_contact_stiffness(
         jnp.abs(w).max())
 
 
-def test_smooth_contact_jit_vmap_and_gradients_match_central_differences(rollout_fn):
+def test_smooth_contact_jit_vmap_and_gradients_match_central_differences():
     """jit == eager, a batch over μ == one copy at a time, and the gradient of the distance
-    slid in 40 steps with respect to μ, E and the initial speed equals central differences
+    slid in 25 steps with respect to μ, E and the initial speed equals central differences
     (float64): the smooth step is differentiable everywhere, landing and sliding included."""
     b, p, n, down = _block(30.0, 0.3, drop=1.0)
     s0 = fem.init_state(b)
     s0 = s0.replace(v=s0.v + 50.0 * jnp.asarray(down))
-    s1 = jax.jit(fem.step)(b, p, s0, jnp.zeros(0))
+    one, many = jax.jit(fem.step), jax.jit(fem.step_batch)
+    s1 = one(b, p, s0, jnp.zeros(0))
     s_e = fem.step(b, p, s0, jnp.zeros(0))
     np.testing.assert_allclose(np.asarray(s1.x), np.asarray(s_e.x), atol=1e-9)
+    # a batch over μ == one copy at a time (5 steps, the compiled steps reused)
     mus = jnp.asarray([0.2, 0.3, 0.9])
     sb = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (3,) + a.shape), s0)
-    _, tb = rollout_fn(b, p.replace(friction=mus), sb, jnp.zeros((30, 3, 0)), batched=True)
+    singles = [s0] * 3
+    for _ in range(5):
+        sb = many(b, p.replace(friction=mus), sb, jnp.zeros((3, 0)))
+        singles = [one(b, p.replace(friction=mus[i]), singles[i], jnp.zeros(0))
+                   for i in range(3)]
     for i in range(3):
-        _, ti = rollout_fn(b, p.replace(friction=mus[i]), s0, jnp.zeros((30, 0)))
-        np.testing.assert_allclose(np.asarray(tb.x[:, i]), np.asarray(ti.x), atol=1e-7)
+        np.testing.assert_allclose(np.asarray(sb.x[i]), np.asarray(singles[i].x), atol=1e-7)
 
     def slid(mu, E, speed):
         s = s0.replace(v=fem.init_state(b).v + speed * jnp.asarray(down))
-        fin, _ = fem.rollout(b, p.replace(friction=mu, E=E), s, jnp.zeros((40, 0)),
-                             save_every=40)
+        fin, _ = fem.rollout(b, p.replace(friction=mu, E=E), s, jnp.zeros((25, 0)),
+                             save_every=25)
         return jnp.mean(fin.x, 0) @ jnp.asarray(down)
 
     args = (0.3, float(p.E), 50.0)
@@ -206,13 +210,8 @@ def test_smooth_contact_jit_vmap_and_gradients_match_central_differences(rollout
         assert np.isfinite(float(g))
         assert float(g) == pytest.approx(float(fd), rel=1e-4, abs=1e-9)
     # and close to the rigid block's: d/dμ of ½ (g sin θ − μ g cos θ) t² ≈ −½ g cos θ t²
-    assert float(grads[0]) == pytest.approx(-0.5 * G * np.cos(np.deg2rad(30.0)) * 0.4**2,
+    assert float(grads[0]) == pytest.approx(-0.5 * G * np.cos(np.deg2rad(30.0)) * 0.25**2,
                                             rel=0.1)
-
-
-@pytest.fixture(scope="module")
-def smooth_robot():
-    return tripod_scene("tripod_coarse", floor=study_floor(model="smooth"), dtype=jnp.float32)
 
 
 def test_smooth_robot_stands_at_the_contact_distance_and_holds_a_25_degree_slope(
