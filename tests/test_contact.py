@@ -221,6 +221,10 @@ def test_friction_patches():
 def test_bad_floor_config_is_rejected():
     with pytest.raises(ValueError, match="friction_model"):
         fem.Floor(friction_model="sticky")
+    for k, v in (("stiffness", 0.0), ("stiff_depth", -1.0), ("slip_speed", float("nan")),
+                 ("newton_margin", -1.0)):
+        with pytest.raises(ValueError, match=k):
+            fem.Floor(friction_model="smooth", **{k: v})
     with pytest.raises(ValueError, match="passes=2"):
         fem.Floor(passes=1)
     with pytest.raises(ValueError, match="normal"):

@@ -114,8 +114,8 @@ class Floor:
         mm/s); far above it, Coulomb's μ fₙ.
       newton_margin: (``"smooth"``) c ≥ 0: slips faster than c times the speed a slide
         loses per step turn the friction's linearisation from the fixed-point step to
-        Newton's (see :func:`smooth_terms`); 0 is Newton's everywhere (unstable for sticking
-        contacts), a large value the fixed-point step everywhere.
+        Newton's (see :func:`smooth_terms`); 0 is Newton's for every slip faster than ε_v
+        (unstable for sticking contacts), a large value the fixed-point step everywhere.
     """
 
     height: float = -200.0
@@ -146,8 +146,10 @@ class Floor:
                              f"{self.friction_model!r}")
         for k in ("stiffness", "stiff_depth", "slip_speed", "newton_margin"):
             v = getattr(self, k)
-            if not (np.isfinite(v) and (v > 0 or (k == "newton_margin" and v == 0))):
-                raise ValueError(f"Floor.{k} must be finite and > 0, got {v}")
+            zero_ok = k == "newton_margin"
+            if not (np.isfinite(v) and (v > 0 or (zero_ok and v == 0))):
+                raise ValueError(f"Floor.{k} must be finite and {'>=' if zero_ok else '>'} 0, "
+                                 f"got {v}")
         if self.friction_model == "projected" and self.passes != 2:
             raise ValueError("Floor.friction_model='projected' needs passes=2 (the second "
                              "solve applies the cone)")
