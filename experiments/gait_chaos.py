@@ -20,8 +20,8 @@ import numpy as np
 from tripod import fem
 from tripod.fem.contact import Floor
 from tripod.fem.types import Params
-from tripod.gait import gait_commands, tuned_gait
-from tripod.scenes import ROBOT_CONFIG, STUDY_FLOOR, tripod_scene
+from tripod.robot.gait import gait_commands, tuned_gait
+from tripod.robot.scenes import ROBOT_CONFIG, STUDY_FLOOR, tripod_scene
 
 #: name → (SimConfig overrides, Floor overrides, Params overrides[, tripod_scene overrides])
 VARIANTS = {
@@ -85,7 +85,7 @@ def main(argv=None):
     p.add_argument("--direction", type=float, default=0.0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--gait-dir", default=None,
-                   help="searched gaits to walk (default: the committed experiments/gaits; "
+                   help="searched gaits to walk (default: the committed tripod/robot/gaits; "
                         "experiments/gaits/smooth holds those searched on the smooth contact)")
     p.add_argument("--out", default="runs/gait_chaos.json")
     a = p.parse_args(argv)

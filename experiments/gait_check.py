@@ -4,7 +4,7 @@ once; print and save distance along the direction, sideways drift, max |roll|/|p
     python experiments/gait_check.py --out experiments/gaits/check.json
     # the 8 directions the three-fold symmetry adds, merged into the committed check:
     python experiments/gait_check.py --robust 8 --directions 30 60 120 150 210 240 300 330 \
-        --merge --out experiments/gaits/check-robust.json
+        --merge --out tripod/robot/gaits/check-robust.json
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from tripod import fem
-from tripod.gait import gait_commands, tuned_gait
-from tripod.scenes import study_floor, tripod_scene
+from tripod.robot.gait import gait_commands, tuned_gait
+from tripod.robot.scenes import study_floor, tripod_scene
 
 
 def walk(directions=(0.0, 90.0, 180.0, 270.0), steps: int = 1000, mesh="tripod_coarse",

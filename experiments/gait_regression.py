@@ -1,7 +1,7 @@
 """Do the searched gaits still walk as committed? A regression check after solver changes.
 
 Runs 1,000 steps of the searched gait of each direction (one copy each, nominal parameters,
-the robot scene) and compares the platform's travel with ``experiments/gaits/check-robust.json``
+the robot scene) and compares the platform's travel with ``tripod/robot/gaits/check-robust.json``
 (the nominal ``along_mm`` / ``side_mm`` recorded when the gaits were checked). It also reports
 the most contacts active at once and any contact outside the contact-slot candidates. Walking
 is chaotic at round-off level, so a few directions may differ by centimetres; most should agree
@@ -28,12 +28,12 @@ def main(argv=None) -> None:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--directions", type=float, nargs="+", default=[0, 30, 90, 150, 180, 270])
     p.add_argument("--steps", type=int, default=1000)
-    p.add_argument("--check", default=str(ROOT / "experiments/gaits/check-robust.json"))
+    p.add_argument("--check", default=str(ROOT / "tripod/robot/gaits/check-robust.json"))
     a = p.parse_args(argv)
 
     from tripod import fem
-    from tripod.gait import gait_commands, tuned_gait
-    from tripod.scenes import tripod_scene
+    from tripod.robot.gait import gait_commands, tuned_gait
+    from tripod.robot.scenes import tripod_scene
 
     sc = tripod_scene("tripod_coarse", dtype=jnp.float32)
     body = sc.body

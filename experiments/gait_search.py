@@ -3,15 +3,15 @@
 Every generation simulates ``--pop`` gait candidates at once (one robot copy each, the full
 contact scene) for ``--steps`` steps and keeps the best fifth. Score: distance travelled along
 the direction, minus the sideways drift, with a large penalty when |roll| or |pitch| passes
-35°. Writes the best parameters (a :class:`tripod.gait.GaitParams`) to JSON::
+35°. Writes the best parameters (a :class:`tripod.robot.gait.GaitParams`) to JSON::
 
-    python experiments/gait_search.py --direction 90 --out experiments/gaits/dir090.json
+    python experiments/gait_search.py --direction 90 --out tripod/robot/gaits/dir090.json
 
 Several directions search together in one batch (``--pop`` robots each), optionally warm-started
 from the committed gaits and scored over the full 1,000 steps the check uses::
 
     python experiments/gait_search.py --direction 0 90 180 270 --steps 1000 --warm \
-        --out-dir experiments/gaits
+        --out-dir tripod/robot/gaits
 
 ``--robust R`` scores every candidate by the worst of R copies with friction spread ±2.5 %
 (walking is sensitive to small changes; the committed gaits came from ``--robust 2``).
@@ -30,8 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from tripod import fem
-from tripod.gait import GaitParams, gait_commands, tuned_gait
-from tripod.scenes import study_floor, tripod_scene
+from tripod.robot.gait import GaitParams, gait_commands, tuned_gait
+from tripod.robot.scenes import study_floor, tripod_scene
 
 #: searched parameters and their ranges
 SPACE = {"amplitude": (2.0, 15.0), "lift": (0.0, 25.0), "bend_offset_deg": (-180.0, 180.0),

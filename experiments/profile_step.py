@@ -45,7 +45,7 @@ def main(argv=None) -> None:
     a = p.parse_args(argv)
 
     from tripod import fem
-    from tripod.scenes import ROBOT_CONFIG, STUDY_FLOOR, study_floor, tripod_scene
+    from tripod.robot.scenes import ROBOT_CONFIG, STUDY_FLOOR, study_floor, tripod_scene
 
     cfg = ROBOT_CONFIG if a.cg_iters is None else ROBOT_CONFIG.replace(cg_iters=a.cg_iters)
     if a.max_cable_tension is not None:

@@ -24,7 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from tripod import fem
-from tripod.scenes import ROBOT_CONFIG, STUDY_FLOOR, study_floor, tripod_scene
+from tripod.robot.scenes import ROBOT_CONFIG, STUDY_FLOOR, study_floor, tripod_scene
 
 
 def main(argv=None) -> dict:

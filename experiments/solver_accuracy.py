@@ -21,8 +21,8 @@ import numpy as np  # noqa: E402
 
 from tripod import fem  # noqa: E402
 from tripod.fem import pipeline as pl  # noqa: E402
-from tripod.fem.generate import box_mesh  # noqa: E402
-from tripod.scenes import leg_scene  # noqa: E402
+from tripod.fem.mesh import box_mesh  # noqa: E402
+from tripod.robot.scenes import leg_scene  # noqa: E402
 
 
 def leg_errors():

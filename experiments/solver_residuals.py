@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tripod import fem
-from tripod.scenes import leg_scene, study_floor, tripod_scene
+from tripod.robot.scenes import leg_scene, study_floor, tripod_scene
 
 STEPS = 100
 

@@ -4,7 +4,7 @@
     python experiments/sysid.py fit leg.npz --fit E nu --init E=27000
 """
 
-from tripod.sysid import main
+from tripod.cli.sysid import main
 
 if __name__ == "__main__":
     main()

@@ -20,8 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from tripod import fem
-from tripod.gait import gait_commands, tuned_gait
-from tripod.scenes import study_floor, tripod_scene
+from tripod.robot.gait import gait_commands, tuned_gait
+from tripod.robot.scenes import study_floor, tripod_scene
 
 
 def main(argv=None):

@@ -35,6 +35,6 @@ def smooth_robot():
     """The robot scene on the smooth floor contact (float32), settled once per worker."""
     import jax.numpy as jnp
 
-    from tripod.scenes import study_floor, tripod_scene
+    from tripod.robot.scenes import study_floor, tripod_scene
 
     return tripod_scene("tripod_coarse", floor=study_floor(model="smooth"), dtype=jnp.float32)

@@ -2,12 +2,14 @@
 
 ``make(name, **overrides)`` builds a registered env from its locked default config with
 overrides (unknown keys or bad values raise ``ValueError``); ``ENVS`` lists the names.
-Brax is imported only when an env module is loaded (no import-time side effects here).
+An env's module is imported when the env is first looked up.
 """
 
 from __future__ import annotations
 
 import importlib
+
+from tripod.envs.base import apply_overrides
 
 #: name → (module, env class, config class)
 _REGISTRY = {
@@ -18,7 +20,8 @@ _REGISTRY = {
 ENVS = tuple(_REGISTRY)
 
 
-def _lookup(name: str):
+def lookup(name: str):
+    """``(env class, config class)`` of a registered env (its module imported on demand)."""
     if name not in _REGISTRY:
         raise ValueError(f"unknown env {name!r}; registered: {list(ENVS)}")
     mod, cls, cfg = _REGISTRY[name]
@@ -28,16 +31,15 @@ def _lookup(name: str):
 
 def default_config(name: str):
     """The locked default config of an env."""
-    return _lookup(name)[1]()
+    return lookup(name)[1]()
 
 
 def make_config(name: str, overrides: dict | None = None):
-    from tripod.envs.base import apply_overrides
-
+    """The default config of env ``name`` with overrides (clear errors on unknown keys)."""
     return apply_overrides(default_config(name), overrides)
 
 
 def make(name: str, overrides: dict | None = None, **kw):
     """Build env ``name`` with config overrides (dict and/or keywords)."""
-    cls, _ = _lookup(name)
+    cls, _ = lookup(name)
     return cls(make_config(name, {**(overrides or {}), **kw}))

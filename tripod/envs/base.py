@@ -15,7 +15,7 @@ import json
 import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State, Wrapper
-from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
+from brax.envs.wrappers.training import DomainRandomizationVmapWrapper, EpisodeWrapper, VmapWrapper
 
 #: info keys owned by the wrappers (never replaced by a reset's values)
 _EPISODE_KEYS = ("steps", "truncation", "episode_done", "episode_metrics", "reset_rng")
@@ -137,8 +137,6 @@ def wrap_for_training(env: Env, episode_length: int = 1000, action_repeat: int =
                       randomization_fn=None) -> Wrapper:
     """Vmap → Episode → full-reset AutoReset (the ``wrap_env_fn`` for ``ppo.train``)."""
     if randomization_fn is not None:
-        from brax.envs.wrappers.training import DomainRandomizationVmapWrapper
-
         env = DomainRandomizationVmapWrapper(env, randomization_fn)
     else:
         env = VmapWrapper(env)

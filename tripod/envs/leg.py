@@ -19,6 +19,8 @@ from brax.envs.base import Env, State
 
 from tripod.envs.base import check_spreads, hyper_values, randomize_params
 from tripod.fem import pipeline
+from tripod.fem.types import SimConfig
+from tripod.robot.scenes import leg_scene
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,9 +64,6 @@ class TripodLeg(Env):
     HYPER_KEYS = ("w_distance", "success_bonus", "randomize_E", "randomize_nu")
 
     def __init__(self, config: LegConfig | None = None, scene=None):
-        from tripod.fem.types import SimConfig
-        from tripod.scenes import leg_scene
-
         self.config = c = config or LegConfig()
         self.scene = scene or leg_scene(c.mesh, config=SimConfig(
             cg_iters=c.cg_iters, max_cable_speed=c.max_cable_speed), dtype=jnp.float32)

@@ -1,16 +1,16 @@
 """TripodWalk (the study's goal-reaching task) and TripodTrack (waypoint following).
 
-One env = one robot on the floor (:func:`tripod.scenes.tripod_scene`), written for a single copy
-and batched by ``jax.vmap`` (the physics step's batching rule hands the batch to the batched FEM
-kernel, :func:`tripod.fem.pipeline.batching_step`). Constant mesh data lives on the env object;
-``State.pipeline_state`` is the per-copy FEM :class:`~tripod.fem.types.State`.
+One env = one robot on the floor (:func:`tripod.robot.scenes.tripod_scene`), written for a
+single copy and batched by ``jax.vmap`` (the physics step's batching rule hands the batch to the
+batched FEM kernel, :func:`tripod.fem.pipeline.batching_step`). Constant mesh data lives on the
+env object; ``State.pipeline_state`` is the per-copy FEM :class:`~tripod.fem.types.State`.
 
 Observation (study): platform pose (x, y, z mm; roll, pitch, yaw rad) and goal (x_g, y_g mm),
 optionally followed by the platform velocity (mm/s) and angular velocity (rad/s), the goal in
 the robot's frame (mm), and the previous action. Action: 9 values in [−1, 1] →
 shortenings in [0, ``max_shortening``] mm (``action_mode="absolute"``), increments of
 ``delta_scale`` mm per control step (``"delta"``), or corrections of ±``residual_mm`` mm on top
-of the scripted steering gait :class:`tripod.gait.GaitController` (``"residual"``: residual
+of the scripted steering gait :class:`tripod.robot.gait.GaitController` (``"residual"``: residual
 policy learning; the gait's state rides in ``info``, and the observation gains the gait cycle's
 phase as cos/sin and the playing gait's heading in the robot frame as cos/sin).
 Reward (the paper's equation, named terms with scales):
@@ -33,7 +33,9 @@ from brax.envs.base import Env, State
 
 from tripod.envs.base import check_spreads, hyper_values, randomize_params
 from tripod.fem import pipeline
-from tripod.fem.types import Params
+from tripod.fem.types import Params, load_params
+from tripod.robot.gait import GaitController
+from tripod.robot.scenes import ROBOT_CONFIG, tripod_scene
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,8 +110,6 @@ class WalkConfig:
 
 
 def _scene(mesh: str, cg_iters: int):
-    from tripod.scenes import ROBOT_CONFIG, tripod_scene
-
     return tripod_scene(mesh, config=ROBOT_CONFIG.replace(cg_iters=cg_iters),
                         dtype=jnp.float32)
 
@@ -128,8 +128,6 @@ class TripodWalk(Env):
         self.scene = scene or _scene(config.mesh, config.cg_iters)
         p = self.scene.params
         if config.params_file:
-            from tripod.train.sysid import load_params
-
             p = load_params(config.params_file, p)
         for k in ("friction", "E", "nu"):
             if getattr(config, k) is not None:
@@ -145,8 +143,6 @@ class TripodWalk(Env):
         self._n_cables = self.scene.body.n_cables
         self._gait = None
         if config.action_mode == "residual":
-            from tripod.gait import GaitController
-
             self._gait = GaitController(self.scene.body.cable_names,
                                         max_shortening=config.max_shortening)
 

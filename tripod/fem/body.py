@@ -28,6 +28,7 @@ from jax.experimental import sparse as jsparse
 from tripod.fem import cables as cab
 from tripod.fem import elements as el
 from tripod.fem.mesh import Mesh, surface_nodes
+from tripod.fem.precond import nominal_inverse, slot_columns
 from tripod.fem.types import Params, SimConfig
 
 
@@ -233,14 +234,7 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         mass_w = np.zeros(n)
         np.add.at(mass_w, tets.ravel(), np.repeat(vol / 4.0, 4))
         mass_w /= mass_w.sum()
-    free3 = np.ones((3, n))
-    free3[:, _resolve_fixed(mesh, fixed)] = 0.0
-    for spec, axes in fixed_axes or ():
-        if not axes or set(axes) - set("xyz"):
-            raise ValueError(f"fixed_axes axes must be letters from 'xyz', got {axes!r}")
-        idx = _resolve_fixed(mesh, spec)
-        for a in axes:
-            free3["xyz".index(a), idx] = 0.0
+    free3 = _free_dofs(mesh, fixed, fixed_axes)
     contact = np.zeros(n)
     if isinstance(contact_nodes, str) and contact_nodes == "surface":
         contact[surface_nodes(tets)] = 1.0
@@ -258,53 +252,15 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
 
     # Nominal rest system matrix and its (dense or block) inverse.
     lam, mu = el.lame(float(params.E), float(params.nu))
-    h, alpha, beta = config.dt, float(params.alpha), float(params.beta)
-    m_node = np.tile(mass_w * float(params.mass), 3)
-    free_dof = free3.reshape(-1)
-    k0 = (lam * kl + mu * km).tocsr()
     use_dense = config.preconditioner == "dense" or (
         config.preconditioner == "auto" and 3 * n <= config.dense_max_dofs)
-    if use_dense:
-        a0 = h * (h + beta) * k0.toarray()
-        a0[np.diag_indices(3 * n)] += (1 + h * alpha) * m_node
-        a0 = a0 * free_dof[:, None] * free_dof[None, :]
-        a0[np.diag_indices(3 * n)] += 1.0 - free_dof
-        precond = np.linalg.inv(a0)
-        precond = 0.5 * (precond + precond.T)
-    else:
-        diag_blocks = np.zeros((n, 3, 3))
-        k0c = k0.tocoo()
-        same = (k0c.row % n) == (k0c.col % n)
-        np.add.at(diag_blocks, (k0c.row[same] % n, k0c.row[same] // n, k0c.col[same] // n),
-                  k0c.data[same])
-        a0 = h * (h + beta) * diag_blocks + (1 + h * alpha) * (mass_w * float(params.mass)
-                                                              )[:, None, None] * np.eye(3)
-        fr = free3.T  # (N, 3)
-        a0 = a0 * fr[:, :, None] * fr[:, None, :] + np.eye(3) * (1.0 - fr)[:, :, None]
-        precond = np.linalg.inv(a0).transpose(1, 2, 0)  # (3, 3, N)
+    precond = nominal_inverse((lam * kl + mu * km).tocsr(), mass_w * float(params.mass), free3,
+                              config.dt, float(params.alpha), float(params.beta), use_dense)
 
     block_nodes, block_local, cable_blocks = _cable_blocks(
         packed["nodes"], packed["weights"], precond if use_dense else None)
-    if contact_slots and not use_dense:
-        raise ValueError("contact_slots needs the dense preconditioner")
-    if contact_slots < 0:
-        raise ValueError(f"contact_slots must be >= 0, got {contact_slots}")
-    if contact_slot_nodes is None:
-        slot_nodes = np.flatnonzero(contact > 0)
-    else:
-        slot_nodes = _resolve_fixed(mesh, contact_slot_nodes)
-        slot_nodes = slot_nodes[contact[slot_nodes] > 0]
-        if contact_slots and not len(slot_nodes):
-            raise ValueError("contact_slot_nodes holds no contact node (free surface node "
-                             "or contact_nodes member)")
-    contact_slots = int(min(contact_slots, len(slot_nodes)))
-    if contact_slots:
-        slot_cols = precond[:, (slot_nodes[None, :] + n * np.arange(3)[:, None]).reshape(-1)]
-        slot_blocks = slot_cols.reshape(3, n, 3, len(slot_nodes))[:, slot_nodes].transpose(
-            1, 3, 0, 2)
-    else:
-        slot_nodes, slot_cols = np.zeros(0, np.int64), np.zeros((3 * n, 0))
-        slot_blocks = np.zeros((0, 0, 3, 3))
+    contact_slots, slot_nodes, slot_cols, slot_blocks = _slot_data(
+        mesh, contact, contact_slots, contact_slot_nodes, precond if use_dense else None)
 
     def arr(a):
         return jnp.asarray(a, dtype=dtype)
@@ -332,6 +288,43 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         has_fixed=bool((free3 < 1).any()),
         config=config, cable_names=names, node_sets=node_sets, dense_precond=use_dense,
         name=mesh.name)
+
+
+def _free_dofs(mesh: Mesh, fixed, fixed_axes) -> np.ndarray:
+    """(3, N) 1 on free dofs, 0 on those fixed by ``fixed`` (all components) and
+    ``fixed_axes`` (per axis); see :func:`make_body`."""
+    free3 = np.ones((3, mesh.n_nodes))
+    free3[:, _resolve_fixed(mesh, fixed)] = 0.0
+    for spec, axes in fixed_axes or ():
+        if not axes or set(axes) - set("xyz"):
+            raise ValueError(f"fixed_axes axes must be letters from 'xyz', got {axes!r}")
+        idx = _resolve_fixed(mesh, spec)
+        for a in axes:
+            free3["xyz".index(a), idx] = 0.0
+    return free3
+
+
+def _slot_data(mesh: Mesh, contact, contact_slots: int, contact_slot_nodes, precond):
+    """The Woodbury slot layout of :func:`make_body`: ``(F, slot nodes (S,), the dense
+    preconditioner's columns at them (3N, 3S), its blocks between them (S, S, 3, 3))``;
+    ``precond`` is None for block-Jacobi (no slots possible)."""
+    n = mesh.n_nodes
+    if contact_slots and precond is None:
+        raise ValueError("contact_slots needs the dense preconditioner")
+    if contact_slots < 0:
+        raise ValueError(f"contact_slots must be >= 0, got {contact_slots}")
+    if contact_slot_nodes is None:
+        slot_nodes = np.flatnonzero(contact > 0)
+    else:
+        slot_nodes = _resolve_fixed(mesh, contact_slot_nodes)
+        slot_nodes = slot_nodes[contact[slot_nodes] > 0]
+        if contact_slots and not len(slot_nodes):
+            raise ValueError("contact_slot_nodes holds no contact node (free surface node "
+                             "or contact_nodes member)")
+    contact_slots = int(min(contact_slots, len(slot_nodes)))
+    if not contact_slots:
+        return 0, np.zeros(0, np.int64), np.zeros((3 * n, 0)), np.zeros((0, 0, 3, 3))
+    return (contact_slots, slot_nodes) + slot_columns(precond, slot_nodes)
 
 
 def _cable_blocks(cnodes, weights, precond):

@@ -35,8 +35,8 @@ constrained-dof filter of Baraff & Witkin (1998), generalised to a floor of any 
   released.
 
 The preconditioner is made exact for contacts on a static set of "slot" nodes (the feet) by a
-Woodbury correction (see ``pipeline._SlotCorrection``): without it, 4 CG iterations left the
-contact forces so inexact that the standing robot chattered and diverged.
+Woodbury correction (see :class:`tripod.fem.precond.SlotCorrection`): without it, 4 CG
+iterations left the contact forces so inexact that the standing robot chattered and diverged.
 
 The candidates come from the previous step (like SOFA's collision detection at the start of
 its step); with ``Floor.passes = 2`` (default) the second solve also adds the nodes the first

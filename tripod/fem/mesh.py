@@ -22,9 +22,13 @@ import json
 import warnings
 from pathlib import Path
 
+import meshio
 import numpy as np
+import trimesh
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
-MESH_DIR = Path(__file__).resolve().parents[2] / "meshes"
+from tripod.paths import data_dir
 
 
 class MeshError(ValueError):
@@ -210,9 +214,6 @@ def validate(nodes, tets, rel_tol: float = 1e-9, allow_disconnected: bool = Fals
 
 
 def _n_components(n: int, tets: np.ndarray) -> int:
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     edges = np.concatenate([tets[:, [0, k]] for k in (1, 2, 3)])
     g = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
     return int(connected_components(g, directed=False)[0])
@@ -230,8 +231,6 @@ def _check_polyline(name: str, pts) -> np.ndarray:
 
 def read_volume(path: str | Path):
     """Read nodes (N, 3) and tetrahedra (E, 4) from .msh/.vtk/.vtu via meshio."""
-    import meshio
-
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"mesh file not found: {path}")
@@ -254,12 +253,12 @@ def load_mesh(path: str | Path, node_sets=None, cables=None, name: str | None = 
         ``meshes/`` folder (e.g. ``"leg_coarse"``).
       node_sets, cables: extra named node sets / polylines (mm) to attach.
       name: label (defaults to the file stem).
-      geometry: a :class:`~tripod.fem.geometry.LegGeometry` or ``TripodGeometry`` whose
+      geometry: a :class:`~tripod.robot.geometry.LegGeometry` or ``TripodGeometry`` whose
         ``node_sets``/``cables`` are computed for this mesh (used for external meshes).
     """
     path = Path(path)
     if not path.suffix and not path.exists():
-        path = MESH_DIR / f"{path}.msh"
+        path = data_dir("meshes") / f"{path}.msh"
     nodes, tets = read_volume(path)
     meta_path = path.with_suffix(".json")
     sets, cab = {}, {}
@@ -278,8 +277,6 @@ def load_mesh(path: str | Path, node_sets=None, cables=None, name: str | None = 
 
 def load_surface(path: str | Path):
     """Load a triangle surface (.stl, .obj, .ply) with trimesh; raises on non-watertight input."""
-    import trimesh
-
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"surface file not found: {path}")
@@ -301,3 +298,36 @@ def boundary_faces(tets: np.ndarray) -> np.ndarray:
 def surface_nodes(tets: np.ndarray) -> np.ndarray:
     """Sorted indices of nodes on the boundary surface."""
     return np.unique(boundary_faces(tets))
+
+
+def box_mesh(size=(100.0, 20.0, 20.0), cells=(10, 2, 2), origin=(0.0, 0.0, 0.0),
+             name: str = "box") -> Mesh:
+    """A structured box of ``nx·ny·nz`` cubes, six tetrahedra each (Kuhn split; conforming).
+
+    NumPy only (no gmsh), for analytic tests. Node sets ``x0, x1, y0, y1, z0, z1`` are the six
+    faces (``x0``: x = origin_x, ...).
+    """
+    nx, ny, nz = (int(c) for c in cells)
+    if min(nx, ny, nz) < 1 or min(size) <= 0:
+        raise ValueError(f"box needs positive size and cells, got {size}, {cells}")
+    g = np.stack(np.meshgrid(*(np.linspace(o, o + s, c + 1) for o, s, c in
+                               zip(origin, size, (nx, ny, nz), strict=True)), indexing="ij"), -1)
+    nodes = g.reshape(-1, 3)
+
+    def nid(i, j, k):
+        return (i * (ny + 1) + j) * (nz + 1) + k
+
+    i, j, k = (a.ravel() for a in np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz),
+                                               indexing="ij"))
+    corner = [nid(i + (c >> 0 & 1), j + (c >> 1 & 1), k + (c >> 2 & 1)) for c in range(8)]
+    # Kuhn: six tets sharing the main diagonal 0–7, following the axis permutations.
+    paths = [(1, 3), (1, 5), (2, 3), (2, 6), (4, 5), (4, 6)]
+    tets = np.concatenate([np.stack([corner[0], corner[a], corner[b], corner[7]], 1)
+                           for a, b in paths])
+    mesh = Mesh.from_arrays(nodes, tets, name=name)
+    lo, hi = np.asarray(origin, float), np.asarray(origin, float) + np.asarray(size, float)
+    sets = {}
+    for ax, letter in enumerate("xyz"):
+        sets[f"{letter}0"] = np.flatnonzero(np.isclose(mesh.nodes[:, ax], lo[ax]))
+        sets[f"{letter}1"] = np.flatnonzero(np.isclose(mesh.nodes[:, ax], hi[ax]))
+    return mesh.with_node_sets(**sets)

@@ -7,6 +7,8 @@ energies kg·mm²/s² (= µJ).
 from __future__ import annotations
 
 import dataclasses
+import json
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -69,9 +71,43 @@ class Params:
 
     def validate(self) -> Params:
         """Check concrete values (host side); raises ValueError naming the bad parameter."""
-        for k in ("E", "nu", "mass", "alpha", "beta", "friction"):
+        for k in PARAM_NAMES:
             _check_param(k, np.asarray(getattr(self, k)))
         return self
+
+
+#: The scalar physical parameters, in field order: the one list every parameter file, fit,
+#: sweep and command line uses (gravity, a vector, is set by the scene or experiment).
+PARAM_NAMES = tuple(f.name for f in dataclasses.fields(Params) if f.name != "gravity")
+
+
+def params_config(values: dict) -> dict:
+    """Parameter values (any of :data:`PARAM_NAMES`, plus fitted cable ``offsets``) as the
+    parameter file that :func:`load_params` reads (``params.json``)."""
+    return {"params": {k: float(values[k]) for k in PARAM_NAMES if k in values},
+            "cable_offsets": np.asarray(values.get("offsets", [])).tolist()}
+
+
+def load_params(path: str | Path, base: Params | None = None) -> Params:
+    """Read a parameter file (``{"params": {"E": …, …}}``, e.g. a fit's ``params.json``) into
+    :class:`Params`, over ``base`` (default: the study's). Raises ``FileNotFoundError`` or
+    ``ValueError`` naming the file and the problem."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"parameter file not found: {path}")
+    try:
+        d = json.loads(path.read_text())["params"]
+    except (json.JSONDecodeError, KeyError, TypeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path} is not a parameter file (needs a 'params' object): {err}"
+                         ) from None
+    if not isinstance(d, dict):
+        raise ValueError(f"{path}: 'params' must be an object of {list(PARAM_NAMES)}")
+    unknown = [k for k in d if k not in PARAM_NAMES]
+    if unknown:
+        raise ValueError(f"{path}: unknown parameters {unknown}; known: {list(PARAM_NAMES)}")
+    base = base or Params.create()
+    Params.create(**d)  # validates values
+    return base.replace(**{k: jnp.asarray(v, base.E.dtype) for k, v in d.items()})
 
 
 def _check_param(name: str, v: np.ndarray) -> None:
@@ -184,7 +220,8 @@ class SimConfig:
         does so for that one step.
       rigid_balance: after each linear solve, remove the net force and torque of the CG
         residual by a rigid velocity correction (momentum balance despite the fixed
-        iteration count; see ``pipeline._rigid_balance``). Bodies with fixed nodes skip it.
+        iteration count; see :func:`tripod.fem.solver.rigid_balance`). Bodies with fixed
+        nodes skip it.
     """
 
     dt: float = 0.01

@@ -34,7 +34,17 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
+from brax.envs.wrappers.training import EpisodeWrapper
+from brax.training import acting
+from brax.training.acme import running_statistics
+from brax.training.agents.ppo import losses as ppo_losses
+from brax.training.agents.ppo import networks as ppo_networks
 from flax import struct
+
+from tripod import envs
+from tripod.envs.base import AutoResetWrapper
+from tripod.train.config import PPOConfig, make_env, network_factory
 
 #: PPOConfig fields that may differ inside one compiled group (vmapped arrays)
 PPO_HYPER = ("learning_rate", "entropy_cost", "discounting", "gae_lambda", "clipping_epsilon",
@@ -58,8 +68,6 @@ class TrainState:
 
 
 def _optimizer(hp):
-    import optax
-
     return optax.chain(optax.clip_by_global_norm(hp["max_grad_norm"]),
                        optax.adam(learning_rate=hp["learning_rate"]))
 
@@ -68,10 +76,6 @@ def _wrap(env, episode_length: int, hyper: dict, auto_reset: bool = True):
     """Vmap → Episode (→ full-reset AutoReset) env whose resets call
     ``env.reset(key, hyper)`` with the configuration's (traced) env hyperparameters, so reward
     scales and randomisation spreads hold for every episode of that configuration."""
-    from brax.envs.wrappers.training import EpisodeWrapper
-
-    from tripod.envs.base import AutoResetWrapper
-
     wrapped = EpisodeWrapper(_HyperVmap(env, hyper), episode_length, 1)
     return AutoResetWrapper(wrapped) if auto_reset else wrapped
 
@@ -97,16 +101,11 @@ class Program:
 
     Args:
       env: the group's env (``reset(rng, hyper)``, ``HYPER_KEYS``).
-      ppo: a :class:`~tripod.train.ppo.PPOConfig`; only its :data:`PPO_STATIC` fields are used
+      ppo: a :class:`~tripod.train.config.PPOConfig`; only its :data:`PPO_STATIC` fields are used
         (the rest comes per configuration).
     """
 
     def __init__(self, env, ppo):
-        from brax.training.acme import running_statistics
-        from brax.training.agents.ppo import networks as ppo_networks
-
-        from tripod.train.ppo import network_factory
-
         self.env, self.cfg = env, ppo
         c = ppo
         if (c.batch_size * c.num_minibatches) % c.num_envs:
@@ -127,9 +126,6 @@ class Program:
 
     # ------------------------------------------------------------------ one configuration
     def _init_one(self, key, hp):
-        from brax.training.acme import running_statistics
-        from brax.training.agents.ppo import losses as ppo_losses
-
         self.traces["init"] += 1
         k_pol, k_val, k_env, key = jax.random.split(key, 4)
         params = ppo_losses.PPONetworkParams(policy=self.net.policy_network.init(k_pol),
@@ -145,8 +141,6 @@ class Program:
         return {k: hp[k] for k in self.env.HYPER_KEYS if k in hp}
 
     def _loss_fn(self, hp):
-        from brax.training.agents.ppo import losses as ppo_losses
-
         return functools.partial(
             ppo_losses.compute_ppo_loss, ppo_network=self.net,
             entropy_cost=hp["entropy_cost"], discounting=hp["discounting"],
@@ -154,10 +148,6 @@ class Program:
             clipping_epsilon=hp["clipping_epsilon"], normalize_advantage=True)
 
     def _training_step(self, ts: TrainState, hp):
-        import optax
-        from brax.training import acting
-        from brax.training.acme import running_statistics
-
         c = self.cfg
         env = _wrap(self.env, c.episode_length, self.env_hyper(hp))
         opt = _optimizer(hp)
@@ -299,8 +289,6 @@ def static_key(ppo) -> tuple:
 
 @functools.lru_cache(maxsize=8)
 def _program(env_name: str, env_cfg, ppo_static: tuple) -> Program:
-    from tripod.train.ppo import PPOConfig, make_env
-
     env = make_env(env_name, env_cfg)
     return Program(env, PPOConfig(**dict(ppo_static)))
 
@@ -315,9 +303,7 @@ def program(env_name: str, env_cfg, ppo) -> Program:
 
 
 def make_env_class(env_name: str):
-    from tripod import envs
-
-    return envs._lookup(env_name)[0]
+    return envs.lookup(env_name)[0]
 
 
 def hypers_of(env_name: str, env_cfg, ppo) -> dict:

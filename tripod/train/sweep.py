@@ -4,7 +4,7 @@ A sweep file (JSON or YAML; examples in ``experiments/sweeps/``)::
 
     name: leg-lr-entropy          # run folder prefix
     env: TripodLeg                # a registered env
-    preset: smoke                 # base PPO settings (tripod.train.ppo.PRESETS)
+    preset: smoke                 # base PPO settings (tripod.train.config.PRESETS)
     env_config: {}                # fixed env overrides
     ppo: {num_timesteps: 20000}   # fixed PPO overrides
     seeds: [0, 1]                 # every configuration runs once per seed
@@ -46,10 +46,23 @@ import dataclasses
 import itertools
 import json
 import math
+import subprocess
+import sys
 import time
 from pathlib import Path
 
+import jax
+import matplotlib.pyplot as plt
 import numpy as np
+import yaml
+from flax import serialization
+from tqdm.auto import tqdm
+
+from tripod.envs.base import apply_overrides, as_dict
+from tripod.train import batched
+from tripod.train.checkpoints import save_params
+from tripod.train.compat import patch_jax
+from tripod.train.config import PPOConfig, make_env, resolve
 
 SPEC_KEYS = ("name", "env", "preset", "env_config", "ppo", "seeds", "grid", "random", "metric",
              "mode", "max_batch")
@@ -102,8 +115,6 @@ def load_spec(path) -> Spec:
     text = p.read_text()
     try:
         if p.suffix.lower() in (".yaml", ".yml"):
-            import yaml
-
             raw = yaml.safe_load(text)
         else:
             raw = json.loads(text)
@@ -192,9 +203,6 @@ def _samples(rnd: dict) -> list[dict]:
 def expand(spec: Spec) -> list[Config]:
     """Every configuration of the sweep (grid × random samples × seeds), each resolved and
     checked (unknown names and out-of-range values raise SweepError)."""
-    from tripod.envs.base import apply_overrides
-    from tripod.train.ppo import PPOConfig, resolve
-
     try:
         name, env_base, ppo_base = resolve(spec.preset, spec.env, spec.env_config, spec.ppo)
     except (ValueError, TypeError) as err:
@@ -238,8 +246,6 @@ def expand(spec: Spec) -> list[Config]:
 
 def group_key(spec: Spec, c: Config) -> tuple:
     """Configurations with equal keys share one compiled program."""
-    from tripod.train import batched
-
     keys = batched.make_env_class(spec.env).HYPER_KEYS
     env_static = tuple((f.name, getattr(c.env_cfg, f.name))
                        for f in dataclasses.fields(c.env_cfg) if f.name not in keys)
@@ -291,12 +297,6 @@ def run_configs(spec: Spec, configs: list[Config], progress: bool = True,
     Returns ``(rows, curve_rows, timing, params)`` with params id → (normalizer, policy,
     value) numpy trees (for the best policy) when ``keep_params``.
     """
-    import jax
-    from tqdm.auto import tqdm
-
-    from tripod.train import batched
-    from tripod.train.compat import patch_jax
-
     patch_jax()
     gs = groups(spec, configs)
     mb = spec.max_batch
@@ -350,8 +350,6 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
 
 
 def _spec_json(spec: Spec, configs: list[Config]) -> dict:
-    from tripod.envs.base import as_dict
-
     return {"spec": dataclasses.asdict(spec),
             "configs": [{"id": c.id, "values": c.values, "seed": c.seed,
                          "env_config": as_dict(c.env_cfg), "ppo": as_dict(c.ppo_cfg)}
@@ -392,8 +390,6 @@ def run(spec_or_path, out="runs", run_dir=None, progress: bool = True, process: 
         return run_dir
     _wait_parts(run_dir, count, merge_timeout_s)
     # orbax refuses host-local arrays in a multi-process job: merge in a fresh process
-    import subprocess
-    import sys
 
     rc = subprocess.run([sys.executable, "-m", "tripod.sweep", "--merge", str(run_dir)]
                         ).returncode
@@ -413,8 +409,6 @@ def _score(spec: Spec, row: dict) -> float:
 def _save_param_shard(run_dir: Path, process: int, rows, params, spec: Spec) -> None:
     """This process's best policy as plain numpy (``parts/best-<p>.npz``); the merge writes
     the overall best to ``best/`` with orbax."""
-    from flax import serialization
-
     best = max(rows, key=lambda r: _score(spec, r))
     flat = {}
 
@@ -475,9 +469,6 @@ def merge(run_dir) -> Path:
 
 def write_results(run_dir: Path, spec: Spec, configs: list[Config], parts: list[dict]) -> Path:
     """Write the merged results (see :func:`merge`)."""
-    from tripod.envs.base import as_dict
-    from tripod.train.ppo import make_env
-
     rows = sorted((r for p in parts for r in p["rows"]), key=lambda r: r["id"])
     curve_rows = sorted((r for p in parts for r in p["curves"]), key=lambda r: (r["id"],
                                                                                 r["eval"]))
@@ -498,8 +489,6 @@ def write_results(run_dir: Path, spec: Spec, configs: list[Config], parts: list[
     (run_dir / "best_config.json").write_text(json.dumps(best_cfg, indent=1, default=str))
     shard = run_dir / "parts" / f"best-{best['process']}.npz"
     if shard.is_file():
-        from tripod.train.ppo import save_params
-
         cid, params = _load_param_shard(shard)
         if cid != c.id:
             raise SweepError(f"{shard} holds config {cid}, expected the best {c.id}")
@@ -516,11 +505,6 @@ def write_results(run_dir: Path, spec: Spec, configs: list[Config], parts: list[
 
 
 def _plot(run_dir: Path, spec: Spec, rows, curve_rows, best_id: int) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     group_of = {r["id"]: r["group"] for r in rows}
     cmap = plt.get_cmap("tab10")
     metrics = [spec.metric] + [m for m in ("eval/episode_success", "eval/final_distance")

@@ -1,0 +1,94 @@
+"""Every command on bad arguments and bad files: exit code 2, one line on stderr naming the
+problem, no traceback, and no run folder left looking complete."""
+
+import json
+
+import numpy as np
+import pytest
+
+from tripod.cli import bench, mesh, sim, sweep, sysid, train
+from tripod.cli import eval as eval_cli
+
+
+def _files(tmp):
+    (tmp / "empty.json").write_text("")
+    (tmp / "broken.json").write_text("{not json")
+    (tmp / "noppo.json").write_text(json.dumps({"env": "TripodLeg"}))
+    np.save(tmp / "nan.npy", np.full((5, 3), np.nan))
+    np.save(tmp / "wide.npy", np.zeros((5, 4)))
+    np.save(tmp / "flat.npy", np.zeros(5))
+    (tmp / "u.txt").write_text("1 2 3\n")
+    (tmp / "short.csv").write_text("c090,c210\n1,2\n")
+    (tmp / "bad.yaml").write_text("env: [unclosed\n")
+    (tmp / "unknown.json").write_text(json.dumps(
+        {"env": "TripodLeg", "preset": "smoke", "grid": {"nope": [1]}}))
+    (tmp / "trunc.npz").write_bytes(b"PK\x03\x04 truncated")
+    (tmp / "run").mkdir()
+    (tmp / "run" / "final").mkdir()  # an empty checkpoint folder
+    (tmp / "run" / "config.json").write_text(json.dumps({"env": "TripodWalk"}))
+    np.save(tmp / "wp.npy", np.zeros((4, 3)))
+
+
+#: (command, argv with {tmp} for the scratch folder, words the message must contain)
+CASES = [
+    (train, ["--preset", "nope"], "invalid choice"),
+    (train, ["--env-set", "noequals"], "KEY=VALUE"),
+    (train, ["--config", "{tmp}/missing.json"], "not found"),
+    (train, ["--config", "{tmp}/empty.json"], "not valid JSON"),
+    (train, ["--config", "{tmp}/broken.json"], "not valid JSON"),
+    (train, ["--config", "{tmp}/noppo.json"], "'ppo'"),
+    (train, ["--preset", "smoke", "--ppo-set", "num_envs=7"], "multiple of num_envs"),
+    (train, ["--preset", "smoke", "--ppo-set", "lr=1"], "lr"),
+    (train, ["--preset", "smoke", "--env-set", "goal_radius=abc"], "goal_radius"),
+    (train, ["--steps", "many"], "invalid int"),
+    (eval_cli, ["{tmp}/no_run"], "no run or checkpoint"),
+    (eval_cli, ["{tmp}/run"], "checkpoint"),
+    (eval_cli, ["--goals", "0"], "--goals"),
+    (eval_cli, ["--waypoints", "{tmp}/missing.npy"], "not found"),
+    (eval_cli, ["--waypoints", "{tmp}/wp.npy", "--no-progress"], "(K, 2)"),
+    (sim, ["--commands", "{tmp}/missing.npy"], "not found"),
+    (sim, ["--commands", "{tmp}/nan.npy"], "NaN"),
+    (sim, ["--commands", "{tmp}/wide.npy"], "(T, 3)"),
+    (sim, ["--commands", "{tmp}/flat.npy"], "(T, 3)"),
+    (sim, ["--commands", "{tmp}/u.txt"], "unsupported"),
+    (sim, ["--commands", "{tmp}/short.csv"], "c330"),
+    (sim, ["--steps", "0"], "--steps"),
+    (sim, ["--mesh", "{tmp}/nothing.msh"], "nothing.msh"),
+    (sim, ["--scene", "plane"], "invalid choice"),
+    (bench, ["--copies", "0"], "--copies"),
+    (bench, ["--meshes", "{tmp}/nothing.msh", "--copies", "1"], "nothing.msh"),
+    (bench, ["--friction-model", "sticky"], "invalid choice"),
+    (sweep, ["{tmp}/missing.yaml"], "not found"),
+    (sweep, ["{tmp}/bad.yaml"], "bad.yaml"),
+    (sweep, ["{tmp}/unknown.json", "--dry-run"], "nope"),
+    (sweep, [], "sweep file"),
+    (sysid, ["fit", "{tmp}/missing.npz"], "not found"),
+    (sysid, ["fit", "{tmp}/trunc.npz"], "trunc.npz"),
+    (sysid, ["fit", "{tmp}/empty.json"], "empty"),
+    (sysid, ["generate", "--kind", "static"], "--out"),
+    (sysid, ["generate", "--out", "{tmp}/x.npz", "--E", "-5"], "E"),
+    (sysid, ["generate", "--out", "{tmp}/x.npz", "--nu", "0.7"], "nu"),
+    (sysid, ["fit", "{tmp}/x.npz", "--init", "E"], "=VALUE"),
+    (sysid, ["fit", "{tmp}/x.npz", "--fit", "bogus"], "bogus"),
+    (mesh, ["--size", "-1", "--kind", "leg"], "--size"),
+    (mesh, ["--kind", "sphere"], "invalid choice"),
+]
+
+
+@pytest.mark.parametrize("cmd, argv, words", CASES,
+                         ids=[f"{c.__name__.split('.')[-1]}-{i}" for i, (c, _, _) in
+                              enumerate(CASES)])
+def test_bad_input_exits_2_with_one_line(tmp_path, capsys, monkeypatch, cmd, argv, words):
+    _files(tmp_path)
+    monkeypatch.chdir(tmp_path)  # any default output lands in the scratch folder
+    before = set(tmp_path.rglob("*"))
+    with pytest.raises(SystemExit) as e:
+        cmd.main([a.format(tmp=tmp_path) for a in argv])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2, err
+    assert len(err) == 1 and "Traceback" not in err[0], err
+    assert err[0].startswith("python -m tripod.") and "error:" in err[0], err
+    assert words in err[0], err
+    made = {p for p in set(tmp_path.rglob("*")) - before if p.is_file()}
+    assert not [p for p in made if p.name in ("eval.json", "summary.json", "fit.json",
+                                              "results.csv")], made

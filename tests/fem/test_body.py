@@ -1,0 +1,63 @@
+"""make_body: the constant data of a body, checked against what it must be."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tripod import fem
+from tripod.fem import operators
+from tripod.fem.mesh import box_mesh, tet_volumes
+
+BOX = box_mesh(size=(60.0, 20.0, 20.0), cells=(3, 1, 1))
+
+
+def test_masses_volumes_and_fixed_dofs():
+    body = fem.make_body(BOX, fixed="x0", fixed_axes=[("x1", "z")],
+                         config=fem.SimConfig(mass_mode="lumped"))
+    w = np.asarray(body.mass_w)
+    assert w.sum() == pytest.approx(1.0) and np.all(w > 0)
+    vol = np.asarray(body.vol)
+    np.testing.assert_allclose(vol, tet_volumes(BOX.nodes, BOX.tets))
+    assert vol.sum() == pytest.approx(60.0 * 20.0 * 20.0)
+    free = np.asarray(body.free)
+    assert np.all(free[:, BOX.node_set("x0")] == 0)
+    x1 = np.setdiff1d(BOX.node_set("x1"), BOX.node_set("x0"))
+    assert np.all(free[2, x1] == 0) and np.all(free[:2, x1] == 1)
+    assert body.has_fixed
+    uniform = fem.make_body(BOX, config=fem.SimConfig(mass_mode="uniform"))
+    np.testing.assert_allclose(np.asarray(uniform.mass_w), 1.0 / BOX.n_nodes)
+
+
+@pytest.mark.parametrize("kind", ["dense", "block_jacobi"])
+def test_preconditioner_inverts_the_nominal_rest_matrix(kind):
+    """Dense: P A0 = I exactly at the nominal parameters. Block-Jacobi: P inverts A0's 3×3
+    node blocks (P A0 has identity diagonal blocks)."""
+    params = fem.Params.create(E=5000.0, nu=0.3, mass=0.1)
+    body = fem.make_body(BOX, fixed="x0", params=params, dtype=jnp.float64,
+                         config=fem.SimConfig(preconditioner=kind, tangent="warped"))
+    n = body.n_nodes
+    pb = operators.batched_params(params, 3 * n, jnp.float64)
+    x = jnp.broadcast_to(body.rest_x.T[:, :, None], (3, n, 3 * n))
+    ops = operators.Ops(body, pb, x)
+    eye = jnp.eye(3 * n).reshape(3, n, 3 * n)  # column j = unit vector of dof j (component-major)
+    a0 = np.asarray(ops.system(eye)).reshape(3 * n, 3 * n)  # A0 e_j
+    pa = np.asarray(ops.precond(jnp.asarray(a0.reshape(3, n, 3 * n)))).reshape(3 * n, 3 * n)
+    free = np.asarray(body.free).reshape(-1) > 0
+    if kind == "dense":
+        np.testing.assert_allclose(pa[np.ix_(free, free)], np.eye(free.sum()), atol=1e-9)
+    else:
+        blocks = pa.reshape(3, n, 3, n)[:, np.arange(n), :, np.arange(n)]  # (n, 3, 3)
+        ok = free.reshape(3, n).all(0)
+        np.testing.assert_allclose(blocks[ok], np.broadcast_to(np.eye(3), blocks[ok].shape),
+                                   atol=1e-9)
+
+
+def test_bad_specifications_raise():
+    with pytest.raises(KeyError, match="unknown cable"):
+        fem.make_body(BOX, cables=["nope"])
+    with pytest.raises(ValueError, match="axes"):
+        fem.make_body(BOX, fixed_axes=[("x0", "w")])
+    with pytest.raises(ValueError, match="contact_slots"):
+        fem.make_body(BOX, contact_slots=-1)
+    with pytest.raises((KeyError, ValueError)):
+        fem.make_body(BOX, fixed="no_such_set")

@@ -1,0 +1,85 @@
+"""Every step reports how converged its linear solve is (``State.diag``): the relative CG
+residual and the cables' remaining length error. Checked to shrink with the iteration count
+(so it measures something), to stay under a stated bound on committed meshes at the default
+4 iterations, and to reach the env metrics."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tripod import fem
+from tripod.robot.scenes import LEG_MASS, leg_scene
+
+#: the largest relative residual allowed after 20 steps of gravity and cable pulls at the
+#: default 4 CG iterations (float32); measured values: experiments/solver_residuals.json
+BOUNDS = {"leg_coarse": 1e-4, "leg_fine": 1e-3, "tripod_floor": 2e-2}
+
+
+def _leg_run(mesh, cg, steps=20):
+    cfg = fem.SimConfig(cg_iters=cg)
+    sc = leg_scene(mesh, config=cfg, params=fem.Params.create(mass=LEG_MASS,
+                                                              dtype=jnp.float32),
+                   dtype=jnp.float32)
+    u = jnp.zeros((steps, 3), jnp.float32).at[:, 0].set(jnp.linspace(0.0, 8.0, steps,
+                                                                      dtype=jnp.float32))
+    _, traj = jax.jit(fem.rollout)(sc.body, sc.params, fem.init_state(sc.body), u)
+    return traj
+
+
+@pytest.mark.parametrize("mesh,iters", [("leg_coarse", (1, 4, 16)), ("leg_fine", (1, 4))])
+def test_residual_is_reported_bounded_and_shrinks_with_iterations(mesh, iters):
+    res = [np.asarray(_leg_run(mesh, cg).diag.residual).max() for cg in iters]
+    assert np.isfinite(res).all() and res[0] > 0
+    # more iterations, smaller residual (the field measures the solve, not a constant)
+    assert all(a > b for a, b in zip(res, res[1:], strict=False))
+    assert res[iters.index(4)] < BOUNDS[mesh]
+
+
+def test_cable_error_is_the_nonlinear_remainder_of_the_length_constraint():
+    traj = _leg_run("leg_coarse", 4)
+    err = np.asarray(traj.diag.cable_error)
+    # a linearised constraint, met exactly: what is left is second order in the step (mm)
+    assert np.isfinite(err).all() and 0 < err.max() < 0.05
+    s0 = fem.init_state(leg_scene("leg_coarse").body)
+    assert float(s0.diag.residual) == 0.0 and float(s0.diag.cable_error) == 0.0
+
+
+def test_robot_on_the_smooth_floor_reports_its_residual_to_the_env_metrics(smooth_robot):
+    from tripod.envs.walk import TripodWalk, WalkConfig
+
+    sc = smooth_robot
+    u = jnp.full((10, 9), 5.0, jnp.float32)
+    _, traj = jax.jit(fem.rollout)(sc.body, sc.params, sc.settled, u)
+    res = np.asarray(traj.diag.residual)
+    assert np.isfinite(res).all() and 0 < res.max() < BOUNDS["tripod_floor"]
+    env = TripodWalk(WalkConfig(), scene=sc)
+    st = jax.jit(env.step)(jax.jit(env.reset)(jax.random.PRNGKey(0)),
+                           jnp.zeros(env.action_size))
+    assert "solver_residual" in st.metrics
+    assert 0 < float(st.metrics["solver_residual"]) < BOUNDS["tripod_floor"]
+
+
+def test_clamped_beam_above_the_dense_limit_settles_to_its_sag_with_default_settings():
+    """A slender cantilever of 8,640 tetrahedra (6,027 dofs: block-Jacobi, above the dense
+    preconditioner's limit) under gravity with the default SimConfig (dt 0.01, implicit Euler):
+    the tolerance mode ("auto" for block-Jacobi) converges every solve, so the beam settles
+    within 0.6 s, its residuals at the tolerance, and its tip sits at the Euler–Bernoulli sag
+    times the linear tetrahedron's bending locking on this mesh (0.88 for 6×6 cells through
+    the section, see test_elasticity). With a fixed 4 iterations it would still be moving."""
+    from tripod.fem.mesh import box_mesh
+
+    length, h, mass, E = 200.0, 20.0, 0.08, 15997.6155
+    mesh = box_mesh(size=(length, h, h), cells=(40, 6, 6))
+    body = fem.make_body(mesh, fixed="x0", config=fem.SimConfig(mass_mode="lumped"),
+                         dtype=jnp.float32)
+    assert not body.dense_precond and 3 * body.n_nodes > body.config.dense_max_dofs
+    p = fem.Params.create(mass=mass, E=E, dtype=jnp.float32)
+    fin, traj = jax.jit(fem.rollout, static_argnames="save_every")(
+        body, p, fem.init_state(body), jnp.zeros((60, 0)), save_every=10)
+    tip_idx = mesh.node_set("x1")
+    tip = np.asarray(traj.x)[:, tip_idx, 2].mean(1) - h / 2
+    expected = -(mass * 9810.0 / length) * length**4 / (8 * E * h**4 / 12)
+    assert tip[-1] / expected == pytest.approx(0.88, abs=0.04)
+    assert abs(tip[-1] - tip[-2]) < 1e-3 * abs(expected)  # at rest: no slow swing
+    assert float(jnp.max(traj.diag.residual)) <= 1.01e-4  # (float32)

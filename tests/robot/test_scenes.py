@@ -1,0 +1,54 @@
+"""Scenes: the leg and the robot assembled as the study's scene says, their read-outs."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from tripod.fem.mesh import load_mesh
+from tripod.robot import scenes
+from tripod.robot.pose import rotation_zyx
+
+
+def test_study_floor_variants():
+    f = scenes.study_floor()
+    assert (f.friction_model, f.passes, f.height, f.distance) == ("projected", 2, -200.0, 5.0)
+    assert scenes.study_floor(1).friction_model == "lagged"
+    s = scenes.study_floor(2, "smooth")
+    assert s.smooth and s.passes == 1
+    with pytest.raises(ValueError):
+        dataclasses.replace(scenes.STUDY_FLOOR, friction_model="sticky")
+
+
+def test_feet_are_the_lowest_surface_nodes():
+    m = load_mesh("tripod_coarse")
+    feet = scenes.feet_nodes(m)
+    z = m.nodes[:, 2]
+    assert len(feet) == 24  # the standing coarse robot touches with these (see the scene)
+    assert np.all(z[feet] < z.min() + scenes.FEET_HEIGHT)
+    assert len(scenes.feet_nodes(m, 1e-9)) >= 3
+
+
+def test_tip_rotation_angle_is_the_rigid_rotation():
+    rest = np.random.default_rng(1).normal(0.0, 10.0, (12, 3))
+    cur = rest @ rotation_zyx(0.0, 0.25, 0.0).T + 4.0
+    assert scenes.tip_rotation_angle(rest, cur) == pytest.approx(0.25, abs=1e-9)
+
+
+def test_leg_scene_reads_its_tip_and_robot_scene_its_platform():
+    leg = scenes.leg_scene()
+    assert leg.body.cable_names == ("c090", "c210", "c330") and leg.body.has_fixed
+    tip = np.asarray(leg.tip(leg.body.rest_x))
+    np.testing.assert_allclose(tip[2], leg.mesh.nodes[leg.mesh.node_set("leg_tip"), 2].mean())
+    robot = scenes.tripod_scene(floor=None)
+    assert robot.body.n_cables == 9 and not robot.body.has_fixed and robot.settle_steps == 0
+    pose = robot.pose(robot.body.rest_x)
+    np.testing.assert_allclose(np.asarray(pose.rpy), 0.0, atol=1e-6)
+    # the trefoil's centre (the generated mesh is not exactly symmetric: 3.5 mm off here)
+    np.testing.assert_allclose(np.asarray(pose.position)[:2], 0.0, atol=5.0)
+
+
+def test_robot_scene_rejects_meshes_without_its_sets():
+    leg = load_mesh("leg_coarse")
+    with pytest.raises(ValueError, match="platform"):
+        scenes.tripod_scene(leg)

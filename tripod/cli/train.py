@@ -1,0 +1,71 @@
+"""``python -m tripod.train`` (``tripod-train``): train a policy with Brax PPO
+(see :mod:`tripod.train.ppo`).
+
+Examples::
+
+    python -m tripod.train                   # preset residual: PPO on the scripted gait, ≈ 10 min
+    python -m tripod.train --preset cpu      # the study's raw cable actions, 800k steps, ≈ 50 min
+    python -m tripod.train --preset smoke    # TripodLeg in seconds
+    python -m tripod.train --preset gpu      # long GPU run (raw cable actions)
+    python -m tripod.train --env-set success_bonus=1000 --ppo-set learning_rate=1e-4
+    python -m tripod.train --resume runs/train-TripodWalk-…  # restore its latest parameters
+    python -m tripod.train --config runs/sweep-…/best_config.json   # a sweep's best config
+"""
+
+from __future__ import annotations
+
+from tripod.cli.common import ArgumentParser, UsageError, add_common, guard, key_values, read_json
+from tripod.train.config import PRESETS
+from tripod.train.ppo import train
+
+PROG = "python -m tripod.train"
+
+
+def _read_config(path, env_override):
+    """(env, env overrides, PPO overrides, preset) from a config JSON."""
+    rc = read_json(path, "--config")
+    if not isinstance(rc, dict) or not isinstance(rc.get("ppo"), dict):
+        raise UsageError(f"--config {path} needs a 'ppo' mapping (and 'env', 'env_config')")
+    env = env_override or rc.get("env")
+    env_cfg = dict(rc.get("env_config") or {}) if env == rc.get("env") else {}
+    return env, env_cfg, dict(rc["ppo"]), rc.get("preset")
+
+
+def parser() -> ArgumentParser:
+    p = ArgumentParser(prog=PROG, description=__doc__)
+    p.add_argument("--preset", default=None, choices=list(PRESETS),
+                   help="; ".join(f"{k}: {v[3]}" for k, v in PRESETS.items()))
+    p.add_argument("--env", default=None, help="env name (default: the preset's)")
+    p.add_argument("--env-set", nargs="*", help="env config overrides KEY=VALUE")
+    p.add_argument("--ppo-set", nargs="*", help="PPO overrides KEY=VALUE")
+    p.add_argument("--steps", type=int, default=None, help="num_timesteps override")
+    add_common(p, out="runs", seed=None, out_help="parent of the run folder (default runs)")
+    p.add_argument("--resume", default=None, help="run folder or checkpoint to start from")
+    p.add_argument("--name", default=None, help="run folder name")
+    p.add_argument("--no-eval", action="store_true", help="skip the final evaluation")
+    p.add_argument("--config", default=None,
+                   help="JSON with env, env_config, ppo (a run's config.json or a sweep's "
+                        "best_config.json); --env-set/--ppo-set still apply on top")
+    return p
+
+
+def run(argv=None):
+    """Train; returns the run folder."""
+    a = parser().parse_args(argv)
+    env_name, env_set, ppo, preset = a.env, {}, {}, a.preset
+    if a.config:
+        env_name, env_set, ppo, cfg_preset = _read_config(a.config, a.env)
+        preset = preset or cfg_preset
+    env_set.update(key_values(a.env_set, "--env-set"))
+    ppo.update(key_values(a.ppo_set, "--ppo-set"))
+    if a.steps is not None:
+        ppo["num_timesteps"] = a.steps
+    if a.seed is not None:
+        ppo["seed"] = a.seed
+    out = train(preset or "residual", env_name, env_set, ppo, out=a.out, resume=a.resume,
+                progress=not a.no_progress, run_name=a.name, evaluate=not a.no_eval)
+    print(f"run folder: {out}")
+    return out
+
+
+main = guard(PROG)(run)

@@ -1,0 +1,187 @@
+"""Operators of one linearisation point for a batch of copies: forces, the tangent stiffness,
+the implicit system matrix, the constraint filter and the preconditioner application.
+
+Layout: internally every field is (3, N, B), copies last (see :mod:`tripod.fem.elements`);
+``to_internal`` / ``from_internal`` convert from and to the public (B, N, 3).
+"""
+
+from __future__ import annotations
+
+import copy
+
+import jax
+import jax.numpy as jnp
+
+from tripod.fem import cables as cab
+from tripod.fem import contact as con
+from tripod.fem import elements as el
+from tripod.fem.body import Body
+from tripod.fem.precond import SlotCorrection, node_rotations
+from tripod.fem.types import Params
+from tripod.fem.xla import PLANES_MIN_BATCH, sparse_matmul
+
+TINY = 1e-30
+
+
+@jax.named_scope("layout")
+def to_internal(a):  # (B, N, 3) → (3, N, B)
+    return jnp.transpose(a, (2, 1, 0))
+
+
+@jax.named_scope("layout")
+def from_internal(a):  # (3, N, B) → (B, N, 3)
+    return jnp.transpose(a, (2, 1, 0))
+
+
+def dot(a, b):
+    """Per-copy inner products of (…, B) fields → (B,)."""
+    return jnp.sum(a * b, axis=tuple(range(a.ndim - 1)))
+
+
+def batched_params(params: Params, batch: int, dtype):
+    """Per-copy parameter vectors: scalars are shared; leaves with a leading (B,) axis are not."""
+
+    def leaf(v, trailing):
+        v = jnp.asarray(v, dtype)
+        if v.ndim == trailing:
+            return jnp.broadcast_to(v[..., None], v.shape + (batch,))
+        if v.ndim == trailing + 1 and v.shape[0] == batch:
+            return jnp.moveaxis(v, 0, -1)
+        raise ValueError(f"parameter leaf of shape {v.shape} fits neither a shared value nor a "
+                         f"batch of {batch}")
+
+    E, nu = leaf(params.E, 0), leaf(params.nu, 0)
+    lam, mu = el.lame(E, nu)
+    return dict(lam=lam, mu=mu, mass=leaf(params.mass, 0), alpha=leaf(params.alpha, 0),
+                beta=leaf(params.beta, 0), g=leaf(params.gravity, 1),
+                friction=leaf(params.friction, 0))
+
+
+class Ops:
+    """Operators of one linearisation point, for a batch (all fields (3, N, B))."""
+
+    def __init__(self, body: Body, pb, x, cable_tension=None, contact=None):
+        cfg = body.config
+        self.contact = contact  # con.ContactSet or None
+        self.cable_tension = cable_tension  # (C, B) ≥ 0, for the cables' geometric stiffness
+        # segment geometry for that stiffness depends on x only: once per linearisation
+        self.cable_segments = (None if cable_tension is None else cab.segment_frames(
+            x, body.cable_nodes, body.cable_w, body.cable_seg))
+        self.body, self.pb, self.cfg = body, pb, cfg
+        self.cg_tol = (None if cfg.cg_tol is None or (cfg.cg_tol == "auto" and body.dense_precond)
+                       else 1e-4 if cfg.cg_tol == "auto" else float(cfg.cg_tol))
+        self.res_scale_sq = None  # (B,) the residual's scale² (tolerance mode; see _step_core)
+        self.n = body.n_nodes
+        self.h = cfg.dt
+        self.m = body.mass_w[:, None] * pb["mass"][None, :]  # (N, B)
+        self.free = body.free[:, :, None]  # (3, N, 1)
+        xe = el.gather_elements(x, body.tets)
+        F = el.grad_field(xe, body.grad_n)
+        self.x = x
+        self.Q = el.rotations(F, xe, body.rest_frame, cfg.rotation)
+        self.F = F
+        self.R = node_rotations(body, self.Q)
+        # sliced once per linearisation, not per CG iteration (for a few copies the stacked
+        # arrays are faster: 1 copy of the leg ran 35 % slower on planes)
+        big = x.shape[-1] >= PLANES_MIN_BATCH
+        self.Qp = el.planes(self.Q) if big else self.Q
+        self.Rp = el.planes(self.R) if big else self.R
+        self.grad = el.grad_planes if big else el.grad_field
+        self.slots = None
+        if contact is not None and body.contact_slots and body.dense_precond:
+            self.slots = SlotCorrection(body, contact, self.R)
+
+    def with_contact(self, contact):
+        """The same linearisation with another contact active set (rotations and forces are
+        not recomputed)."""
+        new = copy.copy(self)
+        new.contact = contact
+        new.slots = (SlotCorrection(self.body, contact, self.R) if self.slots is not None
+                     else None)
+        return new
+
+    # forces -------------------------------------------------------------------------------
+    def elastic_force(self):
+        b, pb = self.body, self.pb
+        if self.cfg.material == "corotational":
+            fe = el.corotational_stress_product(self.F, self.Q, pb["lam"], pb["mu"], b.vol,
+                                                b.grad_n, subtract_identity=True)
+            return -el.scatter_nodes(fe, b.tets, self.n)
+        return -jax.grad(self._nh_energy)(self.x)
+
+    @jax.named_scope("forces")
+    def force_minus_tangent(self, w):
+        """f(x) − T w (3, N, B). For the corotational element with its own tangent this is one
+        kernel call, ``−Q K0 (Qᵀ(x + w) − X)``, instead of a force and a stiffness product."""
+        if self.cfg.material == "corotational" and self.cfg.tangent == "element":
+            b, pb = self.body, self.pb
+            Fw = self.grad(el.gather_elements(self.x + w, b.tets), b.grad_n)
+            fe = el.corotational_stress_product(Fw, self.Qp, pb["lam"], pb["mu"], b.vol,
+                                                b.grad_n, subtract_identity=True)
+            return -el.scatter_nodes(fe, b.tets, self.n)
+        return self.elastic_force() - self.tangent(w)
+
+    def _nh_energy(self, x):
+        b = self.body
+        F = el.grad_field(el.gather_elements(x, b.tets), b.grad_n)
+        return jnp.sum(el.neo_hookean_density(F, self.pb["lam"], self.pb["mu"])
+                       * b.vol[:, None])
+
+    # stiffness ----------------------------------------------------------------------------
+    def tangent(self, p):
+        """T p with T = −∂f/∂x (positive semi-definite), p (3, N, B)."""
+        b, pb, cfg = self.body, self.pb, self.cfg
+        if cfg.tangent == "warped":
+            q = el.tmatvec(self.Rp, p).reshape(3 * self.n, -1)
+            kq = pb["lam"] * sparse_matmul(b.k_lam, q) + pb["mu"] * sparse_matmul(b.k_mu, q)
+            return el.matvec(self.Rp, kq.reshape(3, self.n, -1))
+        if cfg.material == "corotational":
+            G = self.grad(el.gather_elements(p, b.tets), b.grad_n)
+            fe = el.corotational_stress_product(G, self.Qp, pb["lam"], pb["mu"], b.vol, b.grad_n,
+                                                subtract_identity=False)
+            return el.scatter_nodes(fe, b.tets, self.n)
+        return jax.jvp(jax.grad(self._nh_energy), (self.x,), (p,))[1]
+
+    def system(self, p):
+        """A p = (1 + hα) M p + h (h + β) T p (+ the cables' geometric stiffness and the
+        smooth contact's D) on free dofs, identity on fixed ones."""
+        h, pb = self.h, self.pb
+        pf = p * self.free
+        ap = (1.0 + h * pb["alpha"]) * self.m * pf + h * (h + pb["beta"]) * self.tangent(pf)
+        if self.cable_tension is not None:
+            b = self.body
+            ap = ap + h * h * cab.hessian_apply(self.cable_segments, b.cable_nodes, b.cable_w,
+                                                self.cable_tension, pf, self.n)
+        if isinstance(self.contact, con.SmoothContact):
+            ap = ap + self.contact.apply(pf)
+        return ap * self.free + p * (1.0 - self.free)
+
+    def keep(self, p, nodes=None):
+        """Zero the constrained components (fixed dofs, contact constraints) of a node field
+        p (3, N, B) or (3, N, M, B), optionally restricted to node indices ``nodes``."""
+        free = self.body.free if nodes is None else self.body.free[:, nodes]
+        free = free[:, :, None] if p.ndim == 3 else free[:, :, None, None]
+        if self.contact is not None:
+            p = self.contact.keep(p, nodes)
+        return p * free
+
+    def precond(self, r):
+        """Approximate A⁻¹ r on the unconstrained subspace for r (3, N, B), or (3, N, M, B)
+        for M columns per copy: the shared nominal inverse rotated by node rotations, with
+        the constrained components filtered out before and after (``S P S``)."""
+        b = self.body
+        R = self.Rp if r.ndim == 3 else self.R[:, :, :, None, :]
+        q = el.tmatvec(R, self.keep(r))
+        if b.dense_precond:
+            z = (b.precond @ q.reshape(3 * self.n, -1)).reshape(q.shape)
+        else:
+            pc = b.precond[..., None] if r.ndim == 3 else b.precond[..., None, None]
+            z = el.matvec(pc, q)
+        return self.finish_precond(el.matvec(R, z))
+
+    def finish_precond(self, a):
+        """From ``a = P r'`` (r' already filtered) to the preconditioned vector: the Woodbury
+        correction for contacts on the slot nodes, then the filter."""
+        if self.slots is not None:
+            a = a - self.slots.correction(a, self.Rp if a.ndim == 3 else self.R)
+        return self.keep(a)

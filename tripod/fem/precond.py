@@ -1,0 +1,213 @@
+"""The shared preconditioner and its per-step corrections.
+
+The nominal preconditioner is built once per body (host numpy, :func:`nominal_inverse`): the
+exact dense inverse of the rest system matrix ``A0 = (1 + hα) M + h (h + β) K0`` at nominal
+parameters, or its 3×3 node blocks' inverses (block-Jacobi) above ``SimConfig.dense_max_dofs``.
+Per step it is rotated by per-node frames (:func:`node_rotations`), and corrected exactly for
+contacts on a small static node set by a Woodbury update (:class:`SlotCorrection`), whose
+factor needs a triangular inverse (:func:`lower_inverse`).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tripod.fem import contact as con
+from tripod.fem import elements as el
+
+
+def nominal_inverse(k0, mass_node, free3, h: float, alpha: float, beta: float, dense: bool):
+    """Inverse of the nominal rest system matrix ``(1 + hα) M + h (h + β) K0`` with rows and
+    columns of fixed dofs replaced by the identity.
+
+    Args:
+      k0: scipy sparse (3N, 3N) rest stiffness (kg/s², node-major dofs: component-major blocks
+        of N).
+      mass_node: (N,) node masses (kg). free3: (3, N) 1 on free dofs, 0 on fixed ones.
+      dense: the full (3N, 3N) inverse (1/kg), else the (3, 3, N) inverses of the node blocks.
+    """
+    n = free3.shape[1]
+    if dense:
+        free_dof = free3.reshape(-1)
+        a0 = h * (h + beta) * k0.toarray()
+        a0[np.diag_indices(3 * n)] += (1 + h * alpha) * np.tile(mass_node, 3)
+        a0 = a0 * free_dof[:, None] * free_dof[None, :]
+        a0[np.diag_indices(3 * n)] += 1.0 - free_dof
+        precond = np.linalg.inv(a0)
+        return 0.5 * (precond + precond.T)
+    diag_blocks = np.zeros((n, 3, 3))
+    k0c = k0.tocoo()
+    same = (k0c.row % n) == (k0c.col % n)
+    np.add.at(diag_blocks, (k0c.row[same] % n, k0c.row[same] // n, k0c.col[same] // n),
+              k0c.data[same])
+    a0 = h * (h + beta) * diag_blocks + (1 + h * alpha) * mass_node[:, None, None] * np.eye(3)
+    fr = free3.T  # (N, 3)
+    a0 = a0 * fr[:, :, None] * fr[:, None, :] + np.eye(3) * (1.0 - fr)[:, :, None]
+    return np.linalg.inv(a0).transpose(1, 2, 0)  # (3, 3, N)
+
+
+def slot_columns(precond, slot_nodes):
+    """The dense preconditioner's columns at the slot nodes' dofs (3N, 3S), component-major
+    (column c·S + j is component c of node ``slot_nodes[j]``), and its 3×3 blocks between
+    slot nodes (S, S, 3, 3)."""
+    n = precond.shape[0] // 3
+    cols = precond[:, (slot_nodes[None, :] + n * np.arange(3)[:, None]).reshape(-1)]
+    blocks = cols.reshape(3, n, 3, len(slot_nodes))[:, slot_nodes].transpose(1, 3, 0, 2)
+    return cols, blocks
+
+
+class SlotCorrection:
+    """Exact preconditioner for up to F contacts per copy (Woodbury / Schur complement).
+
+    With ``P ≈ A⁻¹`` and C the constrained components of F contacting nodes (a per-node
+    projector Π: all three components for sticking nodes, the normal for sliding ones),
+    ``P − P Cᵀ (C P Cᵀ)⁻¹ C P`` on the unconstrained space is exactly the inverse of the
+    constrained system when P is (Schur complement identity). The F slots are chosen per copy
+    each step among the active contacts on the static candidate nodes ``body.slot_nodes``.
+    ``W = T P0_ss Tᵀ + (I − Π)`` with ``T_k = Π_k R_k`` (P0 blocks gathered at the slot nodes)
+    is factored once per linearisation (Cholesky, W = L Lᵀ, L⁻¹ kept); each application
+    costs two (3F × 3F) triangular products per copy and one product with the candidates'
+    columns of the shared P0 (3N × 3S: the robot's feet make that 8× cheaper than all of P0).
+    Layout: batch last, 3×3 block products unrolled; W batch-first.
+
+    The same identity serves smooth contact (:class:`tripod.fem.contact.SmoothContact`), a
+    PSD stiffness ``Cᵀ D C`` added to the matrix instead of a constraint: with ``G = √D``,
+    ``(A + Cᵀ G G C)⁻¹ = P − P Cᵀ G (G C P Cᵀ G + I)⁻¹ G C P``, i.e. Π replaced by G and
+    ``I − Π`` by I (a node with D = 0 in a slot changes nothing).
+    """
+
+    @jax.named_scope("slot_factor")
+    def __init__(self, body, cs, R):
+        f = body.contact_slots
+        dt = R.dtype
+        nodes = body.slot_nodes  # (S,) the static candidates
+        batch = R.shape[-1]
+        # every candidate its own slot (F = S): a static layout, no per-copy selection
+        self.static = f == nodes.shape[0]
+        if self.static:
+            loc = jnp.broadcast_to(jnp.arange(f)[:, None], (f, batch))
+        else:  # slots: the active candidates first (stable order), the rest padding (Π = 0)
+            loc = jnp.argsort(-cs.act[nodes], axis=0, stable=True)[:f]  # (F, B) into the set
+        idx = nodes[loc]  # (F, B) node ids
+        self.loc, self.idx, self.body_nodes = loc, idx, nodes
+        if isinstance(cs, con.SmoothContact):
+            self.proj = cs.root_at(idx)  # G = √D (3, 3, F, B)
+            rest = jnp.broadcast_to(jnp.eye(3, dtype=dt)[:, :, None, None], self.proj.shape)
+        else:
+            n = cs.normal
+            act = jnp.take_along_axis(cs.act, idx, 0)
+            stick = jnp.take_along_axis(cs.stick, idx, 0)
+            proj = [[stick * (1.0 if a == b else 0.0) + (act - stick) * (n[a] * n[b])
+                     for b in range(3)] for a in range(3)]
+            self.proj = jnp.stack([jnp.stack(r) for r in proj])  # (3, 3, F, B)
+            rest = jnp.eye(3, dtype=dt)[:, :, None, None] - self.proj
+        rs = R[:, :, nodes] if self.static else jnp.take_along_axis(R, idx[None, None], 2)
+        self.rs = rs
+        t = el.mm(self.proj, rs)  # T = Π R  (3, 3, F, B)
+        self.p0s = body.precond_slot_cols  # (3N, 3S)
+        # W = T P0_ss Tᵀ + (I − Π), built batch-first (B, 3, F, 3, F) from (B, F, F) planes:
+        # P0 blocks at the slot pairs are gathered as contiguous 3×3 blocks
+        if self.static:
+            g = body.precond_slot_blocks  # (F, F, 3, 3), shared
+        else:
+            loc_t = loc.T  # (B, F)
+            g = body.precond_slot_blocks[loc_t[:, :, None], loc_t[:, None, :]]  # (B, F, F, 3, 3)
+        tk = [[t[a, c].T[:, :, None] for c in range(3)] for a in range(3)]  # (B, F, 1)
+        tl = [[t[a, c].T[:, None, :] for c in range(3)] for a in range(3)]  # (B, 1, F)
+        left = [[sum(tk[a][c] * g[..., c, d] for c in range(3)) for d in range(3)]
+                for a in range(3)]  # (T P0)[a, d]: (B, F, F)
+        eye_f = jnp.eye(f, dtype=dt)
+        diag = jnp.transpose(rest, (3, 0, 1, 2))  # (B, 3, 3, F)
+        w = jnp.stack([jnp.stack([sum(left[a][d] * tl[e][d] for d in range(3))
+                                  + eye_f * diag[:, a, e, :, None] for e in range(3)], axis=2)
+                       for a in range(3)], axis=1)  # (B, 3, F, 3, F)
+        w = w.reshape(-1, 3 * f, 3 * f)
+        # W = L Lᵀ; keep L⁻¹ (batch-leading (B, 3F, 3F)) and apply W⁻¹ = L⁻ᵀ L⁻¹ as two
+        # batched mat-vecs (see ``correction``): one triangular inverse per linearisation
+        # instead of the two triangular solves of a full inverse
+        self.l_inv = lower_inverse(jnp.linalg.cholesky(w))
+
+    @jax.named_scope("slot_correction")
+    def correction(self, a, R):
+        """``P Cᵀ (C P Cᵀ)⁻¹ C a`` for a = P r' (3, N, B) or (3, N, M, B)."""
+        if a.ndim == 4:
+            return jax.vmap(lambda col: self.correction(col, R), in_axes=2, out_axes=2)(a)
+        f = self.idx.shape[0]
+        at = a[:, self.body_nodes] if self.static else jnp.take_along_axis(a, self.idx[None], 1)
+        ca = el.matvec(self.proj, at)  # (3, F, B)
+        # A batched matmul, not a broadcast multiply-and-sum: under vmap (the 4-D case) XLA CPU
+        # in jaxlib 0.10.2 miscompiles that sum for batches of a few hundred copies and more
+        # (jax-ml/jax#39103; copies stopped being independent at B >= 400; tested in
+        # tests/test_contact.py). It was also 3x faster.
+        y = jnp.einsum("bkl,lb->kb", self.l_inv, ca.reshape(3 * f, -1))
+        y = jnp.einsum("blk,lb->kb", self.l_inv, y).reshape(ca.shape)  # W⁻¹ C a
+        q = el.tmatvec(self.rs, el.matvec(self.proj, y))  # Rᵀ Π y at the slot nodes
+        bidx = jnp.arange(a.shape[-1])[None, :]
+        s = self.p0s.shape[1] // 3
+        if self.static:
+            field = q
+        else:
+            field = jnp.zeros((3, s, a.shape[-1]), a.dtype).at[:, self.loc, bidx].add(q)
+        # only the candidates' columns of P0: (3N × 3S), not (3N)²
+        z = (self.p0s @ field.reshape(3 * s, -1)).reshape(a.shape)
+        return el.matvec(R, z)
+
+
+def _diagonal_blocks(m, s: int):
+    """The diagonal (s × s) blocks of batch-leading matrices (B, n, n) → (B, n/s, s, s)."""
+    q = m.shape[-1] // s
+    i = jnp.arange(q)
+    return jnp.moveaxis(m.reshape(m.shape[0], q, s, q, s)[:, i, :, i, :], 0, 1)
+
+
+def lower_inverse(low):
+    """Inverses of batch-leading lower-triangular matrices (B, n, n), n a multiple of 3.
+
+    Bottom-up over block sizes 3, 6, 12, …: the 3 × 3 diagonal blocks are inverted in closed
+    form, then pairs of neighbouring diagonal blocks are merged with
+    ``[[A, 0], [C, D]]⁻¹ = [[A⁻¹, 0], [−D⁻¹ C A⁻¹, D⁻¹]]``, all blocks of a level in one
+    batched product. Sizes other than 3·2ᵏ are padded with an identity block. This replaces
+    LAPACK's ``trsm`` against an identity, which took ~190 µs per copy-step and
+    factorisation inside the robot's step on XLA CPU (jaxlib 0.10.2; 30–40 µs alone)."""
+    b, n = low.shape[0], low.shape[-1]
+    if n % 3:
+        raise ValueError(f"matrix size {n} is not a multiple of 3")
+    size = 3
+    while size < n:
+        size *= 2
+    if size > n:
+        pad = jnp.broadcast_to(jnp.eye(size - n, dtype=low.dtype), (b, size - n, size - n))
+        low = jnp.concatenate([jnp.pad(low, ((0, 0), (0, 0), (0, size - n))),
+                               jnp.pad(pad, ((0, 0), (0, 0), (n, 0)))], axis=1)
+    d = _diagonal_blocks(low, 3)  # (B, q, 3, 3): [[a, 0, 0], [b, c, 0], [d, e, f]]
+    ia, ic, i_f = 1.0 / d[..., 0, 0], 1.0 / d[..., 1, 1], 1.0 / d[..., 2, 2]
+    z = jnp.zeros_like(ia)
+    x = jnp.stack([jnp.stack([ia, z, z], -1),
+                   jnp.stack([-d[..., 1, 0] * ia * ic, ic, z], -1),
+                   jnp.stack([(d[..., 1, 0] * d[..., 2, 1] - d[..., 1, 1] * d[..., 2, 0])
+                              * ia * ic * i_f, -d[..., 2, 1] * ic * i_f, i_f], -1)], -2)
+    s = 3
+    while s < size:
+        q2 = size // (2 * s)
+        i = jnp.arange(q2)
+        c = jnp.moveaxis(low.reshape(b, q2, 2, s, q2, 2, s)[:, i, 1, :, i, 0, :], 0, 1)
+        xa, xd = x[:, 0::2], x[:, 1::2]  # (B, q2, s, s) inverses of the A and D blocks
+        top = jnp.concatenate([xa, jnp.zeros_like(xa)], -1)
+        x = jnp.concatenate([top, jnp.concatenate([-(xd @ (c @ xa)), xd], -1)], -2)
+        s *= 2
+    return x[:, 0, :n, :n]
+
+
+@jax.named_scope("node_frames")
+def node_rotations(body, Q):
+    """Per-node frames (3, 3, N, B) for the preconditioner: the volume-weighted mean of the
+    adjacent element rotations. Not re-orthonormalised: ``R P0 Rᵀ`` stays symmetric positive
+    definite for any non-singular R, and for smooth motion the mean is within O(strain) of a
+    rotation, so the extra polar iterations bought no CG iterations."""
+    w = body.vol / 4.0
+    flat = (Q * w[:, None]).reshape(9, Q.shape[2], Q.shape[3])  # (9, E, B)
+    s = el.segment_sum_planes(jnp.tile(flat, (1, 4, 1)), body.tets.T.reshape(-1),
+                              body.n_nodes)
+    return s.reshape(3, 3, body.n_nodes, Q.shape[-1]) * body.node_vol_inv[:, None]

@@ -1,0 +1,242 @@
+"""The linear solve of a step: projected preconditioned CG on the cable saddle-point system
+(Gould, Hribar & Nocedal 2001), its cable columns, the actuator force limit and the rigid
+momentum balance of an unconverged residual.
+
+Every function takes an :class:`tripod.fem.operators.Ops` (one linearisation point, a batch
+of copies) and fields in the internal (3, N, B) layout.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from tripod.fem import cables as cab
+from tripod.fem import elements as el
+from tripod.fem.operators import TINY, Ops, dot
+
+
+@jax.named_scope("cg")
+def pcg(ops: Ops, rhs, x0, split, iters: int, y0):
+    """(Projected) preconditioned CG on ``A x = rhs`` from x0 with a fixed iteration count.
+
+    ``split(r) → (r̃, z, y)`` returns the residual to keep, the search-direction residual and
+    the multipliers removed from r (plain CG: ``(r, P r, None)``; see :func:`kkt_solve`).
+    Returns ``(x, Σ y, r)`` with r the final (reduced) residual.
+    """
+    r, z, y = split(ops.system(x0) - rhs)
+    ysum = None if y0 is None else y0 + y
+    d = -z
+    rz = dot(r, z)
+    # Stop (per copy) once the preconditioned residual has dropped by ~1/eps: past that, α is
+    # a ratio of two round-off numbers.
+    floor = (10.0 * jnp.finfo(rhs.dtype).eps) ** 2 * jnp.maximum(rz, TINY)
+
+    def body_fn(_, carry):
+        x, r, d, rz, ys = carry
+        ad = ops.system(d)
+        dad = dot(d, ad)
+        ok = (dad > TINY) & (rz > floor)
+        alpha = jnp.where(ok, rz / jnp.where(ok, dad, 1.0), 0.0)
+        x = x + alpha * d
+        r, z, y = split(r + alpha * ad)
+        if ys is not None:
+            ys = ys + y
+        rz_new = dot(r, z)
+        beta = jnp.where(ok, rz_new / jnp.where(ok, rz, 1.0), 0.0)
+        return x, r, jnp.where(ok, -z + beta * d, d), jnp.where(ok, rz_new, rz), ys
+
+    tol = ops.cg_tol
+    if tol is None:
+        x, r, _, _, ysum = jax.lax.fori_loop(0, iters, body_fn, (x0, r, d, rz, ysum))
+        return x, ysum, r
+    # tolerance mode: at least ``iters``, then until every copy's relative residual is ≤ tol
+    bound = tol * tol * ops.res_scale_sq
+    cap = max(iters, ops.cfg.cg_max_iters)
+
+    def unconverged(r):
+        rk = ops.keep(r) * ops.free
+        return jnp.any(dot(rk, rk) > bound)
+
+    def cond(c):
+        i, carry = c
+        return (i < iters) | ((i < cap) & unconverged(carry[1]))
+
+    _, (x, r, _, _, ysum) = jax.lax.while_loop(
+        cond, lambda c: (c[0] + 1, body_fn(c[0], c[1])), (0, (x0, r, d, rz, ysum)))
+    return x, ysum, r
+
+
+def _plain_split(ops: Ops):
+    return lambda r: (r, ops.precond(r), None)
+
+
+def plain_solve(ops: Ops, rhs, delta_c, cable_force, iters: int):
+    """PCG without cable constraints (no cables, or commanded tensions ``cable_force`` = h Jᵀu
+    on the right-hand side); constrained components start at ``delta_c``. → (δ, r)."""
+    if cable_force is not None:
+        rhs = rhs - cable_force * ops.free
+    x0 = jnp.zeros_like(rhs) if delta_c is None else delta_c
+    delta, _, r = pcg(ops, rhs, x0, _plain_split(ops), iters, None)
+    return delta, r
+
+
+@jax.named_scope("cable_columns")
+def cable_columns(ops: Ops, grad, active):
+    """Preconditioned cable columns P Jᵀ (3, N, C, B) of the active cables, and the projector
+    matrix W = J P Jᵀ (B, C, C) (identity rows for inactive cables)."""
+    body = ops.body
+    n_c = body.n_cables
+    eye = jnp.eye(n_c, dtype=grad.dtype)
+    # Jᵀ e_i for every active cable in one scatter, then P Jᵀ in one batched call
+    if body.dense_precond:
+        # Jᵀ e_i lives on the ~30 nodes cable i touches: one (3N × 3·n_b) block of P0 per
+        # cable (6.6× fewer products than the columns of all cable-touched nodes)
+        n_b = body.cable_block_nodes.shape[1]
+        nodes = body.cable_block_nodes.T.reshape(-1)  # (n_b·C,) node of (j, i)
+        # Jᵀ e_i on cable i's own node list: (3, n_b, C, B), [:, j, i] at node (j, i)
+        cols = cab.jac_transpose_columns(grad, body.cable_block_local, body.cable_w, active,
+                                         n_b)
+        cols = ops.keep(cols.reshape(3, n_b * n_c, -1), nodes)  # (3, n_b·C, B)
+        q = el.tmatvec(ops.R[:, :, nodes], cols).reshape(3, n_b, n_c, -1)
+        q = jnp.transpose(q, (2, 0, 1, 3)).reshape(n_c, 3 * n_b, -1)  # (C, 3·n_b, B)
+        # copies stay the minor axis of the product (a (C, B, 3N) result was transposed
+        # element by element, 50 µs per copy-step)
+        z = jnp.einsum("cnk,ckb->cnb", body.precond_cable_blocks, q)  # (C, 3N, B)
+        z = jnp.transpose(z.reshape(n_c, 3, body.n_nodes, -1), (1, 2, 0, 3))  # (3, N, C, B)
+        pcols = ops.finish_precond(el.matvec(ops.R[:, :, :, None, :], z))
+    else:
+        cols = cab.jac_transpose_columns(grad, body.cable_nodes, body.cable_w, active,
+                                         body.n_nodes)
+        pcols = ops.precond(cols)  # (3, N, C, B)
+    W = cab.jac_apply_columns(grad, body.cable_nodes, body.cable_w, pcols)  # J_i P Jᵀ_j
+    W = W * active[:, None] * active[None, :] + eye[:, :, None] * (1.0 - active)[:, None, :]
+    W = jnp.moveaxis(W, -1, 0)  # (B, C, C)
+    return pcols, W
+
+
+def kkt_solve(ops: Ops, grad, rhs, c, active, iters: int, delta_c=None):
+    """Solve ``A δ = rhs + Jᵀ μ + p, J δ = c`` (active cable rows only), with the components
+    constrained by ``ops.keep`` prescribed to ``delta_c`` and ``p`` their reaction impulse,
+    by projected PCG.
+
+    Args:
+      grad: (3, C, P, B) cable point gradients defining J.
+      rhs: (3, N, B); c: (C, B) constraint right-hand sides; active: (C, B) 0/1.
+      delta_c: (3, N, B) prescribed values of the constrained components (or None: 0).
+
+    Returns:
+      ``(δ (3, N, B), μ (C, B), r (3, N, B))``; μ is zero on inactive rows; r is the final
+      residual ``A δ − rhs − Jᵀμ``, which on the constrained components is the reaction p.
+    """
+    body = ops.body
+    n_c = body.n_cables
+    jac = functools.partial(cab.jac_apply, grad, body.cable_nodes, body.cable_w)
+    jac_t = functools.partial(cab.jac_transpose_apply, grad, body.cable_nodes, body.cable_w,
+                              n_nodes=body.n_nodes)
+    x0 = jnp.zeros_like(rhs) if delta_c is None else delta_c
+    if n_c == 0:
+        delta, _, r = pcg(ops, rhs, x0, _plain_split(ops), iters, None)
+        return delta, jnp.zeros_like(c), r
+    pcols, W = cable_columns(ops, grad, active)
+
+    def w_solve(y):  # y (C, B)
+        return jnp.linalg.solve(W, y.T[..., None])[..., 0].T
+
+    def combine(coef):  # Σ_j P Jᵀ_j coef_j → (3, N, B)
+        # unrolled: XLA CPU turned the multiply-and-reduce over the cable axis into an XNNPACK
+        # reduction 25× slower than this fused loop (it was a quarter of the robot's step)
+        return sum(pcols[:, :, j] * coef[j] for j in range(n_c))
+
+    def split(r):
+        """Residual with its cable-force part removed, the projected preconditioned residual,
+        and the multipliers removed: r − Jᵀ y, P r − P Jᵀ y, y = W⁻¹ J P r. Keeping r reduced
+        avoids the cancellation of the large Jᵀμ part (residual update, Gould et al. 2001);
+        the removed y add up to the multipliers μ."""
+        pr = ops.precond(r)
+        y = w_solve(jac(pr) * active) * active
+        return r - jac_t(y) * ops.free, pr - combine(y), y
+
+    delta0 = x0 + combine(w_solve((c - (jac(x0) if delta_c is not None else 0.0)) * active))
+    delta, mu, r = pcg(ops, rhs, delta0, split, iters, jnp.zeros_like(c))
+    # Remove round-off drift off the constraint manifold (exact for the linearised constraint).
+    delta = delta + combine(w_solve((c - jac(delta)) * active))
+    return delta, mu * active, r
+
+
+def held_cables(tmax, tension, length, target):
+    """The actuator force limit decided from the last step (one solve per step): a cable whose
+    last tension reached the limit, pulling (pushing) while still longer (shorter) than its
+    target, is held at ±limit this step instead of its length. A cable first exceeding the
+    limit does so for one step (its reported tension then shows it) and is held from the
+    next. Returns ``(held (C, B) 0/1, held tensions (C, B))``."""
+    pull = (tension >= tmax) & (length > target)
+    push = (tension <= -tmax) & (length < target)
+    held = (pull | push).astype(tension.dtype)
+    return held, jnp.where(pull, tmax, -tmax) * held
+
+
+def _limit_tensions(ops: Ops, dmu, active):
+    """Cables whose first-solve tension −μ/h exceeds the actuator limit: (saturated (C, B),
+    their tensions held at the limit (C, B))."""
+    h, tmax = ops.h, ops.cfg.max_cable_tension
+    t1 = -dmu / h
+    saturated = (jnp.abs(t1) > tmax).astype(t1.dtype) * active
+    return saturated, jnp.clip(t1, -tmax, tmax) * saturated
+
+
+def resolve_limited(ops: Ops, grad, rhs, c, active, dmu, delta_c):
+    """Re-solve with the saturated cables force-controlled at the limit → (δ, μ, r); μ reports
+    the limited tensions as −μ/h. ``rhs`` is masked to the free dofs."""
+    body, h = ops.body, ops.h
+    saturated, t_fixed = _limit_tensions(ops, dmu, active)
+    jac_t = functools.partial(cab.jac_transpose_apply, grad, body.cable_nodes, body.cable_w,
+                              n_nodes=body.n_nodes)
+    rhs2 = (rhs - h * jac_t(t_fixed)) * ops.free
+    delta, dmu2, r = kkt_solve(ops, grad, rhs2, c, active * (1.0 - saturated),
+                                ops.cfg.cg_iters, delta_c)
+    return delta, dmu2 - h * t_fixed, r
+
+
+def force_limit_pass(ops: Ops, grad, rhs, c, active, first, delta_c):
+    """The actuator force limit without a contact re-solve: the re-solve runs only when a cable
+    of some copy exceeds the limit (``lax.cond`` on the whole batch; in walking none does, and
+    the step stays one linear solve). Inside an outer ``vmap`` of :func:`step_batch` the
+    condition becomes a select and both branches run (same results)."""
+    delta, dmu, r = first
+    saturated, _ = _limit_tensions(ops, dmu, active)
+    return jax.lax.cond(jnp.any(saturated > 0),
+                        lambda: resolve_limited(ops, grad, rhs, c, active, dmu, delta_c),
+                        lambda: (delta, dmu, r))
+
+
+@jax.named_scope("rigid_balance")
+def rigid_balance(ops: Ops, delta, r):
+    """Remove the net force and torque of the unconverged CG residual ``r`` (3, N, B) on the
+    free dofs by a rigid velocity correction of ``delta``: ``δ += keep(Δv + Δω × d)`` with
+    ``M Δv = −Σ r`` and ``I Δω = −Σ d × r`` (d = x − centre of mass). A fixed iteration count
+    leaves a residual whose net force and torque are spurious external impulses: under violent
+    cable commands 4 iterations made a free-falling robot rise instead of fall. Rigid motions
+    change neither cable lengths nor (to first order) elastic forces, so the correction keeps
+    the cable constraint and restores momentum balance (exactly for translation). Applied to
+    bodies without fixed nodes, and only to copies with no active floor contact (on the floor
+    the contact impulses close the balance). Returns the corrected δ."""
+    m = ops.m  # (N, B)
+    rk = ops.keep(r)
+    x = ops.x
+    mt = jnp.sum(m, 0)  # (B,)
+    com = jnp.sum(x * m[None], 1) / mt
+    d = x - com[:, None, :]
+    force = jnp.sum(rk, 1)  # (3, B)
+    torque = jnp.sum(jnp.cross(d, rk, axis=0), 1)
+    dd = jnp.sum(d * d, 0)  # (N, B)
+    inertia = (jnp.sum(m * dd, 0)[None, None] * jnp.eye(3, dtype=x.dtype)[:, :, None]
+               - jnp.einsum("anb,cnb->acb", d * m[None], d))
+    dv = -force / mt
+    dw = -jnp.linalg.solve(jnp.moveaxis(inertia, -1, 0), torque.T[..., None])[..., 0].T
+    corr = dv[:, None, :] + jnp.cross(dw[:, None, :], d, axis=0)
+    if ops.contact is not None:  # copies touching the floor: the contacts take the balance
+        corr = corr * (jnp.sum(ops.contact.act, 0) == 0)[None, None, :]
+    return delta + corr

@@ -1,0 +1,93 @@
+"""Training configuration: Brax PPO settings, the named presets, and how a preset with overrides
+resolves to an env and its config (one place, shared by training, sweeps and evaluation)."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+from brax.training.agents.ppo import networks as ppo_networks
+
+from tripod import envs
+from tripod.envs.base import apply_overrides
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """Brax PPO settings (names as ``brax.training.agents.ppo.train.train``)."""
+
+    num_timesteps: int = 800_000
+    num_envs: int = 128
+    episode_length: int = 1000
+    unroll_length: int = 16
+    batch_size: int = 128
+    num_minibatches: int = 4
+    num_updates_per_batch: int = 4
+    learning_rate: float = 3e-4
+    entropy_cost: float = 1e-3
+    discounting: float = 0.97
+    gae_lambda: float = 0.95
+    clipping_epsilon: float = 0.2
+    reward_scaling: float = 0.1
+    max_grad_norm: float = 1.0
+    normalize_observations: bool = True
+    num_evals: int = 3
+    num_eval_envs: int = 16
+    deterministic_eval: bool = True
+    policy_hidden: tuple = (64, 64)
+    value_hidden: tuple = (128, 128)
+    seed: int = 0
+
+    def __post_init__(self):
+        if (self.batch_size * self.num_minibatches) % self.num_envs:
+            raise ValueError(f"batch_size × num_minibatches ({self.batch_size} × "
+                             f"{self.num_minibatches}) must be a multiple of num_envs "
+                             f"({self.num_envs})")
+        for k in ("num_timesteps", "num_envs", "episode_length", "unroll_length", "batch_size",
+                  "num_minibatches", "num_updates_per_batch", "num_evals", "num_eval_envs"):
+            if int(getattr(self, k)) < 1:
+                raise ValueError(f"PPOConfig.{k} must be >= 1, got {getattr(self, k)}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"learning_rate must be positive, got {self.learning_rate}")
+
+
+#: name → (env name, env overrides, PPO overrides, what it is for)
+PRESETS = {
+    "cpu": ("TripodWalk", {}, {},
+            "the study's raw cable actions on a 2-core CPU, 800k env steps (≈ 50 min at ~300 "
+            "env-steps/s)"),
+    "gpu": ("TripodWalk", {}, dict(num_timesteps=50_000_000, num_envs=2048, batch_size=1024,
+                                   num_minibatches=16, unroll_length=32, num_evals=20,
+                                   num_eval_envs=128), "long GPU run: 50M env steps"),
+    "residual": ("TripodWalk", {"action_mode": "residual"}, dict(num_timesteps=400_000),
+                 "default: residual policy on the scripted steering gait, 400k env steps "
+                 "(≈ 10 min on a 2-core CPU)"),
+    "smoke": ("TripodLeg", {}, dict(num_timesteps=20_000, num_envs=32, episode_length=50,
+                                    unroll_length=10, batch_size=32, num_minibatches=4,
+                                    num_evals=2, num_eval_envs=16, learning_rate=1e-3),
+              "seconds: TripodLeg smoke run (tests)"),
+}
+
+
+def resolve(preset: str, env: str | None = None, env_overrides: dict | None = None,
+            ppo_overrides: dict | None = None):
+    """(env name, env config, PPOConfig) of a preset with overrides (clear errors)."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {list(PRESETS)}")
+    p_env, p_envo, p_ppo, _ = PRESETS[preset]
+    name = env or p_env
+    env_cfg = envs.make_config(name, {**(p_envo if name == p_env else {}),
+                                      **(env_overrides or {})})
+    ppo_cfg = apply_overrides(apply_overrides(PPOConfig(), p_ppo), ppo_overrides)
+    return name, env_cfg, ppo_cfg
+
+
+def network_factory(ppo_cfg: PPOConfig):
+    return functools.partial(ppo_networks.make_ppo_networks,
+                             policy_hidden_layer_sizes=tuple(ppo_cfg.policy_hidden),
+                             value_hidden_layer_sizes=tuple(ppo_cfg.value_hidden))
+
+
+def make_env(name: str, env_cfg):
+    cls, _ = envs.lookup(name)
+    return cls(env_cfg)
