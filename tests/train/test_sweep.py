@@ -1,6 +1,7 @@
 """Batched PPO sweeps: one compile per group, same curve as a single run, reproducible,
 several jax.distributed processes, bad sweep files."""
 
+import csv
 import json
 import subprocess
 import sys
@@ -10,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from tripod.cli.sweep import run as sweep_cli
 from tripod.train import batched, sweep
 
 #: a tiny TripodLeg sweep: 2 learning rates × 2 randomisation spreads of E, one seed
@@ -19,6 +21,7 @@ TINY = {
             "unroll_length": 5, "episode_length": 20, "num_eval_envs": 4},
     "seeds": [0],
     "grid": {"learning_rate": [3e-4, 1e-3], "randomize_E": [0.0, 0.3]},
+    "max_batch": 2,  # two chunks of two, one compile
 }
 
 
@@ -53,7 +56,8 @@ def test_sweep_compiles_once_and_matches_single_runs(tiny_run):
     rows = _rows(run)
     assert [r["id"] for r in rows] == [0, 1, 2, 3] and all(r["status"] == "ok" for r in rows)
     timing = json.loads((run / "timing.json").read_text())["processes"][0]["chunks"]
-    assert len(timing) == 1 and timing[0]["traces"] == {"init": 1, "epoch": 1, "evaluate": 1}
+    assert len(timing) == 2  # chunks of max_batch, one compile for both
+    assert [t["traces"] for t in timing] == [{"init": 1, "epoch": 1, "evaluate": 1}] * 2
     for f in ("results.csv", "curves.csv", "curves.png", "sweep.json", "best_config.json"):
         assert (run / f).is_file(), f
     # the configurations really differ: learning rates and E randomisation change the curves
@@ -182,3 +186,51 @@ def test_example_sweep_files_parse_and_expand():
         assert configs and sweep.groups(spec, configs)
     walk = sweep.load_spec(files[[f.name for f in files].index("walk_rewards.yaml")])
     assert len(sweep.groups(walk, sweep.expand(walk))) == 1  # all vmapped: one compile
+
+
+def test_a_stopped_sweep_resumes_and_trains_only_what_was_left(tiny_run, tmp_path, monkeypatch):
+    """The sweep is stopped after its first chunk of two is saved (as a killed process would
+    leave it). ``--resume`` loads that chunk, trains the other, and the merged results equal
+    the sweep never stopped."""
+    spec, run = tiny_run
+    saves = []
+    real = sweep._save_chunk
+
+    def save_then_die(path, result):
+        real(path, result)
+        saves.append(path)
+        if len(saves) == 1:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(sweep, "_save_chunk", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run(spec, run_dir=tmp_path / "s", progress=False)
+    assert not (tmp_path / "s" / "results.json").exists()
+    with pytest.raises(sweep.SweepError, match="--resume"):
+        sweep.run(spec, run_dir=tmp_path / "s", progress=False)  # no silent mixing
+    sweep_cli(["--resume", str(tmp_path / "s"), "--no-progress"])
+    assert len(saves) == 2  # the first chunk was not trained again
+    timing = json.loads((tmp_path / "s" / "timing.json").read_text())
+    assert [c.get("resumed", False) for c in timing["processes"][0]["chunks"]] == [True, False]
+    assert _rows(tmp_path / "s") == _rows(run)
+    with open(tmp_path / "s" / "curves.csv") as f, open(run / "curves.csv") as g:
+        assert list(csv.DictReader(f)) == list(csv.DictReader(g))
+
+
+def test_a_diverging_configuration_is_frozen_and_the_others_carry_on(tiny_run, tmp_path):
+    """An absurd learning rate (1e38) beside a sane one in each batch of two: the absurd
+    ones are marked diverged (frozen at their last finite parameters, still evaluated) and
+    the sane ones give the curves they have in the sweep without them."""
+    spec, run = tiny_run
+    bad = dict(TINY, grid={"randomize_E": [0.0, 0.3], "learning_rate": [3e-4, 1e38]})
+    res = sweep.run(sweep.parse_spec(bad), run_dir=tmp_path / "bad", progress=False)
+    rows = _rows(res)
+    assert [r["group"] for r in rows] == [0] * 4
+    ref = {(r["hp/learning_rate"], r["hp/randomize_E"]): r for r in _rows(run)}
+    for r in rows:
+        key = (r["hp/learning_rate"], r["hp/randomize_E"])
+        assert r["status"] == ("diverged" if key[0] == 1e38 else "ok"), r
+        assert np.isfinite(r["final/eval/episode_reward"])  # frozen, still evaluated
+        if key in ref:
+            np.testing.assert_allclose(r["final/eval/episode_reward"],
+                                       ref[key]["final/eval/episode_reward"], rtol=1e-3)

@@ -1,4 +1,4 @@
-"""Training with Brax PPO (smoke on TripodLeg), checkpoints, the eval CLI on the shipped policy."""
+"""Training (smoke on TripodLeg), exact resume, checkpoints, the eval CLI on the shipped policy."""
 
 import json
 import shutil
@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from orbax import checkpoint as ocp
 
 from tripod.cli import eval as eval_cli
 from tripod.train import checkpoints, config, ppo
@@ -22,11 +23,26 @@ def float32_jax():
     jax.config.update("jax_enable_x64", True)
 
 
-def test_ppo_smoke_on_the_leg_improves_reward_and_writes_the_run(tmp_path):
+def _rewards(run):
+    return [json.loads(x)["eval/episode_reward"]
+            for x in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_ppo_smoke_on_the_leg_improves_reward_like_brax_ppo_and_writes_the_run(tmp_path):
+    """The project's trainer (Brax's parts, vmapped; K = 1) learns the smoke task as Brax's
+    own ``ppo.train`` does with the same settings: over seeds 0 and 1 both improve the eval
+    reward by far more than they differ (measured, 3 seeds each: final −60, −61, −95 for
+    Brax against −66, −64, −106, from about −210)."""
     run = ppo.train("smoke", out=tmp_path, run_name="smoke", progress=False)
-    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-    first, last = rows[0]["eval/episode_reward"], rows[-1]["eval/episode_reward"]
-    assert last > first + 0.3 * abs(first), (first, last)
+    ours = [_rewards(run), _rewards(ppo.train("smoke", ppo_overrides={"seed": 1}, out=tmp_path,
+                                              run_name="s1", progress=False, evaluate=False))]
+    ref = [_rewards(ppo.train_brax("smoke", ppo_overrides={"seed": s}, out=tmp_path,
+                                   run_name=f"brax{s}", progress=False, evaluate=False))
+           for s in (0, 1)]
+    for curve in ours + ref:
+        assert curve[-1] > curve[0] + 0.3 * abs(curve[0]), curve
+    gain = np.mean([c[-1] - c[0] for c in ref])
+    assert abs(np.mean([c[-1] for c in ours]) - np.mean([c[-1] for c in ref])) < 0.35 * gain
     for f in ("config.json", "metrics.csv", "learning_curve.png", "eval.json"):
         assert (run / f).exists(), f
     assert (run / "final").is_dir() and any((run / "checkpoints").iterdir())
@@ -42,12 +58,64 @@ def test_ppo_smoke_on_the_leg_improves_reward_and_writes_the_run(tmp_path):
                                   np.asarray(pol_ckpt(obs, k)[0]))
     res = json.loads((run / "eval.json").read_text())
     assert res["mean_final_distance_mm"] < 40.0
-    # --resume starts from the trained parameters: its first eval is the trained policy's
-    run2 = ppo.train("smoke", ppo_overrides={"num_timesteps": 2000}, out=tmp_path,
-                     run_name="resumed", resume=run, progress=False, evaluate=False)
-    rows2 = [json.loads(line) for line in (run2 / "metrics.jsonl").read_text().splitlines()]
-    assert rows2[0]["eval/episode_reward"] > first + 0.3 * abs(first)
-    assert json.loads((run2 / "config.json").read_text())["resumed_from"].endswith("final")
+
+
+class _Killed(Exception):
+    pass
+
+
+def _stop_after(n):
+    def hook(i):
+        if i == n:
+            raise _Killed
+    return hook
+
+
+def _leaves(path):
+    return [np.asarray(a) for a in jax.tree_util.tree_leaves(
+        ocp.PyTreeCheckpointer().restore(path))]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """A 4-evaluation smoke run never stopped (the reference of the resume tests)."""
+    out = tmp_path_factory.mktemp("runs")
+    return ppo.train("smoke", ppo_overrides=SHORT, out=out, run_name="full", progress=False,
+                     evaluate=False)
+
+
+SHORT = dict(num_evals=4, num_timesteps=6000)
+
+
+@pytest.mark.parametrize("stop, corrupt", [(1, False), (2, True)])
+def test_killed_run_resumes_to_the_same_parameters_bit_for_bit(uninterrupted, tmp_path, capsys,
+                                                               stop, corrupt):
+    """Stopped right after its checkpoint at evaluation ``stop`` (as ``kill -9`` would leave
+    it), resumed with the run folder alone: the same final parameters and metrics as the run
+    never stopped. With ``corrupt``, the newest checkpoint is truncated first: detected,
+    reported, and the previous one used (at most one more evaluation interval lost)."""
+    with pytest.raises(_Killed):
+        ppo.train("smoke", ppo_overrides=SHORT, out=tmp_path, run_name="run", progress=False,
+                  evaluate=False, _after_checkpoint=_stop_after(stop))
+    run = tmp_path / "run"
+    assert not (run / "final").exists()
+    if corrupt:
+        newest = sorted((run / "checkpoints").iterdir())[-1] / "trainer_state.msgpack"
+        newest.write_bytes(newest.read_bytes()[:1000])
+    capsys.readouterr()
+    assert ppo.train(resume=run, progress=False, evaluate=False) == run
+    said = capsys.readouterr().out
+    assert ("truncated or corrupt" in said) == corrupt, said
+    for a, b in zip(_leaves(uninterrupted / "final"), _leaves(run / "final"), strict=True):
+        np.testing.assert_array_equal(a, b)
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    ref = [json.loads(x) for x in (uninterrupted / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [r["step"] for r in ref]  # each evaluation once
+    assert [r["eval/episode_reward"] for r in rows] == [r["eval/episode_reward"] for r in ref]
+    with pytest.raises(ValueError, match="finished"):
+        ppo.train(resume=run, progress=False)
+    with pytest.raises(ValueError, match="own config"):
+        ppo.train(resume=run, ppo_overrides={"seed": 1})
 
 
 def test_checkpoint_save_load_gives_identical_actions(tmp_path):
@@ -101,7 +169,7 @@ def test_bad_training_config_is_rejected(tmp_path):
     with pytest.raises(ValueError, match="multiple of num_envs"):
         config.resolve("cpu", ppo_overrides={"num_envs": 100})
     with pytest.raises(FileNotFoundError):
-        ppo.train("smoke", out=tmp_path, resume=tmp_path / "missing", progress=False)
+        ppo.train(out=tmp_path, resume=tmp_path / "missing", progress=False)
 
 
 def test_eval_cli_runs_on_the_shipped_policy(tmp_path, capsys):

@@ -41,6 +41,8 @@ def parser() -> ArgumentParser:
     add_common(p, out="runs", seed=False, out_help="parent folder of the run folder (default runs)")
     p.add_argument("--run-dir", default=None, help="exact run folder (shared by processes)")
     p.add_argument("--dry-run", action="store_true", help="list configurations and groups")
+    p.add_argument("--resume", default=None, metavar="RUN_DIR",
+                   help="finish a stopped sweep: train only its unfinished chunks")
     p.add_argument("--local-processes", type=int, default=None,
                    help="start N jax.distributed processes on this machine")
     p.add_argument("--coordinator", default=None, help="jax.distributed coordinator HOST:PORT")
@@ -59,8 +61,15 @@ def run(argv=None):
             run_dir = sweep.merge(a.merge)
             print(f"run folder: {run_dir}")
             return run_dir
+        if a.resume:
+            if a.sweep_file or a.run_dir:
+                raise sweep.SweepError("--resume takes the run folder alone (its sweep.json "
+                                       "holds the sweep)")
+            run_dir = sweep.run(None, resume=a.resume, progress=not a.no_progress)
+            print(f"run folder: {run_dir}")
+            return run_dir
         if not a.sweep_file:
-            raise sweep.SweepError("give a sweep file (or --merge RUN_DIR)")
+            raise sweep.SweepError("give a sweep file (or --merge RUN_DIR, --resume RUN_DIR)")
         spec = sweep.load_spec(a.sweep_file)
         configs = sweep.expand(spec)
         if a.dry_run:

@@ -8,7 +8,7 @@ Examples::
     python -m tripod.train --preset smoke    # TripodLeg in seconds
     python -m tripod.train --preset gpu      # long GPU run (raw cable actions)
     python -m tripod.train --env-set success_bonus=1000 --ppo-set learning_rate=1e-4
-    python -m tripod.train --resume runs/train-TripodWalk-…  # restore its latest parameters
+    python -m tripod.train --resume runs/train-TripodWalk-…  # continue a killed run exactly
     python -m tripod.train --config runs/sweep-…/best_config.json   # a sweep's best config
 """
 
@@ -40,7 +40,9 @@ def parser() -> ArgumentParser:
     p.add_argument("--ppo-set", nargs="*", help="PPO overrides KEY=VALUE")
     p.add_argument("--steps", type=int, default=None, help="num_timesteps override")
     add_common(p, out="runs", seed=None, out_help="parent of the run folder (default runs)")
-    p.add_argument("--resume", default=None, help="run folder or checkpoint to start from")
+    p.add_argument("--resume", default=None, metavar="RUN",
+                   help="continue this run folder from its newest intact checkpoint, with its "
+                        "own config (no other settings)")
     p.add_argument("--name", default=None, help="run folder name")
     p.add_argument("--no-eval", action="store_true", help="skip the final evaluation")
     p.add_argument("--config", default=None,
@@ -52,6 +54,15 @@ def parser() -> ArgumentParser:
 def run(argv=None):
     """Train; returns the run folder."""
     a = parser().parse_args(argv)
+    if a.resume:
+        extra = [f"--{k.replace('_', '-')}" for k in ("preset", "env", "env_set", "ppo_set",
+                                                      "steps", "seed", "name", "config")
+                 if getattr(a, k) is not None]
+        if extra:
+            raise UsageError(f"--resume continues a run with its own config; drop {extra}")
+        out = train(resume=a.resume, progress=not a.no_progress, evaluate=not a.no_eval)
+        print(f"run folder: {out}")
+        return out
     env_name, env_set, ppo, preset = a.env, {}, {}, a.preset
     if a.config:
         env_name, env_set, ppo, cfg_preset = _read_config(a.config, a.env)
@@ -62,7 +73,7 @@ def run(argv=None):
         ppo["num_timesteps"] = a.steps
     if a.seed is not None:
         ppo["seed"] = a.seed
-    out = train(preset or "residual", env_name, env_set, ppo, out=a.out, resume=a.resume,
+    out = train(preset or "residual", env_name, env_set, ppo, out=a.out,
                 progress=not a.no_progress, run_name=a.name, evaluate=not a.no_eval)
     print(f"run folder: {out}")
     return out

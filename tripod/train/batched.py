@@ -65,6 +65,9 @@ class TrainState:
     env_state: object  # brax State of num_envs copies
     key: jax.Array
     env_steps: jax.Array
+    #: () bool: a training step made the networks, optimizer or loss non-finite; from then on
+    #: the configuration is frozen at its last finite parameters (its envs keep stepping)
+    diverged: jax.Array
 
 
 def _optimizer(hp):
@@ -120,6 +123,9 @@ class Program:
                                       preprocess_observations_fn=self.normalize)
         self.make_policy = ppo_networks.make_inference_fn(self.net)
         self.traces = {"init": 0, "epoch": 0, "evaluate": 0}  # Python traces = compiles
+        #: host function told the env steps of each training step as it finishes (a progress
+        #: bar between evaluations; one ``jax.debug.callback`` per step, for all K at once)
+        self.on_step = None
         self._init = jax.jit(jax.vmap(self._init_one))
         self._epoch = jax.jit(jax.vmap(self._epoch_one))
         self._evaluate = jax.jit(jax.vmap(self._evaluate_one))
@@ -135,7 +141,8 @@ class Program:
         env = _wrap(self.env, self.cfg.episode_length, self.env_hyper(hp))
         env_state = env.reset(jax.random.split(k_env, self.cfg.num_envs))
         return TrainState(params=params, opt_state=_optimizer(hp).init(params), normalizer=norm,
-                          env_state=env_state, key=key, env_steps=jnp.zeros((), jnp.int32))
+                          env_state=env_state, key=key, env_steps=jnp.zeros((), jnp.int32),
+                          diverged=jnp.zeros((), bool))
 
     def env_hyper(self, hp) -> dict:
         return {k: hp[k] for k in self.env.HYPER_KEYS if k in hp}
@@ -147,8 +154,13 @@ class Program:
             reward_scaling=hp["reward_scaling"], gae_lambda=hp["gae_lambda"],
             clipping_epsilon=hp["clipping_epsilon"], normalize_advantage=True)
 
+    def _tick(self) -> None:
+        if self.on_step is not None:
+            self.on_step(self.steps_per_training_step)
+
     def _training_step(self, ts: TrainState, hp):
         c = self.cfg
+        jax.debug.callback(self._tick)
         env = _wrap(self.env, c.episode_length, self.env_hyper(hp))
         opt = _optimizer(hp)
         loss_and_grad = jax.value_and_grad(self._loss_fn(hp), has_aux=True)
@@ -187,10 +199,19 @@ class Program:
 
         (opt_state, params, _), metrics = jax.lax.scan(
             sgd, (ts.opt_state, ts.params, key_sgd), (), length=c.num_updates_per_batch)
+        metrics = jax.tree_util.tree_map(jnp.mean, metrics)
+        learned = (params, opt_state, normalizer)
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in
+                                    jax.tree_util.tree_leaves((learned, metrics))]))
+        ok = finite & ~ts.diverged  # a diverged configuration stays frozen (failure isolation)
+        params, opt_state, normalizer = jax.tree_util.tree_map(
+            lambda new, old: jnp.where(ok, new, old), learned,
+            (ts.params, ts.opt_state, ts.normalizer))
         ts = TrainState(params=params, opt_state=opt_state, normalizer=normalizer,
                         env_state=state, key=new_key,
-                        env_steps=ts.env_steps + self.steps_per_training_step)
-        return ts, jax.tree_util.tree_map(jnp.mean, metrics)
+                        env_steps=ts.env_steps + self.steps_per_training_step,
+                        diverged=ts.diverged | ~finite)
+        return ts, metrics
 
     def _epoch_one(self, ts, hp):
         self.traces["epoch"] += 1
@@ -233,48 +254,75 @@ class Program:
         return out
 
     # ------------------------------------------------------------------ many at once
-    def run(self, seeds, hypers: dict, on_eval=None):
+    def run(self, seeds, hypers: dict, on_eval=None, resume=None, on_checkpoint=None):
         """Train K configurations together.
 
         Args:
           seeds: (K,) ints; hypers: name → (K,) values (every :data:`PPO_HYPER` name and any of
             the env's ``HYPER_KEYS``).
           on_eval: ``callback(i_eval, env_steps (K,), metrics name → (K,))`` after each eval.
+          resume: ``(i_eval, state, curves)`` saved by ``on_checkpoint``: continue after that
+            evaluation (the evaluation keys are re-derived from the seeds, the training key is
+            in the state), exactly as if never stopped.
+          on_checkpoint: ``callback(i_eval, state, curves)`` after each evaluation, with
+            everything ``resume`` needs (curves: name → list of (K,) arrays so far).
 
         Returns:
           ``(curves, state)``: curves name → (num_evals, K) numpy (``env_steps`` included),
           and the final batched :class:`TrainState`.
         """
         seeds = np.asarray(seeds, np.int64)
-        hp = {k: jnp.asarray(v, jnp.float32) for k, v in hypers.items()}
-        missing = [k for k in PPO_HYPER if k not in hp]
-        if missing:
-            raise ValueError(f"missing hyperparameters {missing}")
+        hp = self.hyper_arrays(hypers)
         keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds, jnp.uint32))
         k_train, k_eval = jax.vmap(jax.random.split, out_axes=1)(keys)
-        ts = self._init(k_train, hp)
-        curves: dict[str, list] = {}
+        eval_keys = jax.vmap(lambda k: jax.random.split(k, self.cfg.num_evals))(k_eval)
+        n_evals = self.cfg.num_evals if self.cfg.num_evals > 1 else 2
 
-        def record(i, metrics):
+        def record(i, metrics, ts):
             m = {k: np.asarray(v) for k, v in metrics.items()}
             m["env_steps"] = np.asarray(ts.env_steps)
             for k, v in m.items():
                 curves.setdefault(k, []).append(v)
             if on_eval is not None:
                 on_eval(i, m["env_steps"], m)
+            if on_checkpoint is not None:
+                on_checkpoint(i, ts, curves)
 
-        eval_keys = jax.vmap(lambda k: jax.random.split(k, self.cfg.num_evals))(k_eval)
-        record(0, self._evaluate(ts, hp, eval_keys[:, 0]))
-        for i in range(1, self.cfg.num_evals if self.cfg.num_evals > 1 else 2):
+        if resume is None:
+            curves: dict[str, list] = {}
+            ts = self._init(k_train, hp)
+            record(0, self._evaluate(ts, hp, eval_keys[:, 0]), ts)
+            first = 1
+        else:
+            done, ts, saved = resume
+            curves = {k: list(v) for k, v in saved.items()}
+            first = done + 1
+        for i in range(first, n_evals):
             ts, train_metrics = self._epoch(ts, hp)
             ev = dict(self._evaluate(ts, hp, eval_keys[:, min(i, self.cfg.num_evals - 1)]))
             ev.update({f"training/{k}": v for k, v in train_metrics.items()})
-            record(i, ev)
+            record(i, ev, ts)
         out = {k: np.stack(v) for k, v in curves.items()}
         for k in out:  # no training metrics before the first epoch
             if k.startswith("training/"):
                 out[k] = np.concatenate([np.full_like(out[k][:1], np.nan), out[k]])
         return out, ts
+
+    def hyper_arrays(self, hypers: dict) -> dict:
+        """name → (K,) float32 arrays, checked for every :data:`PPO_HYPER` name."""
+        hp = {k: jnp.asarray(v, jnp.float32) for k, v in hypers.items()}
+        missing = [k for k in PPO_HYPER if k not in hp]
+        if missing:
+            raise ValueError(f"missing hyperparameters {missing}")
+        return hp
+
+    def state_shape(self, k: int):
+        """The structure of a K-configuration :class:`TrainState` (shapes only), the target a
+        saved state is read into."""
+        keys = jax.ShapeDtypeStruct((k, 2), jnp.uint32)
+        hp = {n: jax.ShapeDtypeStruct((k,), jnp.float32)
+              for n in PPO_HYPER + tuple(self.env.HYPER_KEYS)}
+        return jax.eval_shape(self._init, keys, hp)
 
     def policy_params(self, ts: TrainState, k: int):
         """(normalizer, policy, value) of configuration k (what ``save_params`` writes)."""

@@ -1,10 +1,23 @@
-"""Training with Brax's PPO: presets, the run folder, checkpoints, metrics, policy loading.
+"""Training runs: one PPO trainer for ``python -m tripod.train`` and sweeps, the run folder, its
+metrics and checkpoints, and an exact resume.
+
+:func:`train` runs the PPO of :mod:`tripod.train.batched` (Brax's networks, losses, acting and
+running statistics with optax, step for step Brax's ``ppo.train``) for one configuration
+(K = 1): the same code the sweeps run. Brax's own trainer stays reachable as
+:func:`train_brax`, the reference the tests compare the curves with.
 
 A run folder ``runs/train-<env>-<time>/`` holds ``config.json`` (the resolved config: env name
-and overrides, PPO settings, preset, device), ``checkpoints/<step:012d>/`` (orbax, one per eval,
-written by ``ppo.train``), ``metrics.csv`` / ``metrics.jsonl`` (every eval), TensorBoard events
-under ``tb/``, ``learning_curve.png``, and after training ``final/`` (the last parameters,
-orbax), ``eval.json`` and ``goals_map.png`` (:mod:`tripod.train.evaluate`).
+and overrides, PPO settings, preset, device), ``checkpoints/<step:012d>/`` (one per eval: the
+policy for :func:`~tripod.train.checkpoints.load_policy` and the full trainer state),
+``metrics.csv`` / ``metrics.jsonl`` (every eval), TensorBoard events under ``tb/``,
+``learning_curve.png``, and after training ``final/`` (the last parameters, orbax),
+``eval.json`` and ``goals_map.png`` (:mod:`tripod.train.evaluate`).
+
+``train(resume=RUN)`` continues a run in its own folder from its newest intact checkpoint,
+with its own config, to the same total steps, appending to its metrics and TensorBoard log: a
+run killed at any moment loses at most the work since its last evaluation, and on a CPU it
+ends with the same parameters, bit for bit, as the run never stopped (the same compiled
+program continues from the same saved arrays).
 """
 
 from __future__ import annotations
@@ -20,13 +33,21 @@ import matplotlib.pyplot as plt
 import numpy as np
 from brax.envs.base import Wrapper
 from brax.training.agents.ppo import train as ppo
+from flax import serialization
 from tensorboardX import SummaryWriter
 from tqdm.auto import tqdm
 
+from tripod import envs
 from tripod.envs.base import as_dict, wrap_for_training
-from tripod.train.checkpoints import latest_checkpoint, save_params
+from tripod.train import batched
+from tripod.train.checkpoints import (
+    latest_checkpoint,
+    load_trainer_state,
+    save_checkpoint,
+    save_params,
+)
 from tripod.train.compat import patch_jax
-from tripod.train.config import make_env, network_factory, resolve
+from tripod.train.config import PPOConfig, make_env, network_factory, resolve
 from tripod.train.evaluate import evaluate_run
 
 
@@ -62,14 +83,17 @@ def _ticking_wrap(tick):
 class _Logger:
     """Writes metrics CSV/JSONL and TensorBoard, draws the learning curve, drives the bar."""
 
-    def __init__(self, run: Path, total: int, progress: bool):
+    def __init__(self, run: Path, total: int, progress: bool, rows=(), start: int = 0):
         self.run = run
-        self.rows = []
-        self.t0 = time.perf_counter()
-        self.bar = tqdm(total=total, desc="ppo", unit="step", unit_scale=True,
-                        disable=not progress, smoothing=0.05)
+        self.rows = list(rows)  # a resumed run's rows up to its checkpoint
+        self.t0 = time.perf_counter() - (self.rows[-1]["wall_s"] if self.rows else 0.0)
+        self.bar = tqdm(total=total, initial=min(start, total), desc="ppo", unit="step",
+                        unit_scale=True, disable=not progress, smoothing=0.05)
         self.bar.set_postfix_str("compiling")
-        self.tb = SummaryWriter(str(run / "tb"))
+        # purge_step: TensorBoard drops events a killed run logged after its checkpoint
+        self.tb = SummaryWriter(str(run / "tb"), purge_step=start if self.rows else None)
+        if self.rows:
+            self._write_rows()
         # redraw every few seconds so the elapsed time moves while XLA compiles
         self._stop = threading.Event()
         self._beat = threading.Thread(target=self._heartbeat, daemon=True)
@@ -90,13 +114,7 @@ class _Logger:
         row.update({k: float(np.asarray(v)) for k, v in metrics.items()
                     if np.ndim(v) == 0})
         self.rows.append(row)
-        with open(self.run / "metrics.jsonl", "a") as f:
-            f.write(json.dumps(row) + "\n")
-        keys = sorted({k for r in self.rows for k in r})
-        with open(self.run / "metrics.csv", "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=keys)
-            w.writeheader()
-            w.writerows(self.rows)
+        self._write_rows()
         if self.tb is not None:
             for k, v in row.items():
                 if k != "step":
@@ -107,6 +125,17 @@ class _Logger:
                              success=f"{row.get('eval/episode_success', float('nan')):.2f}")
         self.bar.refresh()
         self.plot()
+
+    def _write_rows(self) -> None:
+        """metrics.jsonl and metrics.csv with every row so far (rewritten whole, so a resumed
+        run's files hold each evaluation once)."""
+        with open(self.run / "metrics.jsonl", "w") as f:
+            f.writelines(json.dumps(r) + "\n" for r in self.rows)
+        keys = sorted({k for r in self.rows for k in r})
+        with open(self.run / "metrics.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=keys)
+            w.writeheader()
+            w.writerows(self.rows)
 
     def plot(self) -> None:
         steps = [r["step"] for r in self.rows]
@@ -132,11 +161,13 @@ class _Logger:
             self.tb.close()
 
 
-def train(preset: str = "residual", env: str | None = None, env_overrides: dict | None = None,
-          ppo_overrides: dict | None = None, out: str | Path = "runs",
-          resume: str | Path | None = None, progress: bool = True, run_name: str | None = None,
-          evaluate: bool = True) -> Path:
-    """Train with Brax PPO and write the run folder (see the module docstring); returns it."""
+def train_brax(preset: str = "residual", env: str | None = None,
+               env_overrides: dict | None = None, ppo_overrides: dict | None = None,
+               out: str | Path = "runs", resume: str | Path | None = None,
+               progress: bool = True, run_name: str | None = None,
+               evaluate: bool = True) -> Path:
+    """Train with Brax's own ``ppo.train`` (the reference trainer) and write a run folder;
+    ``resume`` restores parameters only (a new run). :func:`train` is the project's trainer."""
     patch_jax()
     name, env_cfg, cfg = resolve(preset, env, env_overrides, ppo_overrides)
     restore = None
@@ -179,3 +210,111 @@ def train(preset: str = "residual", env: str | None = None, env_overrides: dict 
     if evaluate and name in ("TripodWalk", "TripodLeg"):
         evaluate_run(run, progress=progress)
     return run
+
+
+def train(preset: str = "residual", env: str | None = None, env_overrides: dict | None = None,
+          ppo_overrides: dict | None = None, out: str | Path = "runs",
+          resume: str | Path | None = None, progress: bool = True, run_name: str | None = None,
+          evaluate: bool = True, _after_checkpoint=None) -> Path:
+    """Train one configuration and write the run folder (see the module docstring).
+
+    Args:
+      preset, env, env_overrides, ppo_overrides: the configuration (see
+        :func:`tripod.train.config.resolve`).
+      out, run_name: the run folder is ``out/run_name`` (default ``train-<env>-<time>``).
+      resume: a run folder to continue (its own config; give no other settings).
+      evaluate: run the study's evaluation at the end.
+
+    Returns the run folder.
+    """
+    patch_jax()
+    if resume is not None:
+        if env is not None or env_overrides or ppo_overrides or run_name is not None:
+            raise ValueError("resume continues a run with its own config: give no env, "
+                             "overrides or run name with it")
+        run, resolved, name, env_cfg, cfg = _resumed(resume)
+    else:
+        name, env_cfg, cfg = resolve(preset, env, env_overrides, ppo_overrides)
+        run = Path(out) / (run_name or f"train-{name}-{time.strftime('%Y%m%d-%H%M%S')}")
+        if run.exists() and any(run.iterdir()):
+            raise FileExistsError(f"run folder {run} exists and is not empty")
+        run.mkdir(parents=True, exist_ok=True)
+        device = jax.devices()[0]
+        resolved = dict(env=name, env_config=as_dict(env_cfg), ppo=as_dict(cfg), preset=preset,
+                        device=f"{device.platform}:{device.device_kind}", trainer="batched")
+    prog = batched.program(name, env_cfg, cfg)
+    resolved.update(observation_size=prog.env.observation_size,
+                    action_size=prog.env.action_size)
+    (run / "config.json").write_text(json.dumps(resolved, indent=1))
+    start, rows, state = _restore(run, prog) if resume is not None else (0, [], None)
+    print(f"tripod.train: preset {resolved['preset']!r}, env {name}, device "
+          f"{resolved['device']}, {cfg.num_timesteps:,} env steps"
+          + (f", resumed at {start:,}" if resume is not None else "") + f" → {run}", flush=True)
+    log = _Logger(run, cfg.num_timesteps, progress, rows, start)
+    hyper = batched.hypers_of(name, env_cfg, cfg)
+
+    def on_eval(i, steps, metrics):
+        log(int(steps[0]), {k: v[0] for k, v in metrics.items() if k != "env_steps"})
+
+    def on_checkpoint(i, ts, curves):
+        step = int(np.asarray(ts.env_steps)[0])
+        save_checkpoint(run, step, prog.policy_params(ts, 0),
+                        {"eval_index": i, "state": ts, "rows": len(log.rows),
+                         "curves": {k: np.stack(v) for k, v in curves.items()}})
+        if _after_checkpoint is not None:  # tests: stop here as a killed run would
+            _after_checkpoint(i)
+
+    t0 = time.perf_counter()
+    prog.on_step = log.tick
+    try:
+        _, ts = prog.run([cfg.seed], {k: [v] for k, v in hyper.items()}, on_eval,
+                         resume=state, on_checkpoint=on_checkpoint)
+    finally:
+        prog.on_step = None
+        log.close()
+    save_params(run / "final", prog.policy_params(ts, 0))
+    resolved["train_seconds"] = round(resolved.get("train_seconds", 0.0)
+                                      + time.perf_counter() - t0, 1)
+    (run / "config.json").write_text(json.dumps(resolved, indent=1))
+    if evaluate and name in ("TripodWalk", "TripodLeg"):
+        evaluate_run(run, progress=progress)
+    return run
+
+
+def _resumed(resume):
+    """(run, resolved config, env name, env config, PPOConfig) of a run folder to continue."""
+    run = Path(resume)
+    path = run / "config.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"cannot resume {run}: no config.json (not a run folder)")
+    try:
+        resolved = json.loads(path.read_text())
+        name = resolved["env"]
+        env_cfg = envs.make_config(name, resolved["env_config"])
+        cfg = PPOConfig(**{k: tuple(v) if isinstance(v, list) else v
+                           for k, v in resolved["ppo"].items()})
+    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        raise ValueError(f"cannot resume {run}: config.json is not a run's config ({err})"
+                         ) from None
+    if resolved.get("trainer") != "batched":
+        raise ValueError(f"cannot resume {run}: it was trained by Brax's ppo.train, which "
+                         f"keeps no trainer state; train it again")
+    if (run / "final").exists():
+        raise ValueError(f"{run} is finished (it has final/); nothing to resume")
+    return run, resolved, name, env_cfg, cfg
+
+
+def _restore(run: Path, prog):
+    """(start step, metric rows to keep, ``resume`` tuple for ``Program.run`` or None)."""
+    ckpt, saved = load_trainer_state(run, report=lambda m: print(f"tripod.train: {m}"))
+    if ckpt is None:
+        print(f"tripod.train: {run} has no intact checkpoint; starting it over")
+        return 0, [], None
+    ts = serialization.from_state_dict(prog.state_shape(1), saved["state"])
+    ts = jax.tree_util.tree_map(jax.numpy.asarray, ts)
+    curves = {k: list(np.asarray(v)) for k, v in saved["curves"].items()}
+    rows = []
+    if (run / "metrics.jsonl").exists():
+        rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()
+                if line.strip()][:int(saved["rows"])]
+    return int(ckpt.name), rows, (int(saved["eval_index"]), ts, curves)

@@ -46,6 +46,7 @@ import dataclasses
 import itertools
 import json
 import math
+import os
 import subprocess
 import sys
 import time
@@ -263,7 +264,8 @@ def groups(spec: Spec, configs: list[Config]) -> list[list[Config]]:
 # --------------------------------------------------------------------------- running
 
 
-def _row(spec: Spec, c: Config, gi: int, curves: dict, k: int, proc: int) -> dict:
+def _row(spec: Spec, c: Config, gi: int, curves: dict, k: int, proc: int,
+         diverged: bool = False) -> dict:
     row = {"id": c.id, "group": gi, "process": proc, "seed": c.seed}
     row.update({f"hp/{n}": v for n, v in c.values.items()})
     final_steps = int(curves["env_steps"][-1, k])
@@ -277,7 +279,7 @@ def _row(spec: Spec, c: Config, gi: int, curves: dict, k: int, proc: int) -> dic
         row[f"final/{m}"] = float(col[-1])
         lower = spec.mode == "min" if m == spec.metric else ("distance" in m or "fell" in m)
         row[f"best/{m}"] = float(np.nanmin(col) if lower else np.nanmax(col))
-    row["status"] = "ok" if finite else "diverged"
+    row["status"] = "ok" if finite and not diverged else "diverged"
     return row
 
 
@@ -290,9 +292,32 @@ def _curve_rows(c: Config, curves: dict, k: int) -> list[dict]:
     return rows
 
 
+def _chunk_file(chunk_dir: Path, process: int, gi: int, start: int) -> Path:
+    return chunk_dir / f"chunk-p{process}-g{gi:03d}-s{start:05d}.msgpack"
+
+
+def _load_chunk(path: Path):
+    """A finished chunk's results, or None when absent or unreadable (then it is retrained)."""
+    if not path.is_file():
+        return None
+    try:
+        return serialization.msgpack_restore(path.read_bytes())
+    except Exception:  # a damaged file: train the chunk again
+        return None
+
+
+def _save_chunk(path: Path, result: dict) -> None:
+    tmp = path.with_name("." + path.name)
+    tmp.write_bytes(serialization.msgpack_serialize(result))
+    os.replace(tmp, path)  # whole or absent
+
+
 def run_configs(spec: Spec, configs: list[Config], progress: bool = True,
-                process: int = 0, keep_params: bool = True):
+                process: int = 0, keep_params: bool = True, chunk_dir: Path | None = None):
     """Train ``configs`` group by group (chunks of ``max_batch``, the last padded).
+
+    With ``chunk_dir`` every finished chunk's results are saved there, and chunks already
+    there are loaded instead of trained (a resumed sweep trains only what was not finished).
 
     Returns ``(rows, curve_rows, timing, params)`` with params id → (normalizer, policy,
     value) numpy trees (for the best policy) when ``keep_params``.
@@ -310,6 +335,15 @@ def run_configs(spec: Spec, configs: list[Config], progress: bool = True,
         size = min(mb, len(g))
         for start in range(0, len(g), size):
             chunk = g[start:start + size]
+            path = None if chunk_dir is None else _chunk_file(chunk_dir, process, gi, start)
+            done = None if path is None else _load_chunk(path)
+            if done is not None:
+                rows += done["rows"]
+                curve_rows += done["curve_rows"]
+                timing.append(dict(done["timing"], resumed=True))
+                params.update({int(k): v for k, v in done["params"].items()})
+                bar.update(g[0].ppo_cfg.num_evals)
+                continue
             padded = chunk + [chunk[-1]] * (size - len(chunk))
             hps = [batched.hypers_of(spec.env, c.env_cfg, c.ppo_cfg) for c in padded]
             hp = {k: np.asarray([h[k] for h in hps], np.float32) for k in hps[0]}
@@ -318,15 +352,24 @@ def run_configs(spec: Spec, configs: list[Config], progress: bool = True,
             curves, ts = prog.run([c.seed for c in padded], hp,
                                   on_eval=lambda *_: bar.update(1))
             wall = time.perf_counter() - t1
+            diverged = np.asarray(ts.diverged)
+            mine = {"rows": [], "curve_rows": [], "params": {}}
             for k, c in enumerate(chunk):
-                rows.append(_row(spec, c, gi, curves, k, process))
-                curve_rows += _curve_rows(c, curves, k)
+                mine["rows"].append(_row(spec, c, gi, curves, k, process, bool(diverged[k])))
+                mine["curve_rows"] += _curve_rows(c, curves, k)
                 if keep_params:
-                    params[c.id] = jax.tree_util.tree_map(np.asarray, prog.policy_params(ts, k))
-            timing.append({"group": gi, "configs": len(chunk), "batch": size,
-                           "wall_s": round(wall, 2), "env_build_s": round(t_build, 2),
-                           "env_steps_per_config": int(curves["env_steps"][-1, 0]),
-                           "traces": dict(prog.traces)})
+                    mine["params"][str(c.id)] = jax.tree_util.tree_map(
+                        np.asarray, serialization.to_state_dict(prog.policy_params(ts, k)))
+            mine["timing"] = {"group": gi, "configs": len(chunk), "batch": size,
+                              "wall_s": round(wall, 2), "env_build_s": round(t_build, 2),
+                              "env_steps_per_config": int(curves["env_steps"][-1, 0]),
+                              "traces": dict(prog.traces)}
+            if path is not None:
+                _save_chunk(path, mine)
+            rows += mine["rows"]
+            curve_rows += mine["curve_rows"]
+            timing.append(mine["timing"])
+            params.update({int(k): v for k, v in mine["params"].items()})
     bar.close()
     return rows, curve_rows, timing, params
 
@@ -357,17 +400,31 @@ def _spec_json(spec: Spec, configs: list[Config]) -> dict:
 
 
 def run(spec_or_path, out="runs", run_dir=None, progress: bool = True, process: int = 0,
-        count: int = 1, merge_timeout_s: float = 7200.0) -> Path:
+        count: int = 1, merge_timeout_s: float = 7200.0, resume=None) -> Path:
     """Run a sweep (or this process's share of it) and, on process 0, write the results.
 
     Returns the run folder. With ``count > 1`` every process must get the same ``run_dir``.
+    ``resume``: a sweep run folder to finish (its own ``sweep.json``; ``spec_or_path`` None):
+    finished chunks are loaded, the others trained, and the merged results are those of the
+    sweep never stopped.
     """
-    spec = load_spec(spec_or_path) if not isinstance(spec_or_path, Spec) else spec_or_path
+    if resume is not None:
+        run_dir = Path(resume)
+        if not (run_dir / "sweep.json").is_file():
+            raise SweepError(f"cannot resume {run_dir}: no sweep.json (not a sweep run folder)")
+        spec = parse_spec(json.loads((run_dir / "sweep.json").read_text())["spec"],
+                          source=str(run_dir / "sweep.json"))
+    else:
+        spec = load_spec(spec_or_path) if not isinstance(spec_or_path, Spec) else spec_or_path
     configs = expand(spec)
     run_dir = Path(run_dir) if run_dir else Path(out) / (
         f"sweep-{spec.name}-{time.strftime('%Y%m%d-%H%M%S')}")
     run_dir.mkdir(parents=True, exist_ok=True)
-    if process == 0:
+    (run_dir / "chunks").mkdir(exist_ok=True)
+    if resume is None and any((run_dir / "chunks").glob(f"chunk-p{process}-*")):
+        raise SweepError(f"{run_dir} holds results of an earlier sweep: resume it with "
+                         f"--resume {run_dir}, or choose another run folder")
+    if process == 0 and resume is None:
         (run_dir / "sweep.json").write_text(json.dumps(_spec_json(spec, configs), indent=1,
                                                        default=str))
         print(f"tripod.sweep: {len(configs)} configurations of {spec.env} in "
@@ -375,7 +432,8 @@ def run(spec_or_path, out="runs", run_dir=None, progress: bool = True, process: 
               flush=True)
     mine = assign(configs, process, count)
     t0 = time.perf_counter()
-    rows, curve_rows, timing, params = run_configs(spec, mine, progress, process)
+    rows, curve_rows, timing, params = run_configs(spec, mine, progress, process,
+                                                   chunk_dir=run_dir / "chunks")
     part = {"process": process, "rows": rows, "curves": curve_rows, "timing": timing,
             "wall_s": round(time.perf_counter() - t0, 2)}
     (run_dir / "parts").mkdir(exist_ok=True)
