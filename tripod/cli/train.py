@@ -1,9 +1,9 @@
-"""``python -m tripod.train`` (``tripod-train``): train a policy with Brax PPO
-(see :mod:`tripod.train.ppo`).
+"""``python -m tripod.train`` (``tripod-train``): train a policy with PPO (Brax's algorithm
+from Brax's parts; see :mod:`tripod.train.ppo`), or continue a stopped run exactly.
 
 Examples::
 
-    python -m tripod.train                   # preset residual: PPO on the scripted gait, ≈ 10 min
+    python -m tripod.train                   # preset residual: PPO on the scripted gait, ≈ 16 min
     python -m tripod.train --preset cpu      # the study's raw cable actions, 800k steps, ≈ 50 min
     python -m tripod.train --preset smoke    # TripodLeg in seconds
     python -m tripod.train --preset gpu      # long GPU run (raw cable actions)

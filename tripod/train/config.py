@@ -61,7 +61,7 @@ PRESETS = {
                                    num_eval_envs=128), "long GPU run: 50M env steps"),
     "residual": ("TripodWalk", {"action_mode": "residual"}, dict(num_timesteps=400_000),
                  "default: residual policy on the scripted steering gait, 400k env steps "
-                 "(≈ 10 min on a 2-core CPU)"),
+                 "(≈ 13 min on a 2-core CPU, then ≈ 3 min of evaluation)"),
     "smoke": ("TripodLeg", {}, dict(num_timesteps=20_000, num_envs=32, episode_length=50,
                                     unroll_length=10, batch_size=32, num_minibatches=4,
                                     num_evals=2, num_eval_envs=16, learning_rate=1e-3),

@@ -173,14 +173,8 @@ def train_brax(preset: str = "residual", env: str | None = None,
     restore = None
     if resume is not None:
         restore = latest_checkpoint(resume)
-    run = Path(out) / (run_name or f"train-{name}-{time.strftime('%Y%m%d-%H%M%S')}")
-    if run.exists() and any(run.iterdir()):
-        raise FileExistsError(f"run folder {run} exists and is not empty")
-    run.mkdir(parents=True, exist_ok=True)
-    device = jax.devices()[0]
-    resolved = dict(env=name, env_config=as_dict(env_cfg), ppo=as_dict(cfg), preset=preset,
-                    device=f"{device.platform}:{device.device_kind}",
-                    resumed_from=None if restore is None else str(restore))
+    run, resolved = _new_run(out, run_name, name, env_cfg, cfg, preset, trainer="brax",
+                             resumed_from=None if restore is None else str(restore))
     (run / "config.json").write_text(json.dumps(resolved, indent=1))
     print(f"tripod.train: preset {preset!r}, env {name}, device {resolved['device']}, "
           f"{cfg.num_timesteps:,} env steps → {run}", flush=True)
@@ -235,13 +229,7 @@ def train(preset: str = "residual", env: str | None = None, env_overrides: dict 
         run, resolved, name, env_cfg, cfg = _resumed(resume)
     else:
         name, env_cfg, cfg = resolve(preset, env, env_overrides, ppo_overrides)
-        run = Path(out) / (run_name or f"train-{name}-{time.strftime('%Y%m%d-%H%M%S')}")
-        if run.exists() and any(run.iterdir()):
-            raise FileExistsError(f"run folder {run} exists and is not empty")
-        run.mkdir(parents=True, exist_ok=True)
-        device = jax.devices()[0]
-        resolved = dict(env=name, env_config=as_dict(env_cfg), ppo=as_dict(cfg), preset=preset,
-                        device=f"{device.platform}:{device.device_kind}", trainer="batched")
+        run, resolved = _new_run(out, run_name, name, env_cfg, cfg, preset, trainer="batched")
     prog = batched.program(name, env_cfg, cfg)
     resolved.update(observation_size=prog.env.observation_size,
                     action_size=prog.env.action_size)
@@ -279,6 +267,17 @@ def train(preset: str = "residual", env: str | None = None, env_overrides: dict 
     if evaluate and name in ("TripodWalk", "TripodLeg"):
         evaluate_run(run, progress=progress)
     return run
+
+
+def _new_run(out, run_name, name, env_cfg, cfg, preset, **extra):
+    """A fresh, empty run folder and its resolved config (env, PPO settings, preset, device)."""
+    run = Path(out) / (run_name or f"train-{name}-{time.strftime('%Y%m%d-%H%M%S')}")
+    if run.exists() and any(run.iterdir()):
+        raise FileExistsError(f"run folder {run} exists and is not empty")
+    run.mkdir(parents=True, exist_ok=True)
+    device = jax.devices()[0]
+    return run, dict(env=name, env_config=as_dict(env_cfg), ppo=as_dict(cfg), preset=preset,
+                     device=f"{device.platform}:{device.device_kind}", **extra)
 
 
 def _resumed(resume):
