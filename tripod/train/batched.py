@@ -123,8 +123,8 @@ class Program:
                                       preprocess_observations_fn=self.normalize)
         self.make_policy = ppo_networks.make_inference_fn(self.net)
         self.traces = {"init": 0, "epoch": 0, "evaluate": 0}  # Python traces = compiles
-        #: host function told the env steps of each training step as it finishes (a progress
-        #: bar between evaluations; one ``jax.debug.callback`` per step, for all K at once)
+        #: host function told the env steps of each unroll as it finishes (a progress bar
+        #: between evaluations; one ``jax.debug.callback`` per unroll, for all K at once)
         self.on_step = None
         self._init = jax.jit(jax.vmap(self._init_one))
         self._epoch = jax.jit(jax.vmap(self._epoch_one))
@@ -156,11 +156,10 @@ class Program:
 
     def _tick(self) -> None:
         if self.on_step is not None:
-            self.on_step(self.steps_per_training_step)
+            self.on_step(self.cfg.num_envs * self.cfg.unroll_length)
 
     def _training_step(self, ts: TrainState, hp):
         c = self.cfg
-        jax.debug.callback(self._tick)
         env = _wrap(self.env, c.episode_length, self.env_hyper(hp))
         opt = _optimizer(hp)
         loss_and_grad = jax.value_and_grad(self._loss_fn(hp), has_aux=True)
@@ -172,6 +171,7 @@ class Program:
             k, k_next = jax.random.split(k)
             state, data = acting.generate_unroll(env, state, policy, k, c.unroll_length,
                                                  extra_fields=("truncation",))
+            jax.debug.callback(self._tick)
             return (state, k_next), data
 
         (state, _), data = jax.lax.scan(unroll, (ts.env_state, key_unroll), (),
