@@ -34,9 +34,8 @@ from tripod.robot.gait import DIRECTIONS_12, GaitController
 from tripod.robot.video import write_walk_gif
 from tripod.train.checkpoints import latest_checkpoint, load_policy
 
-#: The shipped policy folders (package data; see :mod:`tripod.paths`).
+#: The shipped default policy (package data; see :mod:`tripod.paths`).
 SHIPPED = data_dir("policies") / "tripod_walk"
-SHIPPED_RAW = data_dir("policies") / "tripod_walk_raw"
 
 
 def _rollout_batch(env, policy, states, max_steps: int, chunk: int = 50, progress=True,
