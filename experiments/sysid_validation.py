@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tripod.cli.sysid import run_fit
 from tripod import sysid
+from tripod.cli.sysid import run_fit
 
 HERE = Path(__file__).resolve().parent
 TRUTHS = [dict(E=8000.0, nu=0.15), dict(E=15997.6, nu=0.0822), dict(E=30000.0, nu=0.3)]

@@ -73,6 +73,13 @@ CASES = [
     (sysid, ["generate", "--out", "{tmp}/x.npz", "--nu", "0.7"], "nu"),
     (sysid, ["fit", "{tmp}/x.npz", "--init", "E"], "=VALUE"),
     (sysid, ["fit", "{tmp}/x.npz", "--fit", "bogus"], "bogus"),
+    (sysid, ["design", "--fit", "bogus"], "bogus"),
+    (sysid, ["design", "--budget", "0.02"], "budget"),
+    (sysid, ["design", "--guess", "nu=0.8"], "nu"),
+    (sysid, ["generate", "--design", "{tmp}/missing.json", "--out", "{tmp}/x.npz"], "not found"),
+    (sysid, ["generate", "--design", "{tmp}/empty.json", "--out", "{tmp}/x.npz"], "empty.json"),
+    (sysid, ["generate", "--kind", "static", "--out", "{tmp}/labdir"], "lab files"),
+    (sysid, ["fit", "{tmp}/nolab"], "not found"),
     (mesh, ["--size", "-1", "--kind", "leg"], "--size"),
     (mesh, ["--kind", "sphere"], "invalid choice"),
 ]

@@ -89,4 +89,4 @@ def test_parameter_names_have_one_source():
     fields = [f.name for f in dataclasses.fields(fem.Params) if f.name != "gravity"]
     assert list(PARAM_NAMES) == fields
     assert set(fields) <= set(inspect.signature(fem.Params.create).parameters)
-    assert set(sysid.PARAM_SPACE) == set(PARAM_NAMES) | {"offsets"}
+    assert set(sysid.PARAM_SPACE) == set(PARAM_NAMES) | set(sysid.NUISANCE)

@@ -23,7 +23,15 @@ Gauss–Newton covariance ``s² (JᵀJ)⁻¹`` with
 What is identifiable (measured with :func:`sensitivities`, leg scene): with displacement
 commands (SOFA's cable mode) the leg's shape is nearly independent of E — the cable length fixes
 the curvature — so E shows in the tensions (∝ E) and in the dynamics; ν shows in the shape
-(≈ 1.4 mm of tip motion per unit ν). The data generator therefore records tensions by default.
+(≈ 1.4 mm of tip motion per unit ν). From markers alone the excitation decides what can be
+known: :func:`design` picks it by the Fisher information and predicts each 1σ before any data
+is taken (:mod:`tripod.sysid.experiment_design`).
+
+Several experiments fit together (:func:`fit` with a list of models) share the physical
+parameters; each has its own nuisance parameters (:data:`NUISANCE`: cable offsets, a camera
+frame, a clock offset). Lab data as motion capture exports it (long-format tracks on their own
+clock, missing samples, a command log at any rate) is read by :func:`load_lab`
+(:mod:`tripod.sysid.lab`).
 """
 
 from tripod.fem.types import PARAM_NAMES, load_params, params_config
@@ -39,8 +47,11 @@ from tripod.sysid.data import (
     save_experiment,
     validate_experiment,
 )
+from tripod.sysid.experiment_design import Design, design, fisher, load_design, tilt_gravity
 from tripod.sysid.fitting import OPTIMIZERS, FitConfig, FitResult, fit
+from tripod.sysid.lab import generate_lab, load_lab, read_data
 from tripod.sysid.model import (
+    NUISANCE,
     PARAM_SPACE,
     Model,
     build_model,
@@ -54,9 +65,11 @@ from tripod.sysid.model import (
 )
 
 __all__ = [
-    "CABLE_MODES", "DATA_VERSION", "KINDS", "OPTIMIZERS", "PARAM_NAMES", "PARAM_SPACE", "SCENES",
-    "DataError", "Experiment", "FitConfig", "FitResult", "Model",
-    "build_model", "default_markers", "fit", "generate", "load_experiment", "load_params",
-    "nominal_values", "params_config", "physical_params", "residuals", "save_experiment",
-    "sensitivities", "simulate", "synthetic_commands", "validate_experiment",
+    "CABLE_MODES", "DATA_VERSION", "KINDS", "NUISANCE", "OPTIMIZERS", "PARAM_NAMES",
+    "PARAM_SPACE", "SCENES", "DataError", "Design", "Experiment", "FitConfig", "FitResult",
+    "Model", "build_model", "default_markers", "design", "fisher", "fit", "generate",
+    "generate_lab", "load_design", "load_experiment", "load_lab", "load_params",
+    "nominal_values", "params_config", "physical_params", "read_data", "residuals",
+    "save_experiment", "sensitivities", "simulate", "synthetic_commands", "tilt_gravity",
+    "validate_experiment",
 ]

@@ -53,6 +53,13 @@ class Experiment:
         None, feet nodes that lift and land again re-stick, and a tripod on a 25° tilt at
         μ = 0.1 slid 8 mm in 1 s instead of 1,600; with 20 mm/s it slid at
         g (sin θ − μ cos θ) to 0.1 %. The default projected model needs no such setting.)
+      marker_times: (S,) times (s, on the command clock, 0 = the start) at which the marker
+        samples were taken, for data whose frame rate differs from the simulator's step
+        (motion capture); the simulated markers are interpolated linearly to these times
+        (shifted by a fitted ``time_shift``). None: one sample per row, after each step
+        (dynamic) or at each equilibrium (static). Dynamic experiments only.
+      marker_valid: (S, M) bool, False where a sample is missing (an occluded marker); the
+        markers there are placeholders (finite, ignored). None: every sample is valid.
       initial_velocity: (3,) velocity (mm/s) given to every node at the start (a push), with
         the contact state cleared so the feet start sliding; None: start from rest. A slide
         that starts from rest breaks loose at a step that jumps with μ (the loss is then
@@ -78,6 +85,8 @@ class Experiment:
     truth: dict | None = None
     touchdown_slip_speed: float | None = 20.0
     initial_velocity: tuple | None = None
+    marker_times: np.ndarray | None = None
+    marker_valid: np.ndarray | None = None
 
     def __post_init__(self):
         validate_experiment(self)
@@ -85,6 +94,18 @@ class Experiment:
     @property
     def n_rows(self) -> int:
         return int(self.commands.shape[0])
+
+    @property
+    def n_samples(self) -> int:
+        """Marker samples: rows, or the motion-capture frames of ``marker_times``."""
+        return int(self.markers.shape[0])
+
+    @property
+    def n_valid(self) -> int:
+        """Valid marker samples (marker × frame)."""
+        if self.marker_valid is None:
+            return int(self.markers.shape[0] * self.markers.shape[1])
+        return int(np.sum(self.marker_valid))
 
     def meta(self) -> dict:
         keys = ("scene", "mesh", "kind", "dt", "ramp_steps", "hold_steps", "cable_mode",
@@ -116,9 +137,18 @@ def validate_experiment(e: Experiment) -> None:
         raise DataError("the data has no rows")
     if r.ndim != 2 or r.shape[1] != 3 or r.shape[0] == 0:
         raise DataError(f"marker_rest must be (M, 3) with M ≥ 1, got {r.shape}")
-    if m.shape != (c.shape[0], r.shape[0], 3):
+    if e.marker_times is None and m.shape != (c.shape[0], r.shape[0], 3):
         raise DataError(f"markers must be (T, M, 3) = ({c.shape[0]}, {r.shape[0]}, 3) to match "
                         f"{c.shape[0]} command rows and {r.shape[0]} markers, got {m.shape}")
+    if e.marker_times is not None:
+        _validate_times(e, c, m, r)
+    if e.marker_valid is not None:
+        v = np.asarray(e.marker_valid)
+        if v.shape != m.shape[:2] or v.dtype != bool:
+            raise DataError(f"marker_valid must be a bool array of shape {m.shape[:2]}, got "
+                            f"{v.dtype} {v.shape}")
+        if not v.any():
+            raise DataError("every marker sample is marked missing")
     if e.tensions is not None and np.asarray(e.tensions).shape != c.shape:
         raise DataError(f"tensions must have the commands' shape {c.shape}, got "
                         f"{np.asarray(e.tensions).shape}")
@@ -140,6 +170,23 @@ def validate_experiment(e: Experiment) -> None:
         raise DataError(f"initial_velocity must have 3 components, got {e.initial_velocity}")
 
 
+def _validate_times(e: Experiment, c, m, r) -> None:
+    t = np.asarray(e.marker_times, float)
+    if e.kind != "dynamic":
+        raise DataError("marker_times (a separate marker clock) need a dynamic experiment")
+    if t.ndim != 1 or t.shape[0] == 0:
+        raise DataError(f"marker_times must be (S,) with S ≥ 1, got {t.shape}")
+    if m.shape != (t.shape[0], r.shape[0], 3):
+        raise DataError(f"markers must be (S, M, 3) = ({t.shape[0]}, {r.shape[0]}, 3) to match "
+                        f"{t.shape[0]} marker times and {r.shape[0]} markers, got {m.shape}")
+    if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+        raise DataError("marker_times must be finite and strictly increasing")
+    end = c.shape[0] * e.dt
+    if t[0] < 0 or t[-1] > end + 1e-9:
+        raise DataError(f"marker_times span {t[0]:.4g}..{t[-1]:.4g} s, outside the commands' "
+                        f"0..{end:.4g} s ({c.shape[0]} steps of {e.dt} s)")
+
+
 def save_experiment(e: Experiment, path: str | Path) -> Path:
     """Write an experiment as ``.npz`` (arrays + ``meta`` JSON) or ``.csv`` (+ ``.json``).
 
@@ -152,10 +199,14 @@ def save_experiment(e: Experiment, path: str | Path) -> Path:
     if path.suffix == ".npz":
         arrays = dict(commands=e.commands, markers=e.markers, marker_rest=e.marker_rest,
                       meta=np.array(json.dumps(e.meta())))
-        if e.tensions is not None:
-            arrays["tensions"] = e.tensions
+        for k in ("tensions", "marker_times", "marker_valid"):
+            if getattr(e, k) is not None:
+                arrays[k] = getattr(e, k)
         np.savez(path, **arrays)
     elif path.suffix == ".csv":
+        if e.marker_times is not None or e.marker_valid is not None:
+            raise DataError("data on its own marker clock or with missing samples is saved as "
+                            ".npz (the wide CSV holds one marker row per command row)")
         cols, data = _csv_columns(e)
         with open(path, "w", newline="") as f:
             w = csv.writer(f)
@@ -196,6 +247,7 @@ def load_experiment(path: str | Path) -> Experiment:
                         raise DataError(f"{path.name}: missing array {k!r}")
                 commands, markers = z["commands"], z["markers"]
                 tensions = z["tensions"] if "tensions" in z else None
+                extra = {k: z[k] for k in ("marker_times", "marker_valid") if k in z}
                 if "marker_rest" in z:
                     meta["marker_rest"] = z["marker_rest"].tolist()
         elif path.suffix == ".csv":
@@ -204,6 +256,7 @@ def load_experiment(path: str | Path) -> Experiment:
                 raise DataError(f"{path.name}: missing its metadata file {side.name}")
             meta = json.loads(side.read_text())
             commands, markers, tensions = _read_csv(path, meta)
+            extra = {}
         else:
             raise DataError(f"data files are .npz or .csv, got {path.name!r}")
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as err:
@@ -222,7 +275,8 @@ def load_experiment(path: str | Path) -> Experiment:
                       kind=meta["kind"], cable_names=tuple(meta["cable_names"]),
                       commands=np.asarray(commands, float), markers=np.asarray(markers, float),
                       marker_rest=np.asarray(meta["marker_rest"], float),
-                      tensions=None if tensions is None else np.asarray(tensions, float), **kw)
+                      tensions=None if tensions is None else np.asarray(tensions, float),
+                      **extra, **kw)
 
 
 def _read_csv(path: Path, meta: dict):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax
@@ -15,7 +16,17 @@ import optax
 from tqdm.auto import tqdm
 
 from tripod.fem import pipeline
-from tripod.sysid.model import PARAM_SPACE, Model, nominal_values, residuals, to_host
+from tripod.sysid.model import (
+    NUISANCE,
+    PARAM_SPACE,
+    Model,
+    initial_frame,
+    n_residuals,
+    nominal_values,
+    param_size,
+    residuals,
+    to_host,
+)
 
 OPTIMIZERS = ("lm", "lbfgs", "adam")
 
@@ -36,10 +47,20 @@ class FitConfig:
         Adam's (in transform space).
       max_iters, check_every: iteration budget and how often convergence is checked (jitted
         chunks of ``check_every`` iterations).
-      rtol: stop when the best start's loss changed by less than ``rtol`` (relative) over a
-        chunk (waiting for every start stalled on slow starts: 44 iterations instead of 8).
+      rtol, chi2_tol: stop when the best start's χ² (Σ r², the residuals in noise units)
+        fell by less than ``max(chi2_tol, rtol · χ²)`` over a chunk. An absolute tolerance
+        because what matters is the likelihood: with 12,600 marker residuals a relative 1e-4
+        of the loss is 1.3 units of χ², i.e. parameters still about 1σ from the minimum (a
+        fit stopped there was 18 % off in E at χ²/n = 1.06); 0.1 leaves them ≈ 0.3σ away at
+        most. (Waiting for every start stalled on slow starts: 44 iterations instead of 8.)
       marker_weight, tension_weight: weights of the two residual groups.
-      cg_iters: CG iterations of the fitting simulator.
+      cg_iters: CG iterations of the fitting simulator (of the models ``run_fit`` builds; see
+        :func:`~tripod.sysid.model.build_model`).
+      damping: Levenberg–Marquardt's starting λ (relative to diag JᵀJ; ×1/3 after an
+        accepted step, ×4 after a rejected one). 1 damps the first steps: an undamped
+        Gauss–Newton first step (λ = 1e-3) from 3× off in E threw ν to its bound in a
+        two-experiment lab fit (13 parameters) and stalled there; with 1 it converged in 12
+        iterations.
       seed: seed of the random starts.
     """
 
@@ -54,10 +75,12 @@ class FitConfig:
     learning_rate: float = 0.05
     max_iters: int = 200
     check_every: int = 4
-    rtol: float = 1e-4
+    rtol: float = 1e-6
+    chi2_tol: float = 0.1
     marker_weight: float = 1.0
     tension_weight: float = 1.0
-    cg_iters: int = 8
+    cg_iters: int = 16
+    damping: float = 1.0
     seed: int = 0
 
     def __post_init__(self):
@@ -80,6 +103,8 @@ class FitConfig:
         for k in ("starts", "max_iters", "check_every", "cg_iters"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"FitConfig.{k} must be >= 1, got {getattr(self, k)}")
+        if not self.damping > 0:
+            raise ValueError(f"FitConfig.damping must be positive, got {self.damping}")
         if not self.spread >= 1:
             raise ValueError(f"FitConfig.spread must be >= 1, got {self.spread}")
 
@@ -90,39 +115,61 @@ class FitConfig:
 
 
 class _Transform:
-    """Bounded transform between physical values and an unconstrained flat vector z."""
+    """Bounded transform between the physical values of every experiment of a fit and one
+    unconstrained flat vector z.
 
-    def __init__(self, cfg: FitConfig, n_cables: int):
+    Layout of z: the shared (physical) parameters of ``cfg.fit`` first, then for each
+    experiment its own copy of the fitted nuisance parameters (:data:`NUISANCE`).
+    """
+
+    def __init__(self, cfg: FitConfig, models):
+        shared = [k for k in cfg.fit if k not in NUISANCE]
+        own = [k for k in cfg.fit if k in NUISANCE]
+        n_cables = [len(m.cable_idx) for m in models]
+        self.slots = [(k, None, 1, cfg.bound(k)) for k in shared]
+        for j, nc in enumerate(n_cables):
+            self.slots += [(k, j, param_size(k, nc), cfg.bound(k)) for k in own]
+        self.n_exp = len(models)
         self.names = list(cfg.fit)
-        self.sizes = [n_cables if k == "offsets" else 1 for k in self.names]
-        self.spec = [cfg.bound(k) for k in self.names]
 
-    def _split(self, z):
-        out, i = [], 0
-        for s in self.sizes:
-            out.append(z[..., i:i + s])
-            i += s
-        return out
+    @property
+    def size(self) -> int:
+        return sum(s for _, _, s, _ in self.slots)
 
-    def to_values(self, z) -> dict:
-        vals = {}
-        for k, (kind, lo, hi), zz in zip(self.names, self.spec, self._split(z), strict=True):
-            f = jax.nn.sigmoid(zz)
+    def to_values(self, z) -> list[dict]:
+        """One dict of fitted values per experiment (shared ones repeated)."""
+        out = [{} for _ in range(self.n_exp)]
+        i = 0
+        for k, j, size, (kind, lo, hi) in self.slots:
+            f = jax.nn.sigmoid(z[..., i:i + size])
+            i += size
             v = jnp.exp(math.log(lo) + (math.log(hi) - math.log(lo)) * f) if kind == "log" \
                 else lo + (hi - lo) * f
-            vals[k] = v if k == "offsets" else v[..., 0]
-        return vals
+            v = v if param_size(k, 2) > 1 else v[..., 0]
+            for jj in (range(self.n_exp) if j is None else (j,)):
+                out[jj][k] = v
+        return out
 
-    def to_z(self, values: dict) -> np.ndarray:
+    def to_z(self, values: list[dict]) -> np.ndarray:
         zs = []
-        for k, s, (kind, lo, hi) in zip(self.names, self.sizes, self.spec, strict=False):
-            v = np.broadcast_to(np.asarray(values[k], float), (s,))
+        for k, j, size, (kind, lo, hi) in self.slots:
+            v = np.broadcast_to(np.asarray(values[j or 0][k], float), (size,))
             if np.any(v <= lo) or np.any(v >= hi):
                 raise ValueError(f"initial {k} = {v.tolist()} violates its bounds ({lo}, {hi})")
             f = (np.log(v) - math.log(lo)) / (math.log(hi) - math.log(lo)) if kind == "log" \
                 else (v - lo) / (hi - lo)
             zs.append(np.log(f) - np.log1p(-f))
         return np.concatenate(zs)
+
+    def combine(self, per_exp: list[dict]) -> dict:
+        """Report form: shared values once; a nuisance value per experiment as a list (or as
+        the value itself when the fit has one experiment)."""
+        out = dict(per_exp[0])
+        if self.n_exp > 1:
+            for k in self.names:
+                if k in NUISANCE:
+                    out[k] = [v[k] for v in per_exp]
+        return out
 
 
 @dataclasses.dataclass
@@ -153,50 +200,81 @@ class FitResult:
                     start_losses=np.asarray(self.start_losses).tolist())
 
 
-def fit(model: Model, cfg: FitConfig, progress: bool = True) -> FitResult:
-    """Fit ``cfg.fit`` to the model's experiment (see the module docstring)."""
+def fit(model: Model | Sequence[Model], cfg: FitConfig, progress: bool = True) -> FitResult:
+    """Fit ``cfg.fit`` to one experiment or to several at once (see the module docstring).
+
+    With several models, the physical parameters are shared and each experiment has its own
+    nuisance parameters (:data:`NUISANCE`); the residuals of all experiments (each in its own
+    noise units) are fitted together.
+    """
     t_start = time.perf_counter()
-    tr = _Transform(cfg, len(model.cable_idx))
-    base = nominal_values(model)
-    base.update({k: v for k, v in cfg.fixed.items()})
-    init = dict(base)
-    init.update(cfg.init)
-    z0 = tr.to_z(init)
+    models = [model] if isinstance(model, Model) else list(model)
+    if not models:
+        raise ValueError("fit needs at least one experiment")
+    if "time_shift" in cfg.fit:
+        lacking = [j for j, m in enumerate(models) if m.experiment.marker_times is None]
+        if lacking:
+            raise ValueError(f"time_shift needs marker_times (a marker clock); experiments "
+                             f"{lacking} have one marker row per command row")
+    tr = _Transform(cfg, models)
+    bases = []
+    for m in models:
+        b = nominal_values(m)
+        for k in cfg.fit:  # a fitted nuisance starts at "none"
+            b.setdefault(k, np.zeros(param_size(k, len(m.cable_idx))) if param_size(k, 2) > 1
+                         else 0.0)
+        b.update(cfg.fixed)
+        if {"frame_rotation", "frame_translation"} & (set(cfg.fit) - set(cfg.init)):
+            # a fitted camera frame starts at the rigid alignment of the first samples
+            known = None if "frame_rotation" in cfg.fit else b.get("frame_rotation")
+            w, t = initial_frame(m, dict(b, **cfg.init), known)
+            if "frame_rotation" in cfg.fit:
+                b["frame_rotation"] = w
+            if "frame_translation" in cfg.fit:
+                b["frame_translation"] = t
+        bases.append(b)
+    init = [dict(b, **cfg.init) for b in bases]
     rng = np.random.default_rng(cfg.seed)
     starts = [init]
     for _ in range(cfg.starts - 1):
-        v = dict(init)
-        for k in cfg.fit:
+        draw = {}
+        for k in cfg.fit:  # one draw per parameter, shared by the experiments
             kind, lo, hi = cfg.bound(k)
-            x = np.asarray(init[k], float)
-            if kind == "log":
-                x = x * np.exp(rng.uniform(-1, 1, x.shape) * math.log(cfg.spread))
-            else:
-                x = x + rng.uniform(-1, 1, x.shape) * cfg.spread_lin
-            eps = 1e-6 * (hi - lo)
-            v[k] = np.clip(x, lo + eps, hi - eps)
-        starts.append(v)
-    z_init = jnp.asarray(np.stack([tr.to_z(v) for v in starts]), model.body.rest_x.dtype)
-    del z0
-    fixed = {k: v for k, v in base.items() if k not in cfg.fit}
-
-    def loss_fn(z):
-        vals = dict(fixed)
-        vals.update(tr.to_values(z))
-        r = residuals(model, vals, cfg.marker_weight, cfg.tension_weight)
-        return 0.5 * jnp.mean(r ** 2)
+            size = param_size(k, len(models[0].cable_idx))
+            u = rng.uniform(-1, 1, size)
+            draw[k] = (kind, lo, hi, u if size > 1 else u[0])
+        one = []
+        for v0 in init:
+            v = dict(v0)
+            for k, (kind, lo, hi, u) in draw.items():
+                x = np.asarray(v0[k], float)
+                u = np.broadcast_to(u, x.shape) if np.ndim(u) == 0 else u[:np.size(x)]
+                x = x * np.exp(u * math.log(cfg.spread)) if kind == "log" \
+                    else x + u * cfg.spread_lin
+                eps = 1e-6 * (hi - lo)
+                v[k] = np.clip(x, lo + eps, hi - eps)
+            one.append(v)
+        starts.append(one)
+    z_init = jnp.asarray(np.stack([tr.to_z(v) for v in starts]), models[0].body.rest_x.dtype)
+    fixed = [{k: v for k, v in b.items() if k not in cfg.fit} for b in bases]
 
     def res_fn(z):
-        vals = dict(fixed)
-        vals.update(tr.to_values(z))
-        return residuals(model, vals, cfg.marker_weight, cfg.tension_weight)
+        per = tr.to_values(z)
+        return jnp.concatenate([
+            residuals(m, {**f, **v}, cfg.marker_weight, cfg.tension_weight)
+            for m, f, v in zip(models, fixed, per, strict=True)])
+
+    def loss_fn(z):
+        return 0.5 * jnp.mean(res_fn(z) ** 2)
+
+    n_total = int(jax.eval_shape(res_fn, z_init[0]).shape[0])
 
     if cfg.optimizer == "lbfgs":
         opt = optax.lbfgs()
     elif cfg.optimizer == "adam":
         opt = optax.adam(cfg.learning_rate)
     else:
-        opt = _levenberg_marquardt(res_fn)
+        opt = _levenberg_marquardt(res_fn, cfg.damping)
     value_and_grad = optax.value_and_grad_from_state(loss_fn)
 
     def one_iter(carry, _):
@@ -236,7 +314,9 @@ def fit(model: Model, cfg: FitConfig, progress: bool = True) -> FitResult:
             raise pipeline.SimulationError("every start's loss is non-finite")
         best_now = np.nanmin(np.where(np.isfinite(vals[-1]), vals[-1], np.nan))
         best_before = np.nanmin(np.where(np.isfinite(vals[0]), vals[0], np.nan))
-        if i > 0 and abs(best_before - best_now) < cfg.rtol * abs(best_now):
+        n2 = 2.0 * n_total  # loss = ½ mean(r²) → χ² = 2 n loss
+        if i > 0 and n2 * abs(best_before - best_now) < max(cfg.chi2_tol,
+                                                           cfg.rtol * n2 * abs(best_now)):
             converged = True
             break
     bar.close()
@@ -244,9 +324,11 @@ def fit(model: Model, cfg: FitConfig, progress: bool = True) -> FitResult:
     final = np.asarray(jax.jit(jax.vmap(loss_fn))(z))
     final = np.where(np.isfinite(final), final, np.inf)
     best = int(np.argmin(final))
-    start_values = [to_host({**fixed, **tr.to_values(z[j])}) for j in range(len(final))]
+    per_start = [[to_host({**f, **v}) for f, v in zip(fixed, tr.to_values(z[j]), strict=True)]
+                 for j in range(len(final))]
+    start_values = [tr.combine(v) for v in per_start]
     values = start_values[best]
-    sigma, chi2, n = _gauss_newton_sigma(model, values, cfg)
+    sigma, chi2, n = _gauss_newton_sigma(models, per_start[best], tr, cfg)
     return FitResult(values=values, sigma=sigma, loss=float(final[best]), history=history,
                      start_values=start_values, start_losses=final,
                      iterations=len(history), converged=converged,
@@ -267,7 +349,7 @@ class _levenberg_marquardt:
     (loss not decreased) leaves z and raises λ ×4; an accepted one lowers it ×1/3.
     """
 
-    def __init__(self, res_fn, damping0: float = 1e-3):
+    def __init__(self, res_fn, damping0: float = 1.0):
         self.res_fn = res_fn
         self.damping0 = damping0
 
@@ -290,29 +372,39 @@ class _levenberg_marquardt:
         return step, _LMState(damping=lam), value
 
 
-def _gauss_newton_sigma(model: Model, values: dict, cfg: FitConfig):
-    """1σ of the fitted parameters from ``s² (JᵀJ)⁻¹`` (J in physical units, forward mode)."""
-    names = list(cfg.fit)
-    flat = {k: jnp.atleast_1d(jnp.asarray(values[k], model.body.rest_x.dtype)) for k in names}
-    sizes = [int(flat[k].shape[0]) for k in names]
-    p0 = jnp.concatenate([flat[k] for k in names])
+def _gauss_newton_sigma(models, per_exp: list[dict], tr: _Transform, cfg: FitConfig):
+    """1σ of the fitted parameters from ``s² (JᵀJ)⁻¹`` (J in physical units, forward mode;
+    the nuisance parameters are marginalised, i.e. their uncertainty widens the others')."""
+    dtype = models[0].body.rest_x.dtype
+    p0 = jnp.concatenate([jnp.atleast_1d(jnp.asarray(per_exp[j or 0][k], dtype))
+                          for k, j, _, _ in tr.slots])
 
     def res(p):
-        vals = dict(values)
+        vals = [dict(v) for v in per_exp]
         i = 0
-        for k, s in zip(names, sizes, strict=False):
-            vals[k] = p[i:i + s] if k == "offsets" else p[i]
-            i += s
-        return residuals(model, vals, cfg.marker_weight, cfg.tension_weight)
+        for k, j, size, _ in tr.slots:
+            x = p[i:i + size] if param_size(k, 2) > 1 else p[i]
+            i += size
+            for jj in (range(tr.n_exp) if j is None else (j,)):
+                vals[jj][k] = x
+        return jnp.concatenate([residuals(m, v, cfg.marker_weight, cfg.tension_weight)
+                                for m, v in zip(models, vals, strict=True)])
 
     r = np.asarray(jax.jit(res)(p0), float)
     J = np.asarray(jax.jit(jax.jacfwd(res))(p0), float)
-    n, k = J.shape
+    n = sum(n_residuals(m, cfg.tension_weight) for m in models)
+    k = J.shape[1]
     chi2 = float(r @ r / max(n - k, 1))
-    cov = chi2 * np.linalg.pinv(J.T @ J)
+    scale = np.linalg.norm(J, axis=0)  # columns in mm, rad, kPa, …: equilibrate before pinv
+    scale = np.where(scale > 0, scale, 1.0)
+    Js = J / scale
+    cov = chi2 * np.linalg.pinv(Js.T @ Js) / np.outer(scale, scale)
     sd = np.sqrt(np.clip(np.diag(cov), 0, None))
-    out, i = {}, 0
-    for name, s in zip(names, sizes, strict=False):
-        out[name] = sd[i:i + s].tolist() if name == "offsets" else float(sd[i])
-        i += s
-    return out, chi2, n
+    per = [{} for _ in models]
+    i = 0
+    for name, j, size, _ in tr.slots:
+        v = sd[i:i + size].tolist() if param_size(name, 2) > 1 else float(sd[i])
+        i += size
+        for jj in (range(tr.n_exp) if j is None else (j,)):
+            per[jj][name] = v
+    return tr.combine(per), chi2, n

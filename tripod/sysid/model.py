@@ -25,10 +25,28 @@ PARAM_SPACE = {
     "alpha": ("lin", 0.0, 100.0),
     "beta": ("lin", 0.0, 0.05),
     "friction": ("log", 1.0e-3, 50.0),
-    "offsets": ("lin", -10.0, 10.0),  # per-cable command offsets (mm or mN), not in Params
+    # nuisance parameters of one experiment, not in Params (see NUISANCE)
+    "offsets": ("lin", -10.0, 10.0),
+    "frame_rotation": ("lin", -3.0, 3.0),
+    "frame_translation": ("lin", -5000.0, 5000.0),
+    "time_shift": ("lin", -0.1, 0.1),
 }
-if set(PARAM_SPACE) != set(PARAM_NAMES) | {"offsets"}:  # a new Params field needs a range
+
+#: Per-experiment nuisance parameters (in a fit of several experiments each has its own):
+#: ``offsets`` (C,) cable command offsets (mm, or mN in force mode: a zero-length
+#: calibration error); ``frame_rotation`` (3,) rotation vector (rad) and
+#: ``frame_translation`` (3,) (mm) of the rigid map from the robot's frame to the camera's
+#: (measured = R x + p); ``time_shift`` (s): the marker clock's offset (marker sample at
+#: time t shows the body at command time t + time_shift; needs ``marker_times``).
+NUISANCE = ("offsets", "frame_rotation", "frame_translation", "time_shift")
+
+if set(PARAM_SPACE) != set(PARAM_NAMES) | set(NUISANCE):  # a new Params field needs a range
     raise RuntimeError(f"PARAM_SPACE {sorted(PARAM_SPACE)} does not cover {PARAM_NAMES}")
+
+
+def param_size(name: str, n_cables: int) -> int:
+    """Number of components of a fittable parameter."""
+    return {"offsets": n_cables, "frame_rotation": 3, "frame_translation": 3}.get(name, 1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,17 +68,27 @@ class Model:
         return self.scene.body
 
 
-def build_model(e: Experiment, cg_iters: int = 8, max_marker_outside: float = 2.0) -> Model:
-    """Build the scene of an experiment (host side; every fit and simulation reuses it)."""
+def build_model(e: Experiment, cg_iters: int = 16, max_marker_outside: float = 2.0,
+                material: str = "corotational", dtype=None) -> Model:
+    """Build the scene of an experiment (host side; every fit and simulation reuses it).
+
+    ``material`` is the model's constitutive law (``SimConfig.material``); a fit uses the
+    default corotational one, data may be generated with another to measure model mismatch.
+    ``dtype``: the simulation's float type (default JAX's: float32 unless x64 is enabled).
+    ``cg_iters`` 16: at ν ≈ 0.39 the solve with 8 biased a fitted E by 4 % (E 5,495 fitted as
+    5,721 ± 31 on data simulated with 16; with 16 against data with 32: 5,509 ± 29).
+    """
     mode = CABLE_MODES[e.cable_mode]
     if e.scene == "leg":
         sc = scenes.leg_scene(e.mesh, config=SimConfig(dt=e.dt, cg_iters=cg_iters,
-                                                       cable_mode=mode))
+                                                       cable_mode=mode, material=material),
+                              dtype=dtype)
     else:
-        cfg = scenes.ROBOT_CONFIG.replace(dt=e.dt, cg_iters=cg_iters, cable_mode=mode)
+        cfg = scenes.ROBOT_CONFIG.replace(dt=e.dt, cg_iters=cg_iters, cable_mode=mode,
+                                          material=material)
         floor = dataclasses.replace(scenes.STUDY_FLOOR,
                                     touchdown_slip_speed=e.touchdown_slip_speed)
-        sc = scenes.tripod_scene(e.mesh, config=cfg, floor=floor)
+        sc = scenes.tripod_scene(e.mesh, config=cfg, floor=floor, dtype=dtype)
     names = sc.body.cable_names
     unknown = [c for c in e.cable_names if c not in names]
     if unknown:
@@ -93,30 +121,113 @@ def physical_params(model: Model, values: dict) -> tuple[Params, jnp.ndarray]:
 
 
 def simulate(model: Model, values: dict):
-    """Simulated ``(markers (T, M, 3), tensions (T, C))`` of the experiment at ``values``.
+    """Simulated ``(markers (S, M, 3), tensions (T, C))`` of the experiment at ``values``, as
+    the experiment measured them: at its marker times and in its camera frame when those are
+    part of it (see :data:`NUISANCE`).
 
     Offsets add to displacement commands (a cable's zero-length calibration error); in force
     mode they add to the commanded tension. Differentiable in every value.
     """
     e = model.experiment
+    mk, ten = simulate_with(model, values, e.commands, e.gravity)
+    if e.marker_times is not None:
+        mk = _at_times(model, values, mk, e.marker_times)
+    return _to_camera(values, mk), ten
+
+
+def read_markers(model: Model, x):
+    """Marker positions (M, 3) of node positions x (N, 3) (barycentric embedding)."""
+    mn = jnp.asarray(model.marker_nodes)
+    mw = jnp.asarray(model.marker_w)
+    return jnp.einsum("mk,mkd->md", mw, x[mn])
+
+
+def _at_times(model: Model, values: dict, mk, times):
+    """Markers (T, M, 3) after each step, linearly interpolated to ``times + time_shift``
+    (the reset state stands at t = 0)."""
+    e = model.experiment
+    grid = jnp.concatenate([read_markers(model, model.reset.x)[None], mk])
+    s = jnp.asarray(times, mk.dtype) + jnp.asarray(values.get("time_shift", 0.0), mk.dtype)
+    u = jnp.clip(s / e.dt, 0.0, e.n_rows)
+    i = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, e.n_rows - 1)
+    f = (u - i)[:, None, None]
+    return grid[i] * (1 - f) + grid[i + 1] * f
+
+
+def rotation(w):
+    """Rotation matrix (3, 3) of a rotation vector w (3,) (rad), smooth through w = 0."""
+    k = jnp.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]], w.dtype)
+    return jax.scipy.linalg.expm(k)
+
+
+def rotation_np(w) -> np.ndarray:
+    """Host twin of :func:`rotation` (Rodrigues' formula), for setting up and writing data."""
+    w = np.asarray(w, float)
+    th = float(np.linalg.norm(w))
+    if th < 1e-15:
+        return np.eye(3)
+    k = w / th
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+
+
+def _to_camera(values: dict, mk):
+    if "frame_rotation" not in values and "frame_translation" not in values:
+        return mk
+    w = jnp.asarray(values.get("frame_rotation", np.zeros(3)), mk.dtype)
+    p = jnp.asarray(values.get("frame_translation", np.zeros(3)), mk.dtype)
+    return mk @ rotation(w).T + p
+
+
+def initial_frame(model: Model, values: dict, rotation=None) -> tuple[np.ndarray, np.ndarray]:
+    """A starting camera frame ``(rotation vector (3,), translation (3,))``: the rigid map
+    (Kabsch, least squares over every valid sample) from the markers simulated at ``values``
+    (robot frame, no clock offset) to the measured ones. A body that moves from the first step
+    on is never at rest in the data, so the alignment is to the simulated motion, not to the
+    rest shape. With a given ``rotation`` (or fewer than three markers: identity) only the
+    translation is estimated."""
+    e = model.experiment
+    plain = {k: v for k, v in values.items() if k not in ("frame_rotation", "frame_translation",
+                                                           "time_shift")}
+    sim = np.asarray(jax.jit(lambda: simulate(model, plain))()[0], float)
+    valid = np.ones(e.markers.shape[:2], bool) if e.marker_valid is None else e.marker_valid
+    a, b = sim[valid], np.asarray(e.markers, float)[valid]
+    if rotation is not None or e.markers.shape[1] < 3:
+        w = np.zeros(3) if rotation is None else np.asarray(rotation, float)
+        return w, b.mean(0) - rotation_np(w) @ a.mean(0)
+    ca, cb = a.mean(0), b.mean(0)
+    u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    R = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    angle = np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    w = np.zeros(3) if angle < 1e-12 else axis / (2 * np.sin(angle)) * angle
+    return w, cb - R @ ca
+
+
+def simulate_with(model: Model, values: dict, commands, gravity):
+    """Simulated markers (rows, M, 3) in the robot's frame and tensions (rows, C) of the
+    model's experiment run with other ``commands`` (rows, C) and ``gravity`` (3,) (mm/s²):
+    the experiment design evaluates candidate excitations with it (vmapped)."""
+    e = model.experiment
     body = model.body
     params, off = physical_params(model, values)
     dtype = body.rest_x.dtype
-    cmd = jnp.asarray(e.commands, dtype) + off
-    full = jnp.zeros((e.n_rows, body.n_cables), dtype).at[:, model.cable_idx].set(cmd)
+    params = params.replace(gravity=jnp.asarray(gravity, dtype))
+    cmd = jnp.asarray(commands, dtype) + off
+    rows = cmd.shape[0]
+    full = jnp.zeros((rows, body.n_cables), dtype).at[:, model.cable_idx].set(cmd)
     s0 = model.reset
-    mn = jnp.asarray(model.marker_nodes)
-    mw = jnp.asarray(model.marker_w)
 
     def read(x):
-        return jnp.einsum("mk,mkd->md", mw, x[mn])
+        return read_markers(model, x)
 
     if e.kind == "dynamic":
         _, traj = pipeline.rollout(body, params, s0, full)
         return jax.vmap(read)(traj.x), traj.tension[:, model.cable_idx]
     steps = e.ramp_steps + e.hold_steps
     ramp = jnp.minimum(jnp.arange(1, steps + 1, dtype=dtype) / e.ramp_steps, 1.0)
-    batch = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (e.n_rows,) + a.shape), s0)
+    batch = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (rows,) + a.shape), s0)
     fin, _ = pipeline.rollout(body, params, batch, ramp[:, None, None] * full[None],
                               batched=True, save_every=steps)
     return jax.vmap(read)(fin.x), fin.tension[:, model.cable_idx]
@@ -127,10 +238,22 @@ def residuals(model: Model, values: dict, marker_weight: float = 1.0,
     """Flat residual vector in units of the measurement noise (times the weights)."""
     e = model.experiment
     mk, ten = simulate(model, values)
-    r = [marker_weight * (mk - e.markers).reshape(-1) / e.marker_noise]
+    d = mk - jnp.asarray(e.markers, mk.dtype)
+    if e.marker_valid is not None:  # a missing sample contributes nothing
+        d = d * jnp.asarray(e.marker_valid, mk.dtype)[..., None]
+    r = [marker_weight * d.reshape(-1) / e.marker_noise]
     if e.tensions is not None and tension_weight > 0:
         r.append(tension_weight * (ten - e.tensions).reshape(-1) / e.tension_noise)
     return jnp.concatenate(r)
+
+
+def n_residuals(model: Model, tension_weight: float = 1.0) -> int:
+    """Residuals that carry data (missing marker samples excluded)."""
+    e = model.experiment
+    n = 3 * e.n_valid
+    if e.tensions is not None and tension_weight > 0:
+        n += int(np.size(e.tensions))
+    return n
 
 
 def nominal_values(model: Model) -> dict:
@@ -193,13 +316,16 @@ def generate(scene: str = "leg", kind: str = "static", truth: dict | None = None
              rows: int = 24, noise: float = 0.5, tension_noise: float = 2000.0, seed: int = 0,
              mesh: str | None = None, cable_mode: str = "displacement", dt: float = 0.01,
              gravity=(0.0, 0.0, -9810.0), commands: np.ndarray | None = None,
-             with_tensions: bool = True, cg_iters: int = 16, markers=None,
-             initial_velocity=None) -> Experiment:
+             with_tensions: bool = True, cg_iters: int = 32, markers=None,
+             initial_velocity=None, material: str = "corotational",
+             add_noise: bool = True, dtype=None) -> Experiment:
     """Simulate an experiment with known parameters ``truth`` and add Gaussian noise.
 
-    The generating simulator uses ``cg_iters`` (default 16, twice the fit's) so the fit does not
-    see its own discretisation of the solver. Returns the :class:`Experiment` (noisy data, the
-    truth kept in ``truth``).
+    The generating simulator uses ``cg_iters`` (default 32, twice the fit's) so the fit does not
+    see its own discretisation of the solver; ``material`` and ``mesh`` may differ from the
+    fit's to measure model mismatch. ``noise`` is the stated marker noise; ``add_noise=False``
+    returns the exact simulation (for resampling into lab files). Returns the
+    :class:`Experiment` (noisy data, the truth kept in ``truth``).
     """
     truth = dict(truth or {})
     Params.create(**{k: v for k, v in truth.items() if k in PARAM_NAMES})  # names a bad value
@@ -215,16 +341,17 @@ def generate(scene: str = "leg", kind: str = "static", truth: dict | None = None
                              tension_noise=tension_noise,
                              initial_velocity=None if initial_velocity is None
                              else tuple(float(v) for v in initial_velocity))
-    model = build_model(placeholder, cg_iters=cg_iters)
+    model = build_model(placeholder, cg_iters=cg_iters, material=material, dtype=dtype)
     vals = nominal_values(model)
     vals.update(truth)
     mk, ten = jax.jit(lambda: simulate(model, vals))()
     mk, ten = np.asarray(mk, float), np.asarray(ten, float)
     if not (np.all(np.isfinite(mk)) and np.all(np.isfinite(ten))):
         raise pipeline.SimulationError("the synthetic experiment diverged")
-    rng = np.random.default_rng(seed + 1)
-    mk = mk + rng.normal(0.0, noise, mk.shape)
-    ten = ten + rng.normal(0.0, tension_noise, ten.shape)
+    if add_noise:
+        rng = np.random.default_rng(seed + 1)
+        mk = mk + rng.normal(0.0, noise, mk.shape)
+        ten = ten + rng.normal(0.0, tension_noise, ten.shape)
     return dataclasses.replace(placeholder, markers=mk,
                                tensions=ten if with_tensions else None,
                                truth=to_host({k: vals[k] for k in vals}))

@@ -1,0 +1,72 @@
+"""System identification fits: gradients, recovery of known parameters, optimizers."""
+
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tripod import sysid
+
+
+def test_loss_gradient_matches_central_differences():
+    """d loss / d(E, ν, μ-free offsets) through a short dynamic leg rollout, float64."""
+    exp = sysid.generate("leg", "dynamic", dict(E=12000.0, nu=0.15), rows=12, seed=0,
+                         cg_iters=8)
+    model = sysid.build_model(exp, cg_iters=4)
+    assert model.body.rest_x.dtype == jnp.float64
+    base = sysid.nominal_values(model)
+
+    def loss(p):
+        vals = dict(base, E=p[0], nu=p[1], offsets=p[2:5])
+        return 0.5 * jnp.mean(sysid.residuals(model, vals) ** 2)
+
+    p0 = jnp.array([14000.0, 0.1, 0.3, -0.2, 0.1])
+    g = np.asarray(jax.grad(loss)(p0))
+    lf = jax.jit(loss)
+    for i, h in enumerate([1.0, 1e-4, 1e-4, 1e-4, 1e-4]):
+        e = jnp.zeros(5).at[i].set(h)
+        fd = (float(lf(p0 + e)) - float(lf(p0 - e))) / (2 * h)
+        assert g[i] == pytest.approx(fd, rel=1e-4, abs=1e-9 * abs(float(lf(p0))) / h)
+
+
+def test_static_leg_fit_recovers_E_and_nu_from_3x_away(static_exp):
+    model = sysid.build_model(static_exp, dtype=jnp.float32)  # as the CLI fits
+    cfg = sysid.FitConfig(fit=("E", "nu"), init=dict(E=27000.0, nu=0.0822), starts=2,
+                          max_iters=30)
+    res = sysid.fit(model, cfg, progress=False)
+    assert res.values["E"] == pytest.approx(9000.0, rel=0.02)
+    assert abs(res.values["nu"] - 0.22) < 0.02
+    # the Gauss–Newton 1σ is consistent with the error and the noise is recovered
+    assert 0.5 < res.reduced_chi2 < 1.5
+    assert abs(res.values["E"] - 9000.0) < 5 * res.sigma["E"]
+    assert res.loss < 1e-3 * res.history[0].max()
+
+
+def test_dynamic_leg_fit_without_tensions_recovers_E():
+    """Dynamic data alone (markers only, no tensions) identifies E through the transient: the
+    fit is consistent with the truth within 3σ and σ_E is about 1 % (with tensions it is
+    0.03 %, see experiments/sysid/validation-cpu-2core.json)."""
+    exp = sysid.generate("leg", "dynamic", dict(E=12000.0, nu=0.25), rows=200, seed=5,
+                         with_tensions=False)
+    model = sysid.build_model(exp, dtype=jnp.float32)
+    cfg = sysid.FitConfig(fit=("E", "nu"), init=dict(E=36000.0, nu=0.0822), starts=2,
+                          max_iters=30)
+    res = sysid.fit(model, cfg, progress=False)
+    assert res.sigma["E"] < 0.015 * 12000.0
+    assert abs(res.values["E"] - 12000.0) < 3 * res.sigma["E"]
+    assert abs(res.values["nu"] - 0.25) < 0.02
+    assert 0.8 < res.reduced_chi2 < 1.2
+
+
+@pytest.mark.parametrize("optimizer", ["adam", "lbfgs"])
+def test_optax_optimizers_reduce_the_loss(optimizer):
+    """The optax alternatives to the default LM (reverse-mode gradients through the rollout)."""
+    exp = sysid.generate("leg", "static", dict(E=9000.0), rows=3, seed=0)
+    model = sysid.build_model(exp, cg_iters=8)
+    cfg = sysid.FitConfig(fit=("E",), init=dict(E=12000.0), starts=2, max_iters=4,
+                          check_every=4, optimizer=optimizer, learning_rate=0.1)
+    res = sysid.fit(model, cfg, progress=False)
+    assert res.history.shape == (4, 2)
+    assert res.loss < 0.5 * res.history[0, 0]
+    assert abs(res.values["E"] - 9000.0) < abs(12000.0 - 9000.0)
