@@ -42,13 +42,15 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--modes", nargs="+", default=["displacement"])
     p.add_argument("--budget", type=float, default=2.0)
+    p.add_argument("--starts", type=int, default=2)
     p.add_argument("--baseline", action="store_true",
                    help="the earlier default experiment (24 static rows) instead of a design")
     p.add_argument("--lab", action="store_true",
                    help="write and read lab files; fit the camera frame and clock offset too")
     p.add_argument("--tag", default=None)
     a = p.parse_args(argv)
-    tag = a.tag or ("baseline" if a.baseline else "-".join(a.modes) + ("-lab" if a.lab else ""))
+    tag = a.tag or ("baseline" if a.baseline else "-".join(a.modes) + ("-lab" if a.lab else "")
+                    + ("" if a.budget == 2.0 else f"-{a.budget:g}s"))
     out = HERE / "sysid"
     t0 = time.perf_counter()
     nuisance = ("frame_rotation", "frame_translation", "time_shift") if a.lab else ()
@@ -82,7 +84,7 @@ def main(argv=None):
             model = sysid.build_model(exp)
         gen_s = time.perf_counter() - t1
         cfg = sysid.FitConfig(fit=("E", "nu", *nuisance), init=dict(E=15997.6, nu=0.0822),
-                              starts=2, max_iters=40)
+                              starts=a.starts, max_iters=40)
         res = sysid.fit(model, cfg, progress=False)
         e_rel = abs(res.values["E"] - truth["E"]) / truth["E"]
         d_nu = abs(res.values["nu"] - truth["nu"])

@@ -189,7 +189,7 @@ def marginal(F, layout, fit) -> np.ndarray:
 
 
 def design(scene: str = "leg", fit=("E", "nu"), *, mesh: str | None = None,
-           markers=None, budget: float = 2.0, dt: float = 0.01, noise: float = 0.5,
+           markers=None, budget: float = 4.0, dt: float = 0.01, noise: float = 0.5,
            modes=("displacement",), tilts=(0.0,), nuisance=(), guess: dict | None = None,
            seeds: int = 2, seed: int = 0, full_scale: dict | None = None,
            cg_iters: int = 8) -> Design:
