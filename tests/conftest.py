@@ -6,6 +6,7 @@ the CPU (two multi-threaded XLA processes on two cores slow each other far more 
 """
 
 import os
+import shutil
 from pathlib import Path
 
 _worker = os.environ.get("PYTEST_XDIST_WORKER", "")
@@ -18,6 +19,15 @@ import jax  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+# Compiled programs shared between tests (and the two workers) by their HLO: a test that builds
+# the same computation as an earlier one (the same trainer with another seed, a resumed run)
+# reuses its executable instead of compiling again. Per session, so a run never reads a stale
+# cache (TRIPOD_TEST_CACHE names a folder to keep between runs, for local development).
+_SESSION = os.getppid() if _worker else os.getpid()  # the pytest main process
+_CACHE = os.environ.get("TRIPOD_TEST_CACHE") or os.path.join(
+    os.environ.get("TMPDIR", "/tmp"), f"tripod-jax-cache-{_SESSION}")
+jax.config.update("jax_compilation_cache_dir", _CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "sofa_tripod"
 
@@ -38,3 +48,9 @@ def smooth_robot():
     from tripod.robot.scenes import study_floor, tripod_scene
 
     return tripod_scene("tripod_coarse", floor=study_floor(model="smooth"), dtype=jnp.float32)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Remove this session's compilation cache (the main process, after the workers)."""
+    if not _worker and not os.environ.get("TRIPOD_TEST_CACHE"):
+        shutil.rmtree(_CACHE, ignore_errors=True)

@@ -150,9 +150,10 @@ def test_contact_jit_vmap_and_gradient(rollout_fn):
                              save_every=50)
         return jnp.mean(fin.x, 0) @ jnp.asarray(down)
 
-    g = jax.grad(slid)(0.3)
+    g = jax.jit(jax.grad(slid))(0.3)
+    slid_j = jax.jit(slid)  # one compilation for both evaluations
     eps = 1e-5
-    fd = (slid(0.3 + eps) - slid(0.3 - eps)) / (2 * eps)
+    fd = (slid_j(0.3 + eps) - slid_j(0.3 - eps)) / (2 * eps)
     assert np.isfinite(float(g))
     assert float(g) == pytest.approx(float(fd), rel=1e-5)
     rigid = -0.5 * G * np.cos(np.deg2rad(35.0)) * 0.5**2
