@@ -140,7 +140,7 @@ def candidate_commands(scene: str, mode: str, steps: int, segment: int, amplitud
     return names, np.repeat(levels, segment, axis=0)[:steps]
 
 
-def _directions(names, values: dict, n_cables: int):
+def _directions(names, n_cables: int):
     """Tangent layout: (name, size) per parameter in the order of F's rows."""
     return [(k, param_size(k, n_cables)) for k in names]
 
@@ -163,7 +163,7 @@ def fisher(model, values: dict, names, commands, gravity, times=None, noise: flo
     ``model`` is a dynamic model whose experiment has ``len(commands)`` rows (the reset state,
     scene and markers are taken from it); traceable in ``commands`` and ``gravity``.
     """
-    layout = _directions(names, values, len(model.cable_idx))
+    layout = _directions(names, len(model.cable_idx))
     p = sum(s for _, s in layout)
 
     def observed(a):
@@ -225,7 +225,7 @@ def design(scene: str = "leg", fit=("E", "nu"), *, mesh: str | None = None,
     guess = dict(guess or {})
     Params.create(**{k: v for k, v in guess.items() if k in PARAM_NAMES})  # names a bad value
     names_all = fit + nuisance
-    rows, mats = [], []
+    rows = []
     for mode in modes:
         specs, cmds, gravs = [], [], []
         for tilt in tilts:
@@ -249,7 +249,7 @@ def design(scene: str = "leg", fit=("E", "nu"), *, mesh: str | None = None,
         f = jax.jit(jax.vmap(lambda c, g, m=model, v=values: fisher(m, v, names_all, c, g,
                                                                         noise=noise)))
         F = np.asarray(f(jnp.asarray(np.stack(cmds), dtype), jnp.asarray(np.stack(gravs), dtype)))
-        layout = _directions(names_all, values, len(model.cable_idx))
+        layout = _directions(names_all, len(model.cable_idx))
         for spec, c, Fi in zip(specs, cmds, F, strict=True):
             if not np.all(np.isfinite(Fi)):
                 continue  # a candidate the simulator cannot run is no candidate
@@ -260,14 +260,13 @@ def design(scene: str = "leg", fit=("E", "nu"), *, mesh: str | None = None,
                    for i, k in enumerate(fit)}
             rows.append(dict(spec, log_det_info=float(-logdet) if sign > 0 else -np.inf,
                              sigma=sig, commands=c, names=names))
-            mats.append(values)
     if not rows:
         raise ValueError("no candidate excitation could be simulated")
     order = sorted(range(len(rows)), key=lambda i: -rows[i]["log_det_info"])
     best = rows[order[0]]
     table = [{k: v for k, v in rows[i].items() if k not in ("commands", "names")} for i in order]
     return Design(scene=scene, mesh=mesh, fit=fit, nuisance=nuisance,
-                  guess={k: float(mats[order[0]][k]) for k in fit},
+                  guess={k: float(values[k]) for k in fit},  # the same in every mode
                   cable_mode=best["cable_mode"], gravity=tilt_gravity(best["tilt_deg"]),
                   tilt_deg=best["tilt_deg"], cable_names=tuple(best["names"]),
                   commands=np.asarray(best["commands"]), dt=dt, marker_rest=mr,
