@@ -79,6 +79,8 @@ CASES = [
     (sysid, ["generate", "--design", "{tmp}/missing.json", "--out", "{tmp}/x.npz"], "not found"),
     (sysid, ["generate", "--design", "{tmp}/empty.json", "--out", "{tmp}/x.npz"], "empty.json"),
     (sysid, ["generate", "--kind", "static", "--out", "{tmp}/labdir"], "lab files"),
+    (sysid, ["generate", "--kind", "dynamic", "--out", "{tmp}/labdir", "--marker-error", "-1"],
+     "--marker-error"),
     (sysid, ["fit", "{tmp}/nolab"], "not found"),
     (mesh, ["--size", "-1", "--kind", "leg"], "--size"),
     (mesh, ["--kind", "sphere"], "invalid choice"),

@@ -50,20 +50,30 @@ def test_fisher_matrix_equals_central_differences_and_design_beats_random_excita
 
 
 def test_two_lab_experiments_fit_together_shared_material_own_frames(tmp_path):
-    """Two lab experiments (different camera poses and clock offsets) fitted at once from 3×
-    off in E (float32, as the CLI runs): the shared E and ν and each experiment's frame and
-    offset are recovered, within 3σ."""
+    """Two lab experiments (different camera poses and clock offsets; the second's markers
+    stuck up to 0.6 mm per axis off their stated places) fitted at once from 3× off in E
+    (float32, as the CLI runs): the shared E and ν and each experiment's frame, offset and
+    marker placement errors are recovered, within 3σ."""
     truth = dict(E=9000.0, nu=0.25)
+    err = np.clip(np.random.default_rng(4).normal(0.0, 0.5, (21, 3)), -0.6, 0.6)
     setups = []
     for j, (w, p, dt) in enumerate([((0.1, 0.0, -0.2), (10.0, 20.0, 600.0), 0.012),
                                     ((-0.2, 0.1, 0.5), (-50.0, 5.0, 900.0), -0.008)]):
         _, cmds = candidate_commands("leg", "displacement", 40, 5, 20.0, seed=j)
         setups.append(sysid.generate_lab(tmp_path / f"lab{j}", "leg", truth, commands=cmds,
                                          rows=40, rotation=w, translation=p, time_offset=dt,
-                                         dropout=0.05, seed=10 + j, dtype=jnp.float32))
+                                         dropout=0.05, seed=10 + j, dtype=jnp.float32,
+                                         marker_error=err if j else None))
     models = [sysid.build_model(sysid.read_data(s), dtype=jnp.float32) for s in setups]
-    cfg = sysid.FitConfig(fit=("E", "nu", "frame_rotation", "frame_translation", "time_shift"),
-                          init=dict(E=27000.0), starts=1, max_iters=24)
+    tr1 = models[1].experiment.truth
+    np.testing.assert_allclose(tr1["marker_offsets"], err)
+    # the stated marker places alone do not explain the second lab's tracks
+    vals = dict(sysid.nominal_values(models[1]), **truth,
+                **{k: tr1[k] for k in ("frame_rotation", "frame_translation", "time_shift")})
+    r = np.asarray(sysid.residuals(models[1], vals))
+    assert r @ r / r.size > 1.5  # ≈ 1 + mean(err²) / noise² ≈ 1.8; 1.0 with the true places
+    cfg = sysid.FitConfig(fit=("E", "nu", "frame_rotation", "frame_translation", "time_shift",
+                               "marker_offsets"), init=dict(E=27000.0), starts=1, max_iters=24)
     res = sysid.fit(models, cfg, progress=False)
     assert abs(res.values["E"] - 9000.0) < max(3 * res.sigma["E"], 0.01 * 9000.0)
     assert abs(res.values["nu"] - 0.25) < max(3 * res.sigma["nu"], 0.01)
@@ -71,8 +81,15 @@ def test_two_lab_experiments_fit_together_shared_material_own_frames(tmp_path):
     for j, m in enumerate(models):
         tr = m.experiment.truth
         assert res.values["time_shift"][j] == pytest.approx(tr["time_shift"], abs=2e-3)
+        # a common shift of the markers is the frame's translation (the prior keeps the
+        # offsets' mean at 0)
+        e_j = err if j else np.zeros_like(err)
+        R = sysid.model.rotation_np(tr["frame_rotation"])
         np.testing.assert_allclose(res.values["frame_translation"][j],
-                                   tr["frame_translation"], atol=1.0)
+                                   np.asarray(tr["frame_translation"]) + R @ e_j.mean(0),
+                                   atol=1.0)
+        tol = max(0.25, 3 * float(np.max(res.sigma["marker_offsets"][j])))
+        np.testing.assert_allclose(res.values["marker_offsets"][j], e_j - e_j.mean(0), atol=tol)
     assert 0.7 < res.reduced_chi2 < 1.3
 
 

@@ -30,6 +30,39 @@ def test_loss_gradient_matches_central_differences():
         assert g[i] == pytest.approx(fd, rel=1e-4, abs=1e-9 * abs(float(lf(p0))) / h)
 
 
+def test_split_jacobian_equals_forward_mode_through_everything(tmp_path):
+    """The fit's Jacobian pushes only the simulation's parameters (E, cable offsets) through
+    the rollout and the observation ones (camera frame, clock, marker offsets) through the
+    camera model alone; it equals ``jax.jacfwd`` of the whole residual (float64)."""
+    _, cmds = sysid.experiment_design.candidate_commands("leg", "displacement", 6, 2, 15.0,
+                                                         seed=0)
+    setup = sysid.generate_lab(tmp_path / "lab", "leg", dict(E=12000.0), commands=cmds, rows=6,
+                               rate=150.0, rotation=(0.1, 0.2, -0.1), translation=(5, 6, 7),
+                               time_offset=0.004, marker_error=0.5, cg_iters=4)
+    model = sysid.build_model(sysid.read_data(setup), cg_iters=4)
+    names = ("E", "offsets", "frame_rotation", "time_shift", "marker_offsets")
+    vals = dict(sysid.nominal_values(model), frame_rotation=np.array([0.1, 0.2, -0.1]),
+                frame_translation=np.array([5.0, 6.0, 7.0]), time_shift=0.003,
+                marker_offsets=np.full((21, 3), 0.2), offsets=np.array([0.1, -0.2, 0.3]))
+    shapes = [model.shape(k) for k in names]
+    sizes = [int(np.prod(s)) for s in shapes]
+    cut = np.cumsum([0] + sizes)
+
+    def values(p):
+        return dict(vals, **{k: p[cut[i]:cut[i + 1]].reshape(shapes[i])
+                             for i, k in enumerate(names)})
+
+    p0 = jnp.concatenate([jnp.asarray(vals[k], jnp.float64).reshape(-1) for k in names])
+    sim_idx = np.arange(cut[2])  # E and the cable offsets
+    r, J = jax.jit(lambda p: sysid.model.jacobian(
+        lambda q: sysid.model.simulate_raw(model, values(q)),
+        lambda q, s: sysid.model.residuals_of(model, values(q), *s), p, sim_idx))(p0)
+    J_ref = jax.jit(jax.jacfwd(lambda p: sysid.residuals(model, values(p))))(p0)
+    np.testing.assert_allclose(r, sysid.residuals(model, values(p0)), rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(J, J_ref, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(J_ref))))
+    assert J.shape == (r.size, sum(sizes)) and float(jnp.max(jnp.abs(J[:, cut[4]:]))) > 0
+
+
 def test_static_leg_fit_recovers_E_and_nu_from_3x_away(static_exp):
     model = sysid.build_model(static_exp, dtype=jnp.float32)  # as the CLI fits
     cfg = sysid.FitConfig(fit=("E", "nu"), init=dict(E=27000.0, nu=0.0822), starts=2,
@@ -41,6 +74,7 @@ def test_static_leg_fit_recovers_E_and_nu_from_3x_away(static_exp):
     assert 0.5 < res.reduced_chi2 < 1.5
     assert abs(res.values["E"] - 9000.0) < 5 * res.sigma["E"]
     assert res.loss < 1e-3 * res.history[0].max()
+    assert res.gn_gain < 1.0  # a Gauss–Newton step from the result would gain < 1 in χ²
 
 
 def test_dynamic_leg_fit_without_tensions_recovers_E():

@@ -163,8 +163,8 @@ def run_fit(data, cfg, out: str | Path = "runs", progress: bool = True,
     physical = {k: v for k, v in result.values.items() if k not in sysid.NUISANCE}
     (run / "params.json").write_text(json.dumps(sysid.params_config(physical), indent=1))
     per = _per_experiment(result.values, len(models))
-    simulated = [jax.jit(lambda m=m, v=v: sysid.simulate(m, v))() for m, v in zip(models, per,
-                                                                                 strict=True)]
+    simulated = [sysid.compile_fn(lambda m=m, v=v: sysid.simulate(m, v))()
+                 for m, v in zip(models, per, strict=True)]
     plot_fit(run, models, result, simulated)
     return run
 
@@ -263,6 +263,9 @@ def parser() -> ArgumentParser:
     lab.add_argument("--camera-translation", default="0,0,0", help="x,y,z (mm)")
     lab.add_argument("--time-offset", type=float, default=0.0, help="marker clock offset (s)")
     lab.add_argument("--dropout", type=float, default=0.0, help="fraction of missing samples")
+    lab.add_argument("--marker-error", type=float, default=None,
+                     help="1σ of random marker placement errors (mm; fit them as "
+                          "marker_offsets)")
     add_common(g, out=None, seed=0, progress=False,
                out_help="output file (.npz, or .csv + .json) or lab folder")
 
@@ -327,11 +330,14 @@ def _generate(p, a):
         p.error(f"--dropout must be in [0, 1), got {a.dropout}")
     if not a.rate > 0:
         p.error(f"--rate must be positive, got {a.rate}")
+    if a.marker_error is not None and not a.marker_error >= 0:
+        p.error(f"--marker-error must be >= 0, got {a.marker_error}")
     scene = kw.pop("scene")
     path = sysid.generate_lab(out, scene, truth, rate=a.rate,
                               rotation=_vector(a.camera_rotation, "--camera-rotation"),
                               translation=_vector(a.camera_translation, "--camera-translation"),
-                              time_offset=a.time_offset, dropout=a.dropout, **kw)
+                              time_offset=a.time_offset, dropout=a.dropout,
+                              marker_error=a.marker_error, **kw)
     print(f"wrote lab files {path.parent} (setup.json, tracks.csv, commands.csv)")
     return path
 
@@ -365,7 +371,11 @@ def run(argv=None):
         if "truth" in s and k in s["truth"]:
             line += f"   (truth {s['truth'][k]})"
         print(line)
-    print(f"loss {s['loss']:.4g}, {s['iterations']} iterations, {s['seconds']} s → {run_dir}")
+    print(f"loss {s['loss']:.4g}, χ²/dof {s['reduced_chi2']:.3g}, {s['iterations']} iterations, "
+          f"{s['seconds']} s → {run_dir}")
+    if not s["converged"]:
+        print(f"warning: not converged (a Gauss–Newton step would still lower χ² by "
+              f"{s['gn_gain']:.3g}); raise --max-iters or check the starting values")
     return run_dir
 
 

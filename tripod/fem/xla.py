@@ -2,8 +2,9 @@
 
 They change how a computation is scheduled, never what it computes: ``materialise`` forces a
 value into memory once (XLA would recompute cheap producers inside every consumer),
-``sparse_matmul`` pads BCSR products to a column count XLA handles well, and
-``PLANES_MIN_BATCH`` is where the element kernels switch to lists of (E, B) planes.
+``sparse_matmul`` pads BCSR products to a column count XLA handles well,
+``PLANES_MIN_BATCH`` is where the element kernels switch to lists of (E, B) planes, and
+``SYSID_COMPILER_OPTIONS`` keeps the fits clear of a YNNPACK crash.
 """
 
 from __future__ import annotations
@@ -16,6 +17,17 @@ import jax.numpy as jnp
 #: From this many copies on, the element kernels run on lists of (E, B) planes (for a few
 #: copies the stacked arrays are faster: 1 copy of the leg ran 35 % slower on planes).
 PLANES_MIN_BATCH = 16
+
+#: Compiler options of the system identification programs (``jax.jit(...,
+#: compiler_options=SYSID_COMPILER_OPTIONS)``): YNNPACK limited to single dot products. With
+#: its wider default, jaxlib 0.10.2 on an AMD EPYC host segfaulted inside a YNNPACK transpose
+#: fusion (``slinky::fuse_contiguous_dims``) running the vmapped Levenberg–Marquardt step of a
+#: dynamic leg fit (two starts; one start ran), every time. Per program, not process-wide
+#: (``XLA_FLAGS``): the narrower setting fuses other programs differently, and the batched
+#: trainer's agreement with a single run (tests/train/test_sweep.py, 2e-3) then drifted to
+#: 0.45 % after three evaluations on that host.
+SYSID_COMPILER_OPTIONS = {
+    "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
 
 
 @jax.custom_jvp

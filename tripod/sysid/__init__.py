@@ -29,9 +29,9 @@ is taken (:mod:`tripod.sysid.experiment_design`).
 
 Several experiments fit together (:func:`fit` with a list of models) share the physical
 parameters; each has its own nuisance parameters (:data:`NUISANCE`: cable offsets, a camera
-frame, a clock offset). Lab data as motion capture exports it (long-format tracks on their own
-clock, missing samples, a command log at any rate) is read by :func:`load_lab`
-(:mod:`tripod.sysid.lab`).
+frame, a clock offset, marker placement errors). Lab data as motion capture exports it
+(long-format tracks on their own clock, missing samples, a command log at any rate) is read by
+:func:`load_lab` (:mod:`tripod.sysid.lab`).
 """
 
 from tripod.fem.types import PARAM_NAMES, load_params, params_config
@@ -55,6 +55,7 @@ from tripod.sysid.model import (
     PARAM_SPACE,
     Model,
     build_model,
+    compile_fn,
     generate,
     nominal_values,
     physical_params,
@@ -67,7 +68,7 @@ from tripod.sysid.model import (
 __all__ = [
     "CABLE_MODES", "DATA_VERSION", "KINDS", "NUISANCE", "OPTIMIZERS", "PARAM_NAMES",
     "PARAM_SPACE", "SCENES", "DataError", "Design", "Experiment", "FitConfig", "FitResult",
-    "Model", "build_model", "default_markers", "design", "fisher", "fit", "generate",
+    "Model", "build_model", "compile_fn", "default_markers", "design", "fisher", "fit", "generate",
     "generate_lab", "load_design", "load_experiment", "load_lab", "load_params",
     "nominal_values", "params_config", "physical_params", "read_data", "residuals",
     "save_experiment", "sensitivities", "simulate", "synthetic_commands", "tilt_gravity",

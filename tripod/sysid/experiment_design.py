@@ -36,12 +36,13 @@ from tripod.fem.types import PARAM_NAMES, Params
 from tripod.sysid.data import CABLE_MODES, DataError, Experiment, default_markers
 from tripod.sysid.model import (
     NUISANCE,
+    OBSERVATION,
     PARAM_SPACE,
-    _at_times,
-    _to_camera,
     build_model,
+    compile_fn,
+    jacobian,
     nominal_values,
-    param_size,
+    observe,
     simulate_with,
     synthetic_commands,
 )
@@ -140,18 +141,19 @@ def candidate_commands(scene: str, mode: str, steps: int, segment: int, amplitud
     return names, np.repeat(levels, segment, axis=0)[:steps]
 
 
-def _directions(names, n_cables: int):
-    """Tangent layout: (name, size) per parameter in the order of F's rows."""
-    return [(k, param_size(k, n_cables)) for k in names]
+def _directions(model, names):
+    """Tangent layout: (name, shape) per parameter in the order of F's rows."""
+    return [(k, model.shape(k)) for k in names]
 
 
 def _perturbed(values: dict, layout, a):
     v = dict(values)
     i = 0
-    for k, size in layout:
-        d = a[i:i + size] if param_size(k, 2) > 1 else a[i]
+    for k, shape in layout:
+        size = int(np.prod(shape))
+        d = a[i:i + size].reshape(shape)
         i += size
-        base = v.get(k, np.zeros(size) if param_size(k, 2) > 1 else 0.0)
+        base = v.get(k, np.zeros(shape))
         v[k] = base * jnp.exp(d) if PARAM_SPACE[k][0] == "log" else base + d
     return v
 
@@ -161,19 +163,24 @@ def fisher(model, values: dict, names, commands, gravity, times=None, noise: flo
     for log-space parameters, see the module docstring) for one candidate excitation.
 
     ``model`` is a dynamic model whose experiment has ``len(commands)`` rows (the reset state,
-    scene and markers are taken from it); traceable in ``commands`` and ``gravity``.
+    scene and markers are taken from it); traceable in ``commands`` and ``gravity``. Only the
+    parameters that change the simulation are differentiated through it
+    (:func:`~tripod.sysid.model.jacobian`).
     """
-    layout = _directions(names, len(model.cable_idx))
-    p = sum(s for _, s in layout)
+    layout = _directions(model, names)
+    sizes = [int(np.prod(shape)) for _, shape in layout]
+    starts = np.cumsum([0] + sizes)
+    sim_idx = np.concatenate([np.arange(starts[j], starts[j + 1])
+                              for j, (k, _) in enumerate(layout) if k not in OBSERVATION]
+                             + [np.zeros(0, int)])
 
-    def observed(a):
-        v = _perturbed(values, layout, a)
-        mk, _ = simulate_with(model, v, commands, gravity)
-        if times is not None:
-            mk = _at_times(model, v, mk, times)
-        return _to_camera(v, mk).reshape(-1) / noise
+    def sim(a):
+        return simulate_with(model, _perturbed(values, layout, a), commands, gravity)[0]
 
-    J = jax.jacfwd(observed)(jnp.zeros(p, model.body.rest_x.dtype))
+    def post(a, mk):
+        return observe(model, _perturbed(values, layout, a), mk, times).reshape(-1) / noise
+
+    _, J = jacobian(sim, post, jnp.zeros(int(starts[-1]), model.body.rest_x.dtype), sim_idx)
     return J.T @ J
 
 
@@ -181,7 +188,8 @@ def marginal(F, layout, fit) -> np.ndarray:
     """Covariance (in F's units) of the fitted parameters with the nuisance marginalised."""
     cov = np.linalg.pinv(np.asarray(F, float))
     idx, i = [], 0
-    for k, size in layout:
+    for k, shape in layout:
+        size = int(np.prod(shape))
         if k in fit:
             idx += list(range(i, i + size))
         i += size
@@ -246,10 +254,10 @@ def design(scene: str = "leg", fit=("E", "nu"), *, mesh: str | None = None,
         values = nominal_values(model)
         values.update(guess)
         dtype = model.body.rest_x.dtype
-        f = jax.jit(jax.vmap(lambda c, g, m=model, v=values: fisher(m, v, names_all, c, g,
+        f = compile_fn(jax.vmap(lambda c, g, m=model, v=values: fisher(m, v, names_all, c, g,
                                                                         noise=noise)))
         F = np.asarray(f(jnp.asarray(np.stack(cmds), dtype), jnp.asarray(np.stack(gravs), dtype)))
-        layout = _directions(names_all, len(model.cable_idx))
+        layout = _directions(model, names_all)
         for spec, c, Fi in zip(specs, cmds, F, strict=True):
             if not np.all(np.isfinite(Fi)):
                 continue  # a candidate the simulator cannot run is no candidate

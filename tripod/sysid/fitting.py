@@ -18,17 +18,24 @@ from tqdm.auto import tqdm
 from tripod.fem import pipeline
 from tripod.sysid.model import (
     NUISANCE,
+    OBSERVATION,
     PARAM_SPACE,
     Model,
+    compile_fn,
     initial_frame,
+    jacobian,
     n_residuals,
     nominal_values,
-    param_size,
-    residuals,
+    residuals_of,
+    simulate_raw,
     to_host,
 )
 
 OPTIMIZERS = ("lm", "lbfgs", "adam")
+#: A fit counts as converged when its χ² stopped falling *and* a full Gauss–Newton step from
+#: the result would lower χ² by less than this: parameters within ≈ 1σ of the minimum. (A
+#: stalled Levenberg–Marquardt, every trial rejected, also stops χ² from falling.)
+GN_GAIN_TOL = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +68,10 @@ class FitConfig:
         Gauss–Newton first step (λ = 1e-3) from 3× off in E threw ν to its bound in a
         two-experiment lab fit (13 parameters) and stalled there; with 1 it converged in 12
         iterations.
+      marker_offset_prior: 1σ (mm) of the Gaussian prior on fitted ``marker_offsets``: a
+        common shift of all markers is the camera frame's translation, and the prior (far
+        wider than what the tracks determine, ≈ 0.5 mm / √samples) makes that split unique
+        instead of leaving Levenberg–Marquardt a flat direction.
       seed: seed of the random starts.
     """
 
@@ -81,6 +92,7 @@ class FitConfig:
     tension_weight: float = 1.0
     cg_iters: int = 16
     damping: float = 1.0
+    marker_offset_prior: float = 5.0
     seed: int = 0
 
     def __post_init__(self):
@@ -103,6 +115,9 @@ class FitConfig:
         for k in ("starts", "max_iters", "check_every", "cg_iters"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"FitConfig.{k} must be >= 1, got {getattr(self, k)}")
+        if not self.marker_offset_prior > 0:
+            raise ValueError(f"FitConfig.marker_offset_prior must be positive, got "
+                             f"{self.marker_offset_prior}")
         if not self.damping > 0:
             raise ValueError(f"FitConfig.damping must be positive, got {self.damping}")
         if not self.spread >= 1:
@@ -125,35 +140,42 @@ class _Transform:
     def __init__(self, cfg: FitConfig, models):
         shared = [k for k in cfg.fit if k not in NUISANCE]
         own = [k for k in cfg.fit if k in NUISANCE]
-        n_cables = [len(m.cable_idx) for m in models]
-        self.slots = [(k, None, 1, cfg.bound(k)) for k in shared]
-        for j, nc in enumerate(n_cables):
-            self.slots += [(k, j, param_size(k, nc), cfg.bound(k)) for k in own]
+        self.slots = [(k, None, models[0].shape(k), cfg.bound(k)) for k in shared]
+        for j, m in enumerate(models):
+            self.slots += [(k, j, m.shape(k), cfg.bound(k)) for k in own]
         self.n_exp = len(models)
         self.names = list(cfg.fit)
+        sizes = [int(np.prod(shape)) for _, _, shape, _ in self.slots]
+        starts = np.cumsum([0] + sizes)
+        #: z entries the simulation depends on (not :data:`OBSERVATION` parameters)
+        self.sim_index = np.concatenate(
+            [np.arange(starts[i], starts[i + 1]) for i, (k, _, _, _) in enumerate(self.slots)
+             if k not in OBSERVATION] + [np.zeros(0, int)])
+        self.spans = [(k, j, starts[i], sizes[i]) for i, (k, j, _, _) in enumerate(self.slots)]
 
     @property
     def size(self) -> int:
-        return sum(s for _, _, s, _ in self.slots)
+        return sum(int(np.prod(shape)) for _, _, shape, _ in self.slots)
 
     def to_values(self, z) -> list[dict]:
         """One dict of fitted values per experiment (shared ones repeated)."""
         out = [{} for _ in range(self.n_exp)]
         i = 0
-        for k, j, size, (kind, lo, hi) in self.slots:
+        for k, j, shape, (kind, lo, hi) in self.slots:
+            size = int(np.prod(shape))
             f = jax.nn.sigmoid(z[..., i:i + size])
             i += size
             v = jnp.exp(math.log(lo) + (math.log(hi) - math.log(lo)) * f) if kind == "log" \
                 else lo + (hi - lo) * f
-            v = v if param_size(k, 2) > 1 else v[..., 0]
+            v = v.reshape(v.shape[:-1] + shape)
             for jj in (range(self.n_exp) if j is None else (j,)):
                 out[jj][k] = v
         return out
 
     def to_z(self, values: list[dict]) -> np.ndarray:
         zs = []
-        for k, j, size, (kind, lo, hi) in self.slots:
-            v = np.broadcast_to(np.asarray(values[j or 0][k], float), (size,))
+        for k, j, shape, (kind, lo, hi) in self.slots:
+            v = np.broadcast_to(np.asarray(values[j or 0][k], float), shape).reshape(-1)
             if np.any(v <= lo) or np.any(v >= hi):
                 raise ValueError(f"initial {k} = {v.tolist()} violates its bounds ({lo}, {hi})")
             f = (np.log(v) - math.log(lo)) / (math.log(hi) - math.log(lo)) if kind == "log" \
@@ -184,6 +206,7 @@ class FitResult:
     start_losses: np.ndarray
     iterations: int
     converged: bool
+    gn_gain: float
     seconds: float
     compile_seconds: float
     n_residuals: int
@@ -194,6 +217,7 @@ class FitResult:
             return {k: (np.asarray(v).tolist()) for k, v in d.items()}
         return dict(values=clean(self.values), sigma=clean(self.sigma), loss=self.loss,
                     iterations=self.iterations, converged=self.converged,
+                    gn_gain=self.gn_gain,
                     seconds=round(self.seconds, 2), compile_seconds=round(self.compile_seconds, 2),
                     n_residuals=self.n_residuals, reduced_chi2=self.reduced_chi2,
                     start_values=[clean(v) for v in self.start_values],
@@ -221,8 +245,7 @@ def fit(model: Model | Sequence[Model], cfg: FitConfig, progress: bool = True) -
     for m in models:
         b = nominal_values(m)
         for k in cfg.fit:  # a fitted nuisance starts at "none"
-            b.setdefault(k, np.zeros(param_size(k, len(m.cable_idx))) if param_size(k, 2) > 1
-                         else 0.0)
+            b.setdefault(k, np.zeros(m.shape(k)) if m.shape(k) else 0.0)
         b.update(cfg.fixed)
         if {"frame_rotation", "frame_translation"} & (set(cfg.fit) - set(cfg.init)):
             # a fitted camera frame starts at the rigid alignment of the first samples
@@ -240,15 +263,15 @@ def fit(model: Model | Sequence[Model], cfg: FitConfig, progress: bool = True) -
         draw = {}
         for k in cfg.fit:  # one draw per parameter, shared by the experiments
             kind, lo, hi = cfg.bound(k)
-            size = param_size(k, len(models[0].cable_idx))
-            u = rng.uniform(-1, 1, size)
-            draw[k] = (kind, lo, hi, u if size > 1 else u[0])
+            u = rng.uniform(-1, 1, models[0].shape(k))
+            draw[k] = (kind, lo, hi, u)
         one = []
         for v0 in init:
             v = dict(v0)
             for k, (kind, lo, hi, u) in draw.items():
                 x = np.asarray(v0[k], float)
-                u = np.broadcast_to(u, x.shape) if np.ndim(u) == 0 else u[:np.size(x)]
+                u = np.broadcast_to(u, x.shape) if np.ndim(u) == 0 else \
+                    np.resize(u, x.shape)  # another experiment's count of cables or markers
                 x = x * np.exp(u * math.log(cfg.spread)) if kind == "log" \
                     else x + u * cfg.spread_lin
                 eps = 1e-6 * (hi - lo)
@@ -258,11 +281,20 @@ def fit(model: Model | Sequence[Model], cfg: FitConfig, progress: bool = True) -
     z_init = jnp.asarray(np.stack([tr.to_z(v) for v in starts]), models[0].body.rest_x.dtype)
     fixed = [{k: v for k, v in b.items() if k not in cfg.fit} for b in bases]
 
-    def res_fn(z):
+    def sim_fn(z):  # the rollouts: depend on z[tr.sim_index] only
         per = tr.to_values(z)
-        return jnp.concatenate([
-            residuals(m, {**f, **v}, cfg.marker_weight, cfg.tension_weight)
-            for m, f, v in zip(models, fixed, per, strict=True)])
+        return [simulate_raw(m, {**f, **v}) for m, f, v in zip(models, fixed, per, strict=True)]
+
+    def post_fn(z, sims):  # what the lab records of them, and the residuals
+        per = tr.to_values(z)
+        return _residual_vector(models, [{**f, **v} for f, v in zip(fixed, per, strict=True)],
+                                sims, cfg)
+
+    def res_fn(z):
+        return post_fn(z, sim_fn(z))
+
+    def jac_fn(z):
+        return jacobian(sim_fn, post_fn, z, tr.sim_index)
 
     def loss_fn(z):
         return 0.5 * jnp.mean(res_fn(z) ** 2)
@@ -274,7 +306,7 @@ def fit(model: Model | Sequence[Model], cfg: FitConfig, progress: bool = True) -
     elif cfg.optimizer == "adam":
         opt = optax.adam(cfg.learning_rate)
     else:
-        opt = _levenberg_marquardt(res_fn, cfg.damping)
+        opt = _levenberg_marquardt(res_fn, jac_fn, cfg.damping)
     value_and_grad = optax.value_and_grad_from_state(loss_fn)
 
     def one_iter(carry, _):
@@ -294,7 +326,7 @@ def fit(model: Model | Sequence[Model], cfg: FitConfig, progress: bool = True) -
         (z, state), vals = jax.lax.scan(one_iter, (z, state), None, length=cfg.check_every)
         return z, state, vals
 
-    chunk_b = jax.jit(jax.vmap(chunk, out_axes=(0, 0, 1)))
+    chunk_b = compile_fn(jax.vmap(chunk, out_axes=(0, 0, 1)))
     state = jax.vmap(opt.init)(z_init)
     z = z_init
     hist = []
@@ -321,17 +353,18 @@ def fit(model: Model | Sequence[Model], cfg: FitConfig, progress: bool = True) -
             break
     bar.close()
     history = np.concatenate(hist, axis=0)
-    final = np.asarray(jax.jit(jax.vmap(loss_fn))(z))
+    final = np.asarray(compile_fn(jax.vmap(loss_fn))(z))
     final = np.where(np.isfinite(final), final, np.inf)
     best = int(np.argmin(final))
     per_start = [[to_host({**f, **v}) for f, v in zip(fixed, tr.to_values(z[j]), strict=True)]
                  for j in range(len(final))]
     start_values = [tr.combine(v) for v in per_start]
     values = start_values[best]
-    sigma, chi2, n = _gauss_newton_sigma(models, per_start[best], tr, cfg)
+    sigma, chi2, n, gain = _gauss_newton_sigma(models, per_start[best], tr, cfg)
     return FitResult(values=values, sigma=sigma, loss=float(final[best]), history=history,
                      start_values=start_values, start_losses=final,
-                     iterations=len(history), converged=converged,
+                     iterations=len(history), converged=converged and gain < GN_GAIN_TOL,
+                     gn_gain=gain,
                      seconds=time.perf_counter() - t_start, compile_seconds=compile_s,
                      n_residuals=n, reduced_chi2=chi2)
 
@@ -349,16 +382,15 @@ class _levenberg_marquardt:
     (loss not decreased) leaves z and raises λ ×4; an accepted one lowers it ×1/3.
     """
 
-    def __init__(self, res_fn, damping0: float = 1.0):
-        self.res_fn = res_fn
+    def __init__(self, res_fn, jac_fn, damping0: float = 1.0):
+        self.res_fn, self.jac_fn = res_fn, jac_fn  # jac_fn(z) → (r, J (n, p))
         self.damping0 = damping0
 
     def init(self, z):
         return _LMState(damping=jnp.asarray(self.damping0, z.dtype))
 
     def update(self, z, state):
-        r, jvp_fn = jax.linearize(self.res_fn, z)
-        J = jax.vmap(jvp_fn, out_axes=1)(jnp.eye(z.shape[0], dtype=z.dtype))  # (n, p)
+        r, J = self.jac_fn(z)  # (n,), (n, p)
         g = J.T @ r
         H = J.T @ J
         d = jnp.diag(H)
@@ -374,37 +406,53 @@ class _levenberg_marquardt:
 
 def _gauss_newton_sigma(models, per_exp: list[dict], tr: _Transform, cfg: FitConfig):
     """1σ of the fitted parameters from ``s² (JᵀJ)⁻¹`` (J in physical units, forward mode;
-    the nuisance parameters are marginalised, i.e. their uncertainty widens the others')."""
+    the nuisance parameters are marginalised, i.e. their uncertainty widens the others').
+    Returns ``(σ, s², n, gain)`` with ``gain = rᵀ J (JᵀJ)⁺ Jᵀ r`` the χ² a full Gauss–Newton
+    step would remove (how far from its minimum the fit stopped)."""
     dtype = models[0].body.rest_x.dtype
-    p0 = jnp.concatenate([jnp.atleast_1d(jnp.asarray(per_exp[j or 0][k], dtype))
+    p0 = jnp.concatenate([jnp.asarray(per_exp[j or 0][k], dtype).reshape(-1)
                           for k, j, _, _ in tr.slots])
 
-    def res(p):
+    def values(p):
         vals = [dict(v) for v in per_exp]
-        i = 0
-        for k, j, size, _ in tr.slots:
-            x = p[i:i + size] if param_size(k, 2) > 1 else p[i]
-            i += size
+        for (k, j, shape, _), (_, _, i, size) in zip(tr.slots, tr.spans, strict=True):
             for jj in (range(tr.n_exp) if j is None else (j,)):
-                vals[jj][k] = x
-        return jnp.concatenate([residuals(m, v, cfg.marker_weight, cfg.tension_weight)
-                                for m, v in zip(models, vals, strict=True)])
+                vals[jj][k] = p[i:i + size].reshape(shape)
+        return vals
 
-    r = np.asarray(jax.jit(res)(p0), float)
-    J = np.asarray(jax.jit(jax.jacfwd(res))(p0), float)
+    def sim(p):
+        return [simulate_raw(m, v) for m, v in zip(models, values(p), strict=True)]
+
+    r, J = compile_fn(lambda p: jacobian(sim, lambda q, s: _residual_vector(
+        models, values(q), s, cfg), p, tr.sim_index))(p0)
+    r, J = np.asarray(r, float), np.asarray(J, float)
     n = sum(n_residuals(m, cfg.tension_weight) for m in models)
     k = J.shape[1]
     chi2 = float(r @ r / max(n - k, 1))
     scale = np.linalg.norm(J, axis=0)  # columns in mm, rad, kPa, …: equilibrate before pinv
     scale = np.where(scale > 0, scale, 1.0)
     Js = J / scale
-    cov = chi2 * np.linalg.pinv(Js.T @ Js) / np.outer(scale, scale)
+    info_inv = np.linalg.pinv(Js.T @ Js)
+    g = Js.T @ r
+    gain = float(g @ info_inv @ g)
+    cov = chi2 * info_inv / np.outer(scale, scale)
     sd = np.sqrt(np.clip(np.diag(cov), 0, None))
     per = [{} for _ in models]
     i = 0
-    for name, j, size, _ in tr.slots:
-        v = sd[i:i + size].tolist() if param_size(name, 2) > 1 else float(sd[i])
+    for name, j, shape, _ in tr.slots:
+        size = int(np.prod(shape))
+        v = sd[i:i + size].reshape(shape).tolist() if shape else float(sd[i])
         i += size
         for jj in (range(tr.n_exp) if j is None else (j,)):
             per[jj][name] = v
-    return tr.combine(per), chi2, n
+    return tr.combine(per), chi2, n, gain
+
+
+def _residual_vector(models, values: list[dict], sims, cfg: FitConfig):
+    """All experiments' residuals of the simulations ``sims`` (one ``simulate_raw`` result per
+    experiment), with the prior of fitted marker offsets."""
+    r = [residuals_of(m, v, mk, ten, cfg.marker_weight, cfg.tension_weight)
+         for m, v, (mk, ten) in zip(models, values, sims, strict=True)]
+    if "marker_offsets" in cfg.fit:
+        r += [jnp.reshape(v["marker_offsets"], -1) / cfg.marker_offset_prior for v in values]
+    return jnp.concatenate(r)

@@ -101,27 +101,38 @@ def read_tracks(path: str | Path, names) -> tuple[np.ndarray, np.ndarray, np.nda
     return frames, markers, valid
 
 
-def read_commands(path: str | Path, cables, dt: float, steps: int) -> np.ndarray:
-    """Commands (steps, C) on the simulator's steps: step k (from k·dt to (k+1)·dt) applies the
-    last logged command at or before k·dt."""
+def read_command_log(path: str | Path) -> tuple[list, np.ndarray, list]:
+    """``(header, times (K,), rows)`` of a command log (a ``time`` column and one per cable),
+    the times checked: numeric, not decreasing, from t = 0."""
     path = Path(path)
     header, rows = _read_rows(path)
     if "time" not in header:
         raise DataError(f"{path.name}: the header needs a 'time' column, got {header}")
-    missing = [c for c in cables if c.lower() not in header]
-    if missing:
-        raise DataError(f"{path.name}: no column for cables {missing}")
-    idx = [header.index(c.lower()) for c in cables]
     it = header.index("time")
     t = np.array([_number(r[it], path, ln) for ln, r in enumerate(rows, start=2)])
-    vals = np.array([[_number(r[i], path, ln) for i in idx] for ln, r in enumerate(rows, 2)])
-    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(vals))):
-        raise DataError(f"{path.name}: missing or non-numeric time or command values")
+    if not np.all(np.isfinite(t)):
+        raise DataError(f"{path.name}: missing or non-numeric time values")
     if np.any(np.diff(t) < 0):
         raise DataError(f"{path.name}: times must not decrease")
     if t[0] > 1e-9:
         raise DataError(f"{path.name}: the log starts at {t[0]:g} s; the commands before it are "
                         f"unknown (log from t = 0)")
+    return header, t, rows
+
+
+def read_commands(path: str | Path, cables, dt: float, steps: int, log=None) -> np.ndarray:
+    """Commands (steps, C) on the simulator's steps: step k (from k·dt to (k+1)·dt) applies the
+    last logged command at or before k·dt. ``log``: the file already read by
+    :func:`read_command_log`."""
+    path = Path(path)
+    header, t, rows = read_command_log(path) if log is None else log
+    missing = [c for c in cables if c.lower() not in header]
+    if missing:
+        raise DataError(f"{path.name}: no column for cables {missing}")
+    idx = [header.index(c.lower()) for c in cables]
+    vals = np.array([[_number(r[i], path, ln) for i in idx] for ln, r in enumerate(rows, 2)])
+    if not np.all(np.isfinite(vals)):
+        raise DataError(f"{path.name}: missing or non-numeric command values")
     k = np.searchsorted(t, np.arange(steps) * dt + 1e-9, side="right") - 1
     return vals[k]
 
@@ -149,18 +160,17 @@ def load_lab(setup: str | Path) -> Experiment:
     dt = float(s.get("dt", 0.01))
     times, markers, valid = read_tracks(setup.parent / s["tracks"], names)
     cables = s.get("cables")
-    header, rows = _read_rows(setup.parent / s["commands"])
+    log = read_command_log(setup.parent / s["commands"])
+    header, t_cmd, _ = log
     if cables is None:
         cables = [c for c in header if c != "time"]
     if "duration" in s:
         steps = int(round(float(s["duration"]) / dt))
     else:  # to the last marker sample or past the last logged command, whichever is later
-        last_cmd = _number(rows[-1][header.index("time")], Path(s["commands"]), len(rows) + 1) \
-            if "time" in header else 0.0
-        steps = max(int(math.ceil(times[-1] / dt - 1e-9)), int(last_cmd / dt + 1e-9) + 1)
+        steps = max(int(math.ceil(times[-1] / dt - 1e-9)), int(t_cmd[-1] / dt + 1e-9) + 1)
     if steps < 1:
         raise DataError(f"{setup.name}: the experiment is shorter than one step of {dt} s")
-    commands = read_commands(setup.parent / s["commands"], cables, dt, steps)
+    commands = read_commands(setup.parent / s["commands"], cables, dt, steps, log)
     return Experiment(scene=s["scene"], mesh=s.get("mesh", f"{s['scene']}_coarse"),
                       kind="dynamic", cable_names=tuple(cables), commands=commands,
                       markers=markers, marker_rest=rest, dt=dt, cable_mode=s["cable_mode"],
@@ -184,7 +194,8 @@ def generate_lab(folder: str | Path, scene: str = "leg", truth: dict | None = No
                  commands: np.ndarray | None = None, rows: int = 200, noise: float = 0.5,
                  rate: float = 120.0, rotation=(0.0, 0.0, 0.0), translation=(0.0, 0.0, 0.0),
                  time_offset: float = 0.0, dropout: float = 0.0,
-                 command_rate: float | None = None, seed: int = 0, **generate_kw) -> Path:
+                 command_rate: float | None = None, marker_error=None, seed: int = 0,
+                 **generate_kw) -> Path:
     """Simulate a dynamic experiment with known parameters and write it as lab files.
 
     The markers (noise-free, after every simulator step, and the reset state at t = 0) are
@@ -192,9 +203,12 @@ def generate_lab(folder: str | Path, scene: str = "leg", truth: dict | None = No
     rad; translation, mm), on a clock ``time_offset`` s behind the commands (a sample at camera
     time t shows the body at command time t + time_offset), a ``dropout`` fraction of samples
     left out, with Gaussian noise ``noise`` (mm); the commands are logged at ``command_rate``
-    Hz (default: every step). ``generate_kw`` go to :func:`~tripod.sysid.model.generate`
-    (mesh, cable_mode, gravity, dt, markers, material, …). The truth, the frame and the offset
-    are written into the setup (for reports; the fit never reads them). Returns the setup path.
+    Hz (default: every step). ``marker_error``: a placement error, the markers' true
+    attachment points minus the positions the setup states ((M, 3) mm; or a number, the 1σ of
+    random errors), which a fit can take as ``marker_offsets``. ``generate_kw`` go to
+    :func:`~tripod.sysid.model.generate` (mesh, cable_mode, gravity, dt, markers, material,
+    …). The truth, the frame, the clock offset and the placement errors are written into the
+    setup (for reports; the fit never reads them). Returns the setup path.
     """
     exp = generate(scene, "dynamic", truth, rows=rows, noise=noise, seed=seed,
                    commands=commands, with_tensions=False, add_noise=False, **generate_kw)
@@ -234,9 +248,16 @@ def generate_lab(folder: str | Path, scene: str = "leg", truth: dict | None = No
     truth_out = dict(exp.truth or {})
     truth_out.update(frame_rotation=list(map(float, rotation)),
                      frame_translation=list(map(float, translation)), time_shift=time_offset)
+    stated = exp.marker_rest
+    if marker_error is not None:
+        err = np.asarray(marker_error, float)
+        err = (np.random.default_rng(seed + 11).normal(0.0, float(err), stated.shape)
+               if err.ndim == 0 else np.broadcast_to(err, stated.shape))
+        stated = stated - err
+        truth_out["marker_offsets"] = err.tolist()
     setup = dict(scene=exp.scene, mesh=exp.mesh, cable_mode=exp.cable_mode, dt=exp.dt,
                  gravity=list(exp.gravity), marker_noise=noise,
-                 markers={n: exp.marker_rest[m].tolist() for m, n in enumerate(names)},
+                 markers={n: stated[m].tolist() for m, n in enumerate(names)},
                  cables=list(exp.cable_names), duration=end, tracks="tracks.csv",
                  commands="commands.csv", truth=truth_out)
     path = folder / "setup.json"

@@ -13,6 +13,7 @@ import numpy as np
 from tripod.fem import pipeline
 from tripod.fem.cables import embed_points
 from tripod.fem.types import PARAM_NAMES, Params, SimConfig
+from tripod.fem.xla import SYSID_COMPILER_OPTIONS
 from tripod.robot import scenes
 from tripod.sysid.data import CABLE_MODES, DataError, Experiment, default_markers
 
@@ -30,6 +31,7 @@ PARAM_SPACE = {
     "frame_rotation": ("lin", -3.0, 3.0),
     "frame_translation": ("lin", -5000.0, 5000.0),
     "time_shift": ("lin", -0.1, 0.1),
+    "marker_offsets": ("lin", -20.0, 20.0),
 }
 
 #: Per-experiment nuisance parameters (in a fit of several experiments each has its own):
@@ -37,16 +39,28 @@ PARAM_SPACE = {
 #: calibration error); ``frame_rotation`` (3,) rotation vector (rad) and
 #: ``frame_translation`` (3,) (mm) of the rigid map from the robot's frame to the camera's
 #: (measured = R x + p); ``time_shift`` (s): the marker clock's offset (marker sample at
-#: time t shows the body at command time t + time_shift; needs ``marker_times``).
-NUISANCE = ("offsets", "frame_rotation", "frame_translation", "time_shift")
+#: time t shows the body at command time t + time_shift; needs ``marker_times``);
+#: ``marker_offsets`` (M, 3) (mm, robot frame): each marker's placement error, the true
+#: attachment point minus the one the setup states (to first order in the body's rotation).
+NUISANCE = ("offsets", "frame_rotation", "frame_translation", "time_shift", "marker_offsets")
+#: The nuisance parameters that act on the simulated tracks, not on the simulation
+#: (:func:`observe`): their Jacobian columns need no tangent through the rollout.
+OBSERVATION = ("frame_rotation", "frame_translation", "time_shift", "marker_offsets")
 
 if set(PARAM_SPACE) != set(PARAM_NAMES) | set(NUISANCE):  # a new Params field needs a range
     raise RuntimeError(f"PARAM_SPACE {sorted(PARAM_SPACE)} does not cover {PARAM_NAMES}")
 
 
-def param_size(name: str, n_cables: int) -> int:
-    """Number of components of a fittable parameter."""
-    return {"offsets": n_cables, "frame_rotation": 3, "frame_translation": 3}.get(name, 1)
+def compile_fn(fun):
+    """``jax.jit`` with the system identification programs' compiler options
+    (:data:`tripod.fem.xla.SYSID_COMPILER_OPTIONS`: clear of a YNNPACK crash)."""
+    return jax.jit(fun, compiler_options=SYSID_COMPILER_OPTIONS)
+
+
+def param_shape(name: str, n_cables: int, n_markers: int) -> tuple:
+    """Shape of a fittable parameter's value (``()`` for a scalar)."""
+    return {"offsets": (n_cables,), "frame_rotation": (3,), "frame_translation": (3,),
+            "marker_offsets": (n_markers, 3)}.get(name, ())
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,6 +80,10 @@ class Model:
     @property
     def body(self):
         return self.scene.body
+
+    def shape(self, name: str) -> tuple:
+        """Shape of parameter ``name``'s value in this experiment (:func:`param_shape`)."""
+        return param_shape(name, len(self.cable_idx), len(self.marker_nodes))
 
 
 def build_model(e: Experiment, cg_iters: int = 16, max_marker_outside: float = 2.0,
@@ -128,11 +146,52 @@ def simulate(model: Model, values: dict):
     Offsets add to displacement commands (a cable's zero-length calibration error); in force
     mode they add to the commanded tension. Differentiable in every value.
     """
+    mk, ten = simulate_raw(model, values)
+    return observe(model, values, mk), ten
+
+
+def simulate_raw(model: Model, values: dict):
+    """The simulation itself: markers (rows, M, 3) after each row, in the robot's frame at the
+    stated marker positions, and tensions (rows, C). Depends on no :data:`OBSERVATION`
+    parameter."""
     e = model.experiment
-    mk, ten = simulate_with(model, values, e.commands, e.gravity)
-    if e.marker_times is not None:
-        mk = _at_times(model, values, mk, e.marker_times)
-    return _to_camera(values, mk), ten
+    return simulate_with(model, values, e.commands, e.gravity)
+
+
+def observe(model: Model, values: dict, mk, times=None):
+    """What the lab records of simulated markers ``mk`` (rows, M, 3): each marker moved by its
+    placement error (``marker_offsets``), sampled at the marker clock's times (``times``,
+    default the experiment's ``marker_times``; shifted by ``time_shift``) and mapped into the
+    camera frame. The :data:`OBSERVATION` parameters act here only."""
+    times = model.experiment.marker_times if times is None else times
+    if times is not None:
+        mk = _at_times(model, values, mk, times)
+    if "marker_offsets" in values:
+        mk = mk + jnp.asarray(values["marker_offsets"], mk.dtype)
+    return _to_camera(values, mk)
+
+
+def jacobian(sim, post, z, sim_idx):
+    """``(r, J (n, p))`` of ``r(z) = post(z, sim(z))`` by forward mode, where ``sim`` (the
+    rollouts) depends on ``z[sim_idx]`` only. Only those tangents run through the simulation;
+    the others (:data:`OBSERVATION` parameters) go through ``post`` alone, so a camera frame,
+    a clock offset and marker offsets add no simulation cost (a two-experiment lab fit of 16
+    parameters pushes 2 tangents through the rollout instead of 16)."""
+    p = z.shape[-1]
+    sim_idx = np.asarray(sim_idx, int)
+    obs_idx = np.setdiff1d(np.arange(p), sim_idx)
+    eye = jnp.eye(p, dtype=z.dtype)
+    s, lin = jax.linearize(lambda a: sim(z.at[sim_idx].set(a)), z[sim_idx])
+    r, plin = jax.linearize(post, z, s)
+    cols = []
+    if len(sim_idx):
+        ds = jax.vmap(lin)(eye[sim_idx][:, sim_idx])
+        cols.append(jax.vmap(plin)(eye[sim_idx], ds))
+    if len(obs_idx):
+        zero = jax.tree_util.tree_map(jnp.zeros_like, s)
+        cols.append(jax.vmap(lambda d: plin(d, zero))(eye[obs_idx]))
+    order = np.argsort(np.concatenate([sim_idx, obs_idx]))
+    return r, jnp.concatenate(cols)[order].T
 
 
 def read_markers(model: Model, x):
@@ -189,7 +248,7 @@ def initial_frame(model: Model, values: dict, rotation=None) -> tuple[np.ndarray
     e = model.experiment
     plain = {k: v for k, v in values.items() if k not in ("frame_rotation", "frame_translation",
                                                            "time_shift")}
-    sim = np.asarray(jax.jit(lambda: simulate(model, plain))()[0], float)
+    sim = np.asarray(compile_fn(lambda: simulate(model, plain))()[0], float)
     valid = np.ones(e.markers.shape[:2], bool) if e.marker_valid is None else e.marker_valid
     a, b = sim[valid], np.asarray(e.markers, float)[valid]
     if rotation is not None or e.markers.shape[1] < 3:
@@ -236,8 +295,15 @@ def simulate_with(model: Model, values: dict, commands, gravity):
 def residuals(model: Model, values: dict, marker_weight: float = 1.0,
               tension_weight: float = 1.0) -> jnp.ndarray:
     """Flat residual vector in units of the measurement noise (times the weights)."""
+    mk, ten = simulate_raw(model, values)
+    return residuals_of(model, values, mk, ten, marker_weight, tension_weight)
+
+
+def residuals_of(model: Model, values: dict, mk, ten, marker_weight: float = 1.0,
+                 tension_weight: float = 1.0) -> jnp.ndarray:
+    """:func:`residuals` of a given simulation ``(mk, ten)`` of :func:`simulate_raw`."""
     e = model.experiment
-    mk, ten = simulate(model, values)
+    mk = observe(model, values, mk)
     d = mk - jnp.asarray(e.markers, mk.dtype)
     if e.marker_valid is not None:  # a missing sample contributes nothing
         d = d * jnp.asarray(e.marker_valid, mk.dtype)[..., None]
@@ -344,7 +410,7 @@ def generate(scene: str = "leg", kind: str = "static", truth: dict | None = None
     model = build_model(placeholder, cg_iters=cg_iters, material=material, dtype=dtype)
     vals = nominal_values(model)
     vals.update(truth)
-    mk, ten = jax.jit(lambda: simulate(model, vals))()
+    mk, ten = compile_fn(lambda: simulate(model, vals))()
     mk, ten = np.asarray(mk, float), np.asarray(ten, float)
     if not (np.all(np.isfinite(mk)) and np.all(np.isfinite(ten))):
         raise pipeline.SimulationError("the synthetic experiment diverged")
