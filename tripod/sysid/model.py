@@ -42,9 +42,9 @@ PARAM_SPACE = {
 #: time t shows the body at command time t + time_shift; needs ``marker_times``);
 #: ``marker_offsets`` (M, 3) (mm, robot frame): each marker's placement error, the true
 #: attachment point minus the one the setup states (to first order in the body's rotation).
-#: With a fitted camera frame, a rigid motion of all markers together is the frame's (a
-#: common shift exactly, a common rotation nearly, as the body moves little), so the fitted
-#: offsets are the errors' non-rigid part (see ``FitConfig.marker_offset_prior``).
+#: With a fitted camera frame, a common shift of all markers is the frame's translation, and
+#: part of a common rotation goes into the frame's rotation (the prior on the offsets,
+#: ``FitConfig.marker_offset_prior``, picks the split): compare fitted frames with care.
 NUISANCE = ("offsets", "frame_rotation", "frame_translation", "time_shift", "marker_offsets")
 #: The nuisance parameters that act on the simulated tracks, not on the simulation
 #: (:func:`observe`): their Jacobian columns need no tangent through the rollout.
