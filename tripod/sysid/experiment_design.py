@@ -36,7 +36,6 @@ from tripod.fem.types import PARAM_NAMES, Params
 from tripod.sysid.data import CABLE_MODES, DataError, Experiment, default_markers
 from tripod.sysid.model import (
     NUISANCE,
-    OBSERVATION,
     PARAM_SPACE,
     build_model,
     compile_fn,
@@ -44,6 +43,7 @@ from tripod.sysid.model import (
     nominal_values,
     observe,
     simulate_with,
+    simulation_index,
     synthetic_commands,
 )
 
@@ -168,11 +168,7 @@ def fisher(model, values: dict, names, commands, gravity, times=None, noise: flo
     (:func:`~tripod.sysid.model.jacobian`).
     """
     layout = _directions(model, names)
-    sizes = [int(np.prod(shape)) for _, shape in layout]
-    starts = np.cumsum([0] + sizes)
-    sim_idx = np.concatenate([np.arange(starts[j], starts[j + 1])
-                              for j, (k, _) in enumerate(layout) if k not in OBSERVATION]
-                             + [np.zeros(0, int)])
+    size = sum(int(np.prod(shape)) for _, shape in layout)
 
     def sim(a):
         return simulate_with(model, _perturbed(values, layout, a), commands, gravity)[0]
@@ -180,7 +176,8 @@ def fisher(model, values: dict, names, commands, gravity, times=None, noise: flo
     def post(a, mk):
         return observe(model, _perturbed(values, layout, a), mk, times).reshape(-1) / noise
 
-    _, J = jacobian(sim, post, jnp.zeros(int(starts[-1]), model.body.rest_x.dtype), sim_idx)
+    _, J = jacobian(sim, post, jnp.zeros(size, model.body.rest_x.dtype),
+                    simulation_index(layout))
     return J.T @ J
 
 

@@ -18,7 +18,6 @@ from tqdm.auto import tqdm
 from tripod.fem import pipeline
 from tripod.sysid.model import (
     NUISANCE,
-    OBSERVATION,
     PARAM_SPACE,
     Model,
     compile_fn,
@@ -28,6 +27,7 @@ from tripod.sysid.model import (
     nominal_values,
     residuals_of,
     simulate_raw,
+    simulation_index,
     to_host,
 )
 
@@ -147,15 +147,9 @@ class _Transform:
         self.names = list(cfg.fit)
         sizes = [int(np.prod(shape)) for _, _, shape, _ in self.slots]
         starts = np.cumsum([0] + sizes)
-        #: z entries the simulation depends on (not :data:`OBSERVATION` parameters)
-        self.sim_index = np.concatenate(
-            [np.arange(starts[i], starts[i + 1]) for i, (k, _, _, _) in enumerate(self.slots)
-             if k not in OBSERVATION] + [np.zeros(0, int)])
+        #: z entries the simulation depends on (not the observation parameters)
+        self.sim_index = simulation_index([(k, shape) for k, _, shape, _ in self.slots])
         self.spans = [(k, j, starts[i], sizes[i]) for i, (k, j, _, _) in enumerate(self.slots)]
-
-    @property
-    def size(self) -> int:
-        return sum(int(np.prod(shape)) for _, _, shape, _ in self.slots)
 
     def to_values(self, z) -> list[dict]:
         """One dict of fitted values per experiment (shared ones repeated)."""

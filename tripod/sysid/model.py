@@ -174,6 +174,17 @@ def observe(model: Model, values: dict, mk, times=None):
     return _to_camera(values, mk)
 
 
+def simulation_index(layout) -> np.ndarray:
+    """Entries of a flat parameter vector laid out as ``layout`` [(name, shape), …] that the
+    simulation depends on (every name but the :data:`OBSERVATION` ones): the ``sim_idx`` of
+    :func:`jacobian`."""
+    sizes = [int(np.prod(shape)) for _, shape in layout]
+    starts = np.cumsum([0] + sizes)
+    return np.concatenate([np.arange(starts[i], starts[i + 1])
+                           for i, (k, _) in enumerate(layout) if k not in OBSERVATION]
+                          + [np.zeros(0, int)])
+
+
 def jacobian(sim, post, z, sim_idx):
     """``(r, J (n, p))`` of ``r(z) = post(z, sim(z))`` by forward mode, where ``sim`` (the
     rollouts) depends on ``z[sim_idx]`` only. Only those tangents run through the simulation;
@@ -188,7 +199,7 @@ def jacobian(sim, post, z, sim_idx):
     r, plin = jax.linearize(post, z, s)
     cols = []
     if len(sim_idx):
-        ds = jax.vmap(lin)(eye[sim_idx][:, sim_idx])
+        ds = jax.vmap(lin)(jnp.eye(len(sim_idx), dtype=z.dtype))
         cols.append(jax.vmap(plin)(eye[sim_idx], ds))
     if len(obs_idx):
         zero = jax.tree_util.tree_map(jnp.zeros_like, s)
