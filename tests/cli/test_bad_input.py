@@ -47,6 +47,8 @@ CASES = [
     (eval_cli, ["{tmp}/no_run"], "no run or checkpoint"),
     (eval_cli, ["{tmp}/run"], "checkpoint"),
     (eval_cli, ["--goals", "0"], "--goals"),
+    (eval_cli, ["--env-set", "noequals"], "KEY=VALUE"),
+    (eval_cli, ["--env-set", "goal_radius=1", "--no-progress"], "goal_radius"),
     (eval_cli, ["--waypoints", "{tmp}/missing.npy"], "not found"),
     (eval_cli, ["--waypoints", "{tmp}/wp.npy", "--no-progress"], "(K, 2)"),
     (sim, ["--commands", "{tmp}/missing.npy"], "not found"),

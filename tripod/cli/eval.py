@@ -13,13 +13,15 @@ Examples::
     python -m tripod.eval policies/tripod_walk_raw         # the raw-action policy
     python -m tripod.eval runs/train-… --goals 50 --seed 1 --video
     python -m tripod.eval --controller gait                # the scripted steering baseline
+    python -m tripod.eval policies/tripod_walk_raw --env-set randomize_E=0.2 \
+        randomize_nu=0.2 randomize_friction=0.2        # E, ν, μ drawn ±20 % per goal
 """
 
 from __future__ import annotations
 
 import time
 
-from tripod.cli.common import ArgumentParser, add_common, guard
+from tripod.cli.common import ArgumentParser, add_common, guard, key_values
 from tripod.train.evaluate import SHIPPED, evaluate_controller, evaluate_run, load_waypoints
 
 PROG = "python -m tripod.eval"
@@ -43,6 +45,8 @@ def parser() -> ArgumentParser:
     p.add_argument("--video", action="store_true",
                    help="also write walk.gif: the robot walking to the first goals")
     p.add_argument("--video-goals", type=int, default=3, help="goals shown in the video")
+    p.add_argument("--env-set", nargs="*", help="env config overrides KEY=VALUE on top of the "
+                   "run's (e.g. domain randomisation: randomize_E=0.2)")
     return p
 
 
@@ -59,14 +63,16 @@ def run(argv=None) -> dict:
     out = a.out or f"runs/eval-{time.strftime('%Y%m%d-%H%M%S')}"
     wp = load_waypoints(a.waypoints) if a.waypoints else None
     video = a.video_goals if a.video else 0
+    env_set = key_values(a.env_set, "--env-set")
     if a.controller:
         res = evaluate_controller(out, a.goals, a.seed, a.max_steps, a.path_steps, a.radius,
                                   a.spacing, wp, progress=not a.no_progress, path=not a.no_path,
-                                  directions=a.directions, video_goals=video)
+                                  directions=a.directions, video_goals=video,
+                                  env_overrides=env_set)
     else:
         res = evaluate_run(a.run, out, a.goals, a.seed, a.max_steps, a.path_steps, a.radius,
                            a.spacing, wp, progress=not a.no_progress, path=not a.no_path,
-                           video_goals=video)
+                           video_goals=video, env_overrides=env_set)
     if "goals" in res:
         g = res["goals"]
         print(f"success {100 * g['success_rate']:.0f} % of {g['n_goals']}, mean steps "

@@ -87,14 +87,22 @@ def _position(env, states):
     return jax.vmap(lambda ps: env.scene.tip(ps.x) - env._tip0)(states.pipeline_state)
 
 
+def control_steps(env) -> int:
+    """Physics steps (0.01 s) per env step (action) of ``env``."""
+    return int(getattr(env.config, "control_steps", 1))
+
+
 def evaluate_goals(env, policy, n_goals: int = 50, seed: int = 0, max_steps: int = 1000,
                    progress: bool = True) -> dict:
-    """The study's protocol on a TripodWalk env (see the module docstring)."""
+    """The study's protocol on a TripodWalk env (see the module docstring). ``max_steps`` and
+    the reported steps count physics steps of 0.01 s, as the study's, whatever the env's
+    control period (an env holding each action for k steps gets ``max_steps / k`` actions)."""
     keys = jax.random.split(jax.random.PRNGKey(seed), n_goals)
     s0 = jax.jit(jax.vmap(env.reset))(keys)
     goals = np.asarray(s0.info["goal"])
+    k = control_steps(env)
     t0 = time.perf_counter()
-    m, done, pos = _rollout_batch(env, policy, s0, max_steps, progress=progress,
+    m, done, pos = _rollout_batch(env, policy, s0, -(-max_steps // k), progress=progress,
                                   desc="goals")
     wall = time.perf_counter() - t0
     T = len(done)
@@ -106,7 +114,8 @@ def evaluate_goals(env, policy, n_goals: int = 50, seed: int = 0, max_steps: int
     closest = dist[closest_t, np.arange(n_goals)]
     closest_pos = pos[closest_t, np.arange(n_goals), :2]
     fell = m["fell"].max(0) > 0
-    return dict(n_goals=n_goals, seed=seed, max_steps=max_steps,
+    first = first * k  # physics steps
+    return dict(n_goals=n_goals, seed=seed, max_steps=max_steps, control_steps=k,
                 success_rate=float(success.mean()), mean_steps=float(first.mean()),
                 mean_closest_distance_mm=float(closest.mean()),
                 fell_rate=float(fell.mean()), wall_seconds=round(wall, 1),
@@ -150,9 +159,11 @@ def _path_deviation(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
 
 def evaluate_path(track_env, policy, max_steps: int = 2000, progress: bool = True) -> dict:
     """Follow the TripodTrack env's waypoints from the settled start; deviation from the path
-    (start → waypoints polyline) over the steps taken."""
+    (start → waypoints polyline) over the steps taken (physics steps, as
+    :func:`evaluate_goals`)."""
     s0 = jax.jit(jax.vmap(track_env.reset))(jax.random.split(jax.random.PRNGKey(0), 1))
-    m, done, pos = _rollout_batch(track_env, policy, s0, max_steps, progress=progress,
+    k = control_steps(track_env)
+    m, done, pos = _rollout_batch(track_env, policy, s0, -(-max_steps // k), progress=progress,
                                   desc="path")
     T = len(done)
     end = int(np.argmax(done[:, 0] > 0) + 1) if done[:, 0].max() > 0 else T
@@ -161,7 +172,7 @@ def evaluate_path(track_env, policy, max_steps: int = 2000, progress: bool = Tru
     poly = np.concatenate([np.asarray(track_env._xy0)[None], wp])
     dev = _path_deviation(xy, poly)
     reached = bool(m["success"][:end, 0].max() > 0)
-    return dict(waypoints=wp.tolist(), steps=end, completed=reached,
+    return dict(waypoints=wp.tolist(), steps=end * k, completed=reached,
                 mean_deviation_mm=float(dev.mean()), max_deviation_mm=float(dev.max()),
                 final_distance_to_end_mm=float(np.linalg.norm(xy[-1] - wp[-1])),
                 path=xy[::5].tolist())
@@ -241,11 +252,15 @@ def evaluate_run(run_or_ckpt: str | Path = SHIPPED, out: str | Path | None = Non
                  n_goals: int = 50, seed: int = 0, max_steps: int = 1000,
                  path_steps: int = 2000, radius: float = 100.0, spacing: float = 20.0,
                  waypoints=None, progress: bool = True, path: bool = True,
-                 video_goals: int = 0) -> dict:
+                 video_goals: int = 0, env_overrides: dict | None = None) -> dict:
     """Evaluate a run (or checkpoint) and write ``eval.json`` (+ PNGs, and with
-    ``video_goals`` > 0 ``walk.gif``) into ``out`` (default: the run folder)."""
+    ``video_goals`` > 0 ``walk.gif``) into ``out`` (default: the run folder).
+    ``env_overrides`` change the run's env config (e.g. domain randomisation spreads; the
+    observation and action must stay the policy's)."""
     ckpt = latest_checkpoint(run_or_ckpt)
     policy, rc = load_policy(ckpt)
+    if env_overrides:
+        rc = dict(rc, env_config={**rc["env_config"], **env_overrides})
     run = Path(run_or_ckpt)
     out = Path(out) if out is not None else (run if run.is_dir() and (run / "config.json")
                                              .exists() else ckpt.parent)
@@ -254,7 +269,11 @@ def evaluate_run(run_or_ckpt: str | Path = SHIPPED, out: str | Path | None = Non
     env_cfg = envs.make_config(name, rc["env_config"])
     env = envs.make(name, rc["env_config"])
     policy = jax.jit(policy)
-    res = dict(env=name, checkpoint=str(ckpt), device=str(jax.devices()[0].device_kind))
+    if env.observation_size != rc.get("observation_size", env.observation_size):
+        raise ValueError(f"the env overrides change the observation size to "
+                         f"{env.observation_size}; the policy takes {rc['observation_size']}")
+    res = dict(env=name, checkpoint=str(ckpt), device=str(jax.devices()[0].device_kind),
+               env_overrides=dict(env_overrides or {}))
     if name == "TripodLeg":
         res.update(evaluate_leg(env, policy, progress=progress))
     else:
