@@ -11,6 +11,7 @@ from tripod import envs
 from tripod.envs.base import wrap_for_training
 from tripod.robot.pose import Pose
 from tripod.train.compat import device_put_replicated, patch_jax
+from tripod.train.evaluate import evaluate_goals
 
 
 @pytest.fixture(scope="module")
@@ -152,6 +153,39 @@ def test_track_env_advances_waypoints(walk):
     assert int(s.info["waypoint"]) == 1  # the first waypoint is where the robot stands
     np.testing.assert_allclose(s.obs[6:8], np.add(xy0, (60.0, 0.0)), atol=1e-4)
     assert float(s.done) == 0.0
+
+
+def test_held_actions_and_the_progress_term(walk):
+    """An action held for k physics steps is k steps of the same command; the progress term is
+    the approach speed over them; the study's protocol counts physics steps."""
+    cfg = envs.make_config("TripodWalk", dict(control_steps=3, w_progress=2.0, obs_velocity=True,
+                                              obs_goal_relative=True, obs_prev_action=True))
+    held = type(walk)(cfg, scene=walk.scene)
+    assert held.observation_size == 8 + 6 + 2 + 9
+    s0 = held.reset(jax.random.PRNGKey(3))
+    a = jnp.linspace(-0.8, 0.8, 9).astype(jnp.float32)
+    s1 = jax.jit(held.step)(s0, a)
+    ps = s0.pipeline_state
+    u = held.commands(a, s0.info)
+    for _ in range(3):
+        ps = walk._step(s0.info["params"], ps, u)
+    np.testing.assert_allclose(s1.pipeline_state.x, ps.x, rtol=1e-5, atol=1e-4)
+    d0, d1 = float(s0.metrics["distance"]), float(s1.metrics["distance"])
+    assert abs(d0 - d1) > 1e-3  # it moved
+    assert float(s1.metrics["reward_progress"]) == pytest.approx(2.0 * (d0 - d1) / 0.03,
+                                                                 rel=2e-3)
+    terms = [k for k in s1.metrics if k.startswith("reward_")]
+    assert float(s1.reward) == pytest.approx(sum(float(s1.metrics[k]) for k in terms),
+                                             rel=1e-5)
+    np.testing.assert_allclose(s1.obs[-9:], a, atol=1e-6)  # the last command, observed
+    # the default (study) reward has no progress term
+    assert float(jax.jit(walk.step)(walk.reset(jax.random.PRNGKey(3)), a)
+                 .metrics["reward_progress"]) == 0.0
+    # 7 physics steps of the protocol = 3 held actions, reported as 9 physics steps
+    res = evaluate_goals(held, lambda obs, key: (jnp.zeros(obs.shape[:-1] + (9,)), None),
+                         n_goals=2, max_steps=7, progress=False)
+    assert res["control_steps"] == 3
+    assert [e["steps"] for e in res["episodes"]] == [9, 9]
 
 
 def test_registry_and_bad_config():

@@ -184,8 +184,10 @@ def test_example_sweep_files_parse_and_expand():
         spec = sweep.load_spec(f)
         configs = sweep.expand(spec)
         assert configs and sweep.groups(spec, configs)
-    walk = sweep.load_spec(files[[f.name for f in files].index("walk_rewards.yaml")])
-    assert len(sweep.groups(walk, sweep.expand(walk))) == 1  # all vmapped: one compile
+    assert "raw_ablation.yaml" in {f.name for f in files}
+    for name in ("walk_rewards.yaml", "raw_ablation.yaml"):
+        walk = sweep.load_spec(files[[f.name for f in files].index(name)])
+        assert len(sweep.groups(walk, sweep.expand(walk))) == 1  # all vmapped: one compile
 
 
 def test_a_stopped_sweep_resumes_and_trains_only_what_was_left(tiny_run, tmp_path, monkeypatch):

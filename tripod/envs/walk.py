@@ -15,10 +15,15 @@ policy learning; the gait's state rides in ``info``, and the observation gains t
 phase as cos/sin and the playing gait's heading in the robot frame as cos/sin).
 Reward (the paper's equation, named terms with scales):
 ``20·(1 − ln(1+d)/ln(1+d_max)) − |roll°| − |pitch°| + v_x·sign(x_g−x) + v_y·sign(y_g−y)``
-(+ an optional success bonus). Terminates when the planar distance < ``success_radius``; ends
+(+ an optional success bonus, and an optional progress term ``w_progress · (d_before −
+d_after) / (control period)``, mm/s: the study's velocity term reads the platform's velocity
+at the end of the step, which a soft body's vibration makes noisy once an action is held for
+several physics steps; the progress term is the mean approach speed over the step.)
+Terminates when the planar distance < ``success_radius``; ends
 (as failure) when the platform drops ``max_height_drop`` mm, |roll| or |pitch| >
-``max_tilt_deg``, or the state is not finite; the episode length (1,000) is Brax's
-``EpisodeWrapper``'s.
+``max_tilt_deg``, or the state is not finite; the episode length is Brax's
+``EpisodeWrapper``'s, counted in actions (the study's 10 s: 1,000 actions, or 200 held for
+``control_steps=5``).
 """
 
 from __future__ import annotations
@@ -51,7 +56,8 @@ class WalkConfig:
       success_radius: planar distance that ends an episode as a success (mm).
       d_max: distance scale of the reward's log term (mm).
       w_distance, w_roll, w_pitch, w_velocity: reward term scales; success_bonus: reward
-        added on success (the study's code used 1000).
+        added on success (the study's code used 1000); w_progress: scale of the approach
+        speed over the control period (mm/s; not in the study, 0 by default).
       max_height_drop (mm), max_tilt_deg: failure limits.
       obs_velocity, obs_goal_relative, obs_prev_action: optional observation extras.
       friction, E, nu: physical parameters (None: the study's); params_file: a sysid
@@ -76,6 +82,7 @@ class WalkConfig:
     w_pitch: float = 1.0
     w_velocity: float = 1.0
     success_bonus: float = 0.0
+    w_progress: float = 0.0
     max_height_drop: float = 40.0
     max_tilt_deg: float = 40.0
     obs_velocity: bool = False
@@ -119,7 +126,8 @@ class TripodWalk(Env):
 
     name = "TripodWalk"
     #: reward-term scales (read from ``info["scales"]`` each step)
-    SCALE_KEYS = ("w_distance", "w_roll", "w_pitch", "w_velocity", "success_bonus")
+    SCALE_KEYS = ("w_distance", "w_roll", "w_pitch", "w_velocity", "success_bonus",
+                  "w_progress")
     #: config fields ``reset(rng, hyper)`` accepts as (traced) values (batched sweeps)
     HYPER_KEYS = SCALE_KEYS + ("randomize_E", "randomize_nu", "randomize_friction")
 
@@ -204,7 +212,8 @@ class TripodWalk(Env):
 
     def metric_names(self):
         return ("reward", "reward_distance", "reward_roll", "reward_pitch", "reward_velocity",
-                "reward_success", "distance", "success", "fell", "solver_residual")
+                "reward_progress", "reward_success", "distance", "success", "fell",
+                "solver_residual")
 
     def commands(self, action, info) -> jnp.ndarray:
         """Cable shortenings (C,) mm for an action in [−1, 1] (clipped)."""
@@ -249,6 +258,10 @@ class TripodWalk(Env):
         finite = jnp.all(jnp.isfinite(ps.x)) & jnp.all(jnp.isfinite(obs))
         goal = self.current_goal(info)
         terms, dist = self._reward_terms(pose, goal, info["scales"])
+        before = self._distance(self.pose(state.pipeline_state), goal)
+        period = c.control_steps * self.scene.body.config.dt
+        terms["reward_progress"] = (info["scales"]["w_progress"] * (before - dist)
+                                    / period).astype(jnp.float32)
         success = self._success(info, dist)
         fell = self.fell(pose) | ~finite
         terms["reward_success"] = info["scales"]["success_bonus"] * success.astype(jnp.float32)

@@ -51,6 +51,19 @@ class PPOConfig:
             raise ValueError(f"learning_rate must be positive, got {self.learning_rate}")
 
 
+#: The raw-action task (issue: PPO learns the study's task from raw cable commands). The
+#: action is the study's (nine absolute shortenings, 0..25 mm), held for 5 physics steps
+#: (0.05 s) so that a decision moves the soft legs before the next one; the observation adds
+#: what a robot would sense (platform velocity, goal in the robot frame, its last command).
+#: The episode is the study's 10 s (200 actions of 0.05 s).
+RAW_ENV = dict(control_steps=5, action_mode="absolute", obs_velocity=True,
+               obs_goal_relative=True, obs_prev_action=True, success_bonus=1000.0,
+               w_progress=1.0)
+RAW_PPO = dict(num_timesteps=500_000, num_envs=128, episode_length=200, unroll_length=16,
+               batch_size=32, num_minibatches=4, num_updates_per_batch=4, entropy_cost=1e-2,
+               discounting=0.97, num_evals=6, num_eval_envs=16, policy_hidden=(128, 128),
+               value_hidden=(256, 256))
+
 #: name → (env name, env overrides, PPO overrides, what it is for)
 PRESETS = {
     "cpu": ("TripodWalk", {}, {},
@@ -59,6 +72,13 @@ PRESETS = {
     "gpu": ("TripodWalk", {}, dict(num_timesteps=50_000_000, num_envs=2048, batch_size=1024,
                                    num_minibatches=16, unroll_length=32, num_evals=20,
                                    num_eval_envs=128), "long GPU run: 50M env steps"),
+    "raw": ("TripodWalk", RAW_ENV, RAW_PPO,
+            "the study's task from raw cable commands, no gait prior: absolute shortenings "
+            "held 0.05 s, proprioceptive observation, 500k actions (2.5M physics steps, "
+            "≈ 80 min on a 2-core CPU)"),
+    "raw-gpu": ("TripodWalk", RAW_ENV, {**RAW_PPO, **dict(
+        num_timesteps=30_000_000, num_envs=2048, batch_size=512, num_minibatches=4,
+        num_evals=20, num_eval_envs=128)}, "raw, sized for one H100: 30M actions"),
     "residual": ("TripodWalk", {"action_mode": "residual"}, dict(num_timesteps=400_000),
                  "default: residual policy on the scripted steering gait, 400k env steps "
                  "(≈ 13 min on a 2-core CPU, then ≈ 3 min of evaluation)"),
