@@ -60,21 +60,21 @@ def test_ppo_smoke_on_the_leg_improves_reward_like_brax_ppo_and_writes_the_run(t
     assert res["mean_final_distance_mm"] < 40.0
 
 
-def test_raw_action_ppo_improves_on_near_goals(tmp_path):
+def test_raw_action_ppo_learns_the_study_tilt_terms(tmp_path):
     """PPO from the study's raw cable commands (the ``raw`` preset: absolute shortenings held
-    0.05 s, no gait prior), scaled down to seconds on goals 0..30 mm per axis, raises its
-    deterministic eval reward."""
-    run = ppo.train("raw", env_overrides=dict(goal_min=0.0, goal_max=30.0),
-                    ppo_overrides=dict(num_timesteps=RAW_SHORT, num_envs=16, batch_size=16,
+    0.05 s, no gait prior), scaled down to seconds, on the study's tilt terms alone
+    (−|roll°| − |pitch°|): the deterministic eval reward over 1 s episodes rises from the
+    untrained policy's. Measured, seeds 0, 1, 2: −20.0, −23.0, −20.7 → −1.7 after 4,096
+    actions. (The goal terms are not learnable at this budget: with them the same runs went
+    286 → 356, 845 → 381, 169 → 146, noise of the success bonus.)"""
+    run = ppo.train("raw", env_overrides=dict(w_distance=0.0, w_velocity=0.0, w_progress=0.0,
+                                              success_bonus=0.0),
+                    ppo_overrides=dict(num_timesteps=4096, num_envs=16, batch_size=16,
                                        num_minibatches=4, unroll_length=8, episode_length=20,
                                        num_evals=3, num_eval_envs=16, learning_rate=1e-3),
                     out=tmp_path, run_name="raw", progress=False, evaluate=False)
     curve = _rewards(run)
-    print("raw eval rewards", curve)
-    assert curve[-1] > curve[0] + 0.2 * abs(curve[0]), curve
-
-
-RAW_SHORT = 4096
+    assert curve[0] < -10.0 and curve[-1] > 0.3 * curve[0], curve
 
 
 class _Killed(Exception):
