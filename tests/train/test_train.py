@@ -64,17 +64,17 @@ def test_raw_action_ppo_learns_the_study_tilt_terms(tmp_path):
     """PPO from the study's raw cable commands (the ``raw`` preset: absolute shortenings held
     0.05 s, no gait prior), scaled down to seconds, on the study's tilt terms alone
     (−|roll°| − |pitch°|): the deterministic eval reward over 1 s episodes rises from the
-    untrained policy's. Measured, seeds 0, 1, 2: −20.0, −23.0, −20.7 → −1.7 after 4,096
-    actions. (The goal terms are not learnable at this budget: with them the same runs went
+    untrained policy's. Measured, seeds 0, 1, 2: −20.0, −23.0, −20.7 → −1.7 after 2,048
+    actions (and still −1.7 after 4,096). (The goal terms are not learnable at this budget: with them the same runs went
     286 → 356, 845 → 381, 169 → 146, noise of the success bonus.)"""
     run = ppo.train("raw", env_overrides=dict(w_distance=0.0, w_velocity=0.0, w_progress=0.0,
                                               success_bonus=0.0),
-                    ppo_overrides=dict(num_timesteps=4096, num_envs=16, batch_size=16,
+                    ppo_overrides=dict(num_timesteps=2048, num_envs=16, batch_size=16,
                                        num_minibatches=4, unroll_length=8, episode_length=20,
-                                       num_evals=3, num_eval_envs=16, learning_rate=1e-3),
+                                       num_evals=2, num_eval_envs=16, learning_rate=1e-3),
                     out=tmp_path, run_name="raw", progress=False, evaluate=False)
     curve = _rewards(run)
-    assert curve[0] < -10.0 and curve[-1] > 0.3 * curve[0], curve
+    assert len(curve) == 2 and curve[0] < -10.0 and curve[-1] > 0.3 * curve[0], curve
 
 
 class _Killed(Exception):
