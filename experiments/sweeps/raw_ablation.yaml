@@ -1,7 +1,7 @@
 # Raw-action PPO (preset raw): which reward and exploration choices move success, vmapped in one
 # compiled group (8 configurations × 2 seeds × 64 envs = 1,024 robots per step). Sized for a
 # GPU (python -m tripod.sweep experiments/sweeps/raw_ablation.yaml); on the 2-core CPU one
-# raw run of 600k actions alone takes ≈ 90 min, so this sweep would take a day there.
+# raw run of 500k actions alone takes ≈ 60 min, so this sweep would take most of a day there.
 name: raw-ablation
 env: TripodWalk
 preset: raw

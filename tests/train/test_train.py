@@ -65,8 +65,9 @@ def test_raw_action_ppo_learns_the_study_tilt_terms(tmp_path):
     0.05 s, no gait prior), scaled down to seconds, on the study's tilt terms alone
     (−|roll°| − |pitch°|): the deterministic eval reward over 1 s episodes rises from the
     untrained policy's. Measured, seeds 0, 1, 2: −20.0, −23.0, −20.7 → −1.7 after 2,048
-    actions (and still −1.7 after 4,096). (The goal terms are not learnable at this budget: with them the same runs went
-    286 → 356, 845 → 381, 169 → 146, noise of the success bonus.)"""
+    actions (and still −1.7 after 4,096). (The goal terms are not learnable at this budget:
+    with them the same runs went 286 → 356, 845 → 381, 169 → 146, noise of the success
+    bonus.)"""
     run = ppo.train("raw", env_overrides=dict(w_distance=0.0, w_velocity=0.0, w_progress=0.0,
                                               success_bonus=0.0),
                     ppo_overrides=dict(num_timesteps=2048, num_envs=16, batch_size=16,
