@@ -189,7 +189,7 @@ def record_video(path: Path, env, policy, n_goals: int, seed: int = 0, max_steps
     _, done, pos, x = _rollout_batch(env, policy, s0, max_steps, progress=progress,
                                      desc="video", keep_x=True)
     frames, times, which, trace = [], [], [], []
-    dt = env.scene.body.config.dt * getattr(env.config, "control_steps", 1)  # s per env step
+    dt = env.scene.body.config.dt * control_steps(env)  # s per env step
     for i in range(n_goals):
         end = int(np.argmax(done[:, i] > 0) + 1) if done[:, i].max() > 0 else len(done)
         ks = np.unique(np.append(np.arange(0, end, every), end - 1))
