@@ -82,8 +82,10 @@ class Ops:
         self.F = F
         self.R = node_rotations(body, self.Q)
         # sliced once per linearisation, not per CG iteration (for a few copies the stacked
-        # arrays are faster: 1 copy of the leg ran 35 % slower on planes)
-        big = x.shape[-1] >= PLANES_MIN_BATCH
+        # arrays are faster: 1 copy of the leg ran 35 % slower on planes; SimConfig.
+        # element_layout says why forward-mode programs choose "stacked")
+        big = cfg.element_layout == "planes" or (cfg.element_layout == "auto"
+                                                 and x.shape[-1] >= PLANES_MIN_BATCH)
         self.Qp = el.planes(self.Q) if big else self.Q
         self.Rp = el.planes(self.R) if big else self.R
         self.grad = el.grad_planes if big else el.grad_field

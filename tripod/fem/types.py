@@ -30,6 +30,7 @@ ROTATIONS = ("large", "polar")
 MATERIALS = ("corotational", "neo_hookean")
 CABLE_MODES = ("two_sided", "pull_only", "force")
 MASS_MODES = ("uniform", "lumped")
+ELEMENT_LAYOUTS = ("auto", "stacked", "planes")
 
 
 @struct.dataclass
@@ -222,6 +223,14 @@ class SimConfig:
         residual by a rigid velocity correction (momentum balance despite the fixed
         iteration count; see :func:`tripod.fem.solver.rigid_balance`). Bodies with fixed
         nodes skip it.
+      element_layout: how the element kernels hold their per-element 3×3 fields: ``"auto"``
+        (lists of (E, B) planes from :data:`tripod.fem.xla.PLANES_MIN_BATCH` copies on,
+        stacked (3, 3, E, B) arrays below), ``"stacked"`` or ``"planes"``. It changes the
+        schedule, not the result. Programs differentiated in forward mode (system
+        identification's Jacobians, the Fisher information) want ``"stacked"``: XLA CPU runs
+        the JVP of the planes kernel 13× slower than the stacked one (the leg's stiffness
+        product at 24 copies: 253 against 20 µs per copy and CG iteration; tripod_coarse at
+        256: 830 against 113), while their plain costs are alike (9 against 6; 37 against 38).
     """
 
     dt: float = 0.01
@@ -242,11 +251,12 @@ class SimConfig:
     floor: Floor | None = None
     rigid_balance: bool = True
     max_cable_tension: float | None = None
+    element_layout: str = "auto"
 
     def __post_init__(self):
         checks = dict(integrator=INTEGRATORS, tangent=TANGENTS, preconditioner=PRECONDITIONERS,
                       rotation=ROTATIONS, material=MATERIALS, cable_mode=CABLE_MODES,
-                      mass_mode=MASS_MODES)
+                      mass_mode=MASS_MODES, element_layout=ELEMENT_LAYOUTS)
         for k, allowed in checks.items():
             if getattr(self, k) not in allowed:
                 raise ValueError(f"SimConfig.{k}={getattr(self, k)!r}; choose one of {allowed}")

@@ -100,13 +100,16 @@ def build_model(e: Experiment, cg_iters: int = 16, max_marker_outside: float = 2
     5,721 ± 31 on data simulated with 16; with 16 against data with 32: 5,509 ± 29).
     """
     mode = CABLE_MODES[e.cable_mode]
+    # the fits push forward-mode tangents through the rollouts: stacked element fields
+    # (SimConfig.element_layout; a 24-row static fit ran 4× faster)
     if e.scene == "leg":
         sc = scenes.leg_scene(e.mesh, config=SimConfig(dt=e.dt, cg_iters=cg_iters,
-                                                       cable_mode=mode, material=material),
+                                                       cable_mode=mode, material=material,
+                                                       element_layout="stacked"),
                               dtype=dtype)
     else:
         cfg = scenes.ROBOT_CONFIG.replace(dt=e.dt, cg_iters=cg_iters, cable_mode=mode,
-                                          material=material)
+                                          material=material, element_layout="stacked")
         floor = dataclasses.replace(scenes.STUDY_FLOOR,
                                     touchdown_slip_speed=e.touchdown_slip_speed)
         sc = scenes.tripod_scene(e.mesh, config=cfg, floor=floor, dtype=dtype)
