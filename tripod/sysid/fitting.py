@@ -7,7 +7,6 @@ import dataclasses
 import math
 import time
 from collections.abc import Sequence
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -166,6 +165,21 @@ class _Transform:
                 out[jj][k] = v
         return out
 
+    def value_derivative(self, z) -> np.ndarray:
+        """d value / d z (p,) of every entry of z (p,) (host, float64): the transform is
+        elementwise, a sigmoid onto (lo, hi), linear or logarithmic."""
+        z = np.asarray(z, float)
+        out = np.empty_like(z)
+        for (_, _, _, (kind, lo, hi)), (_, _, i, size) in zip(self.slots, self.spans,
+                                                               strict=True):
+            f = 1.0 / (1.0 + np.exp(-z[i:i + size]))
+            if kind == "log":
+                span = math.log(hi) - math.log(lo)
+                out[i:i + size] = np.exp(math.log(lo) + span * f) * span * f * (1.0 - f)
+            else:
+                out[i:i + size] = (hi - lo) * f * (1.0 - f)
+        return out
+
     def to_z(self, values: list[dict]) -> np.ndarray:
         zs = []
         for k, j, shape, (kind, lo, hi) in self.slots:
@@ -294,67 +308,25 @@ def fit(model: Model | Sequence[Model], cfg: FitConfig, progress: bool = True) -
         return 0.5 * jnp.mean(res_fn(z) ** 2)
 
     n_total = int(jax.eval_shape(res_fn, z_init[0]).shape[0])
-
-    if cfg.optimizer == "lbfgs":
-        opt = optax.lbfgs()
-    elif cfg.optimizer == "adam":
-        opt = optax.adam(cfg.learning_rate)
+    # every start's (r, J) by forward mode: Levenberg–Marquardt's only compiled program, and
+    # the Gauss–Newton uncertainty and the final losses of any optimizer
+    jac_b = compile_fn(jax.vmap(jac_fn))
+    bar = tqdm(total=cfg.max_iters, desc="sysid fit", disable=not progress, leave=False)
+    if cfg.optimizer == "lm":
+        z, r, J, history, converged, compile_s = _levenberg_marquardt(jac_b, z_init, cfg,
+                                                                      n_total, bar)
     else:
-        opt = _levenberg_marquardt(res_fn, jac_fn, cfg.damping)
-    value_and_grad = optax.value_and_grad_from_state(loss_fn)
-
-    def one_iter(carry, _):
-        z, state = carry
-        if cfg.optimizer == "lbfgs":
-            value, grad = value_and_grad(z, state=state)
-            upd, state = opt.update(grad, state, z, value=value, grad=grad, value_fn=loss_fn)
-        elif cfg.optimizer == "adam":
-            value, grad = jax.value_and_grad(loss_fn)(z)
-            upd, state = opt.update(grad, state, z)
-        else:
-            upd, state, value = opt.update(z, state)
-        z = optax.apply_updates(z, upd)
-        return (z, state), value
-
-    def chunk(z, state):
-        (z, state), vals = jax.lax.scan(one_iter, (z, state), None, length=cfg.check_every)
-        return z, state, vals
-
-    chunk_b = compile_fn(jax.vmap(chunk, out_axes=(0, 0, 1)))
-    state = jax.vmap(opt.init)(z_init)
-    z = z_init
-    hist = []
-    t0 = time.perf_counter()
-    compile_s = 0.0
-    converged = False
-    n_chunks = -(-cfg.max_iters // cfg.check_every)
-    bar = tqdm(range(n_chunks), desc="sysid fit", disable=not progress, leave=False)
-    for i in bar:
-        z, state, vals = chunk_b(z, state)
-        vals = np.asarray(vals)
-        if i == 0:
-            compile_s = time.perf_counter() - t0
-        hist.append(vals)
-        bar.set_postfix(loss=f"{np.nanmin(vals[-1]):.4g}")
-        if not np.all(np.isfinite(vals[-1])) and not np.any(np.isfinite(vals[-1])):
-            raise pipeline.SimulationError("every start's loss is non-finite")
-        best_now = np.nanmin(np.where(np.isfinite(vals[-1]), vals[-1], np.nan))
-        best_before = np.nanmin(np.where(np.isfinite(vals[0]), vals[0], np.nan))
-        n2 = 2.0 * n_total  # loss = ½ mean(r²) → χ² = 2 n loss
-        if i > 0 and n2 * abs(best_before - best_now) < max(cfg.chi2_tol,
-                                                           cfg.rtol * n2 * abs(best_now)):
-            converged = True
-            break
+        z, history, converged, compile_s = _optax_fit(loss_fn, z_init, cfg, n_total, bar)
+        r, J = (np.asarray(a, float) for a in jac_b(z))
     bar.close()
-    history = np.concatenate(hist, axis=0)
-    final = np.asarray(compile_fn(jax.vmap(loss_fn))(z))
-    final = np.where(np.isfinite(final), final, np.inf)
+    final = _losses(r)
     best = int(np.argmin(final))
     per_start = [[to_host({**f, **v}) for f, v in zip(fixed, tr.to_values(z[j]), strict=True)]
                  for j in range(len(final))]
     start_values = [tr.combine(v) for v in per_start]
     values = start_values[best]
-    sigma, chi2, n, gain = _gauss_newton_sigma(models, per_start[best], tr, cfg)
+    sigma, chi2, n, gain = _gauss_newton_sigma(models, tr, cfg, np.asarray(z[best], float),
+                                               r[best], J[best])
     return FitResult(values=values, sigma=sigma, loss=float(final[best]), history=history,
                      start_values=start_values, start_losses=final,
                      iterations=len(history), converged=converged and gain < GN_GAIN_TOL,
@@ -363,63 +335,138 @@ def fit(model: Model | Sequence[Model], cfg: FitConfig, progress: bool = True) -
                      n_residuals=n, reduced_chi2=chi2)
 
 
-class _LMState(NamedTuple):
-    damping: jnp.ndarray  # () Marquardt λ
+def _losses(r) -> np.ndarray:
+    """½ mean(r²) per start of residuals r (S, n); a non-finite loss is +inf."""
+    loss = 0.5 * np.mean(np.asarray(r, float) ** 2, axis=-1)
+    return np.where(np.isfinite(loss), loss, np.inf)
 
 
-class _levenberg_marquardt:
-    """Levenberg–Marquardt on the residual vector (Jacobian by forward mode, p tangents).
+def _stalled(vals: np.ndarray, n_total: int, cfg: FitConfig) -> bool:
+    """Whether the best start's χ² fell by less than the tolerance over one chunk of
+    iterations ``vals`` (iters, S) of the loss ½ mean(r²) (χ² = 2 n loss)."""
+    if not np.any(np.isfinite(vals[-1])):
+        raise pipeline.SimulationError("every start's loss is non-finite")
+    best_now = np.nanmin(np.where(np.isfinite(vals[-1]), vals[-1], np.nan))
+    best_before = np.nanmin(np.where(np.isfinite(vals[0]), vals[0], np.nan))
+    n2 = 2.0 * n_total
+    return bool(n2 * abs(best_before - best_now) < max(cfg.chi2_tol,
+                                                       cfg.rtol * n2 * abs(best_now)))
+
+
+def _levenberg_marquardt(jac_b, z, cfg: FitConfig, n_total: int, bar):
+    """Levenberg–Marquardt on the residual vector of every start (Jacobian by forward mode).
 
     For the handful of parameters of a system identification the Gauss–Newton model of the
-    least-squares loss converges in a few iterations where first-order methods need tens; each
-    iteration costs one forward-mode Jacobian and one trial evaluation. A rejected trial
-    (loss not decreased) leaves z and raises λ ×4; an accepted one lowers it ×1/3.
+    least-squares loss converges in a few iterations where first-order methods need tens. Each
+    iteration solves ``(JᵀJ + λ diag JᵀJ) δ = −Jᵀr`` per start (host, float64) and evaluates
+    r and J at the trial point in one compiled call: an accepted trial (loss decreased) moves
+    z there and keeps its J for the next step, λ ×1/3; a rejected one leaves z, r, J and
+    raises λ ×4. The result's r and J are those at the returned z.
+
+    Args:
+      jac_b: z (S, p) → (r (S, n), J (S, n, p)), the compiled vmapped :func:`jacobian`.
+      z: (S, p) starting points (transform space).
+    Returns:
+      ``(z, r, J, history (iters, S), converged, compile_seconds)``; ``history`` holds the
+      loss ½ mean(r²) at the start of each iteration.
     """
+    dtype = np.dtype(z.dtype)  # the model's: z is evaluated, and kept, in it
+    t0 = time.perf_counter()
+    r, J = (np.asarray(a, float) for a in jac_b(z))
+    compile_s = time.perf_counter() - t0
+    z = np.asarray(z)
+    loss = _losses(r)
+    lam = np.full(z.shape[0], float(cfg.damping))
+    hist, converged = [], False
+    for i in range(-(-cfg.max_iters // cfg.check_every)):
+        vals = []
+        for _ in range(cfg.check_every):
+            vals.append(loss.copy())
+            z_t = (z + _lm_steps(r, J, lam)).astype(dtype)
+            r_t, J_t = (np.asarray(a, float) for a in jac_b(z_t))
+            loss_t = _losses(r_t)
+            ok = np.isfinite(loss_t) & (loss_t < loss)
+            z = np.where(ok[:, None], z_t, z)
+            r = np.where(ok[:, None], r_t, r)
+            J = np.where(ok[:, None, None], J_t, J)
+            loss = np.where(ok, loss_t, loss)
+            lam = np.clip(np.where(ok, lam / 3.0, lam * 4.0), 1e-9, 1e9)
+            bar.update(1)
+        vals = np.stack(vals)
+        hist.append(vals)
+        bar.set_postfix(loss=f"{np.nanmin(vals[-1]):.4g}")
+        if _stalled(vals, n_total, cfg) and i > 0:
+            converged = True
+            break
+    return z, r, J, np.concatenate(hist, axis=0), converged, compile_s
 
-    def __init__(self, res_fn, jac_fn, damping0: float = 1.0):
-        self.res_fn, self.jac_fn = res_fn, jac_fn  # jac_fn(z) → (r, J (n, p))
-        self.damping0 = damping0
 
-    def init(self, z):
-        return _LMState(damping=jnp.asarray(self.damping0, z.dtype))
-
-    def update(self, z, state):
-        r, J = self.jac_fn(z)  # (n,), (n, p)
-        g = J.T @ r
-        H = J.T @ J
-        d = jnp.diag(H)
-        step = -jnp.linalg.solve(H + state.damping * jnp.diag(d + 1e-12 * jnp.max(d)), g)
-        value = 0.5 * jnp.mean(r ** 2)
-        r_new = self.res_fn(z + step)
-        new = 0.5 * jnp.mean(r_new ** 2)
-        ok = jnp.isfinite(new) & (new < value)
-        step = jnp.where(ok, step, 0.0)
-        lam = jnp.clip(jnp.where(ok, state.damping / 3.0, state.damping * 4.0), 1e-9, 1e9)
-        return step, _LMState(damping=lam), value
+def _lm_steps(r, J, lam):
+    """Marquardt steps (S, p) for residuals r (S, n), Jacobians J (S, n, p), damping λ (S,);
+    a start whose system is singular or non-finite gets a NaN step (rejected)."""
+    g = np.einsum("snp,sn->sp", J, r)
+    H = np.einsum("snp,snq->spq", J, J)
+    d = np.diagonal(H, axis1=1, axis2=2)
+    A = H + lam[:, None, None] * (np.eye(H.shape[-1])
+                                  * (d + 1e-12 * d.max(axis=1, keepdims=True))[:, None, :])
+    out = np.full(g.shape, np.nan)
+    for s in range(len(g)):  # starts (a handful), host linear algebra of p × p
+        if np.all(np.isfinite(A[s])) and np.all(np.isfinite(g[s])):
+            try:
+                out[s] = -np.linalg.solve(A[s], g[s])
+            except np.linalg.LinAlgError:
+                pass
+    return out
 
 
-def _gauss_newton_sigma(models, per_exp: list[dict], tr: _Transform, cfg: FitConfig):
-    """1σ of the fitted parameters from ``s² (JᵀJ)⁻¹`` (J in physical units, forward mode;
-    the nuisance parameters are marginalised, i.e. their uncertainty widens the others').
-    Returns ``(σ, s², n, gain)`` with ``gain = rᵀ J (JᵀJ)⁺ Jᵀ r`` the χ² a full Gauss–Newton
-    step would remove (how far from its minimum the fit stopped)."""
-    dtype = models[0].body.rest_x.dtype
-    p0 = jnp.concatenate([jnp.asarray(per_exp[j or 0][k], dtype).reshape(-1)
-                          for k, j, _, _ in tr.slots])
+def _optax_fit(loss_fn, z, cfg: FitConfig, n_total: int, bar):
+    """optax L-BFGS or Adam on the loss (reverse-mode gradients through the rollouts), every
+    start at once (vmap), in jitted chunks of ``check_every`` iterations.
+    Returns ``(z, history (iters, S), converged, compile_seconds)``."""
+    opt = optax.lbfgs() if cfg.optimizer == "lbfgs" else optax.adam(cfg.learning_rate)
+    value_and_grad = optax.value_and_grad_from_state(loss_fn)
 
-    def values(p):
-        vals = [dict(v) for v in per_exp]
-        for (k, j, shape, _), (_, _, i, size) in zip(tr.slots, tr.spans, strict=True):
-            for jj in (range(tr.n_exp) if j is None else (j,)):
-                vals[jj][k] = p[i:i + size].reshape(shape)
-        return vals
+    def one_iter(carry, _):
+        z, state = carry
+        if cfg.optimizer == "lbfgs":
+            value, grad = value_and_grad(z, state=state)
+            upd, state = opt.update(grad, state, z, value=value, grad=grad, value_fn=loss_fn)
+        else:
+            value, grad = jax.value_and_grad(loss_fn)(z)
+            upd, state = opt.update(grad, state, z)
+        return (optax.apply_updates(z, upd), state), value
 
-    def sim(p):
-        return [simulate_raw(m, v) for m, v in zip(models, values(p), strict=True)]
+    def chunk(z, state):
+        (z, state), vals = jax.lax.scan(one_iter, (z, state), None, length=cfg.check_every)
+        return z, state, vals
 
-    r, J = compile_fn(lambda p: jacobian(sim, lambda q, s: _residual_vector(
-        models, values(q), s, cfg), p, tr.sim_index))(p0)
-    r, J = np.asarray(r, float), np.asarray(J, float)
+    chunk_b = compile_fn(jax.vmap(chunk, out_axes=(0, 0, 1)))
+    state = jax.vmap(opt.init)(z)
+    hist, converged, compile_s = [], False, 0.0
+    t0 = time.perf_counter()
+    for i in range(-(-cfg.max_iters // cfg.check_every)):
+        z, state, vals = chunk_b(z, state)
+        vals = np.asarray(vals)
+        if i == 0:
+            compile_s = time.perf_counter() - t0
+        hist.append(vals)
+        bar.update(cfg.check_every)
+        bar.set_postfix(loss=f"{np.nanmin(vals[-1]):.4g}")
+        if _stalled(vals, n_total, cfg) and i > 0:
+            converged = True
+            break
+    return z, np.concatenate(hist, axis=0), converged, compile_s
+
+
+def _gauss_newton_sigma(models, tr: _Transform, cfg: FitConfig, z, r, J):
+    """1σ of the fitted parameters from ``s² (JᵀJ)⁻¹`` at the point z (p,) of transform
+    space, with the residuals r (n,) there and their Jacobian J = ∂r/∂z (n, p), turned into
+    physical units by the transform's derivative (the nuisance parameters are marginalised,
+    i.e. their uncertainty widens the others'). Returns ``(σ, s², n, gain)`` with
+    ``gain = rᵀ J (JᵀJ)⁺ Jᵀ r`` the χ² a full Gauss–Newton step would remove (how far from
+    its minimum the fit stopped; the same in either units)."""
+    J = np.asarray(J, float) / tr.value_derivative(z)[None, :]
+    r = np.asarray(r, float)
     n = sum(n_residuals(m, cfg.tension_weight) for m in models)
     k = J.shape[1]
     chi2 = float(r @ r / max(n - k, 1))
