@@ -13,7 +13,7 @@ Examples::
     python -m tripod.eval policies/tripod_walk_raw         # the raw-action policy
     python -m tripod.eval runs/train-… --goals 50 --seed 1 --video
     python -m tripod.eval --controller gait                # the scripted steering baseline
-    python -m tripod.eval policies/tripod_walk_raw --env-set randomize_E=0.2 \
+    python -m tripod.eval policies/tripod_walk_raw --env-set randomize_E=0.2 \\
         randomize_nu=0.2 randomize_friction=0.2        # E, ν, μ drawn ±20 % per goal
 """
 
