@@ -70,6 +70,32 @@ def test_vmap_and_batch_equal_python_loop(leg32):
     assert float(jnp.abs(sb.x[0] - sb.x[3]).max()) > 0.05
 
 
+def test_element_layouts_compute_the_same_step_and_tangent(leg64):
+    """``SimConfig.element_layout`` changes the schedule, not the result: 16 copies (where
+    "auto" switches to planes) stepped with stacked and with planes element fields agree to
+    round-off, and so do their forward-mode tangents in E (float64)."""
+    n = 16
+    u = jnp.asarray(np.random.default_rng(2).uniform(0, 4, (n, 3)))
+    batch = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + a.shape),
+                                   fem.init_state(leg64.body))
+    out = {}
+    for layout in ("stacked", "planes"):
+        sc = leg_scene(leg64.mesh, config=fem.SimConfig(cg_iters=3, element_layout=layout))
+
+        def moved(E, sc=sc):
+            return fem.step_batch(sc.body, sc.params.replace(E=E), batch, u).x
+
+        out[layout] = jax.jit(lambda E, f=moved: jax.jvp(f, (E,), (jnp.ones_like(E),)))(
+            leg64.params.E)
+    (x_s, dx_s), (x_p, dx_p) = out["stacked"], out["planes"]
+    np.testing.assert_allclose(np.asarray(x_p), np.asarray(x_s), rtol=0, atol=1e-9)
+    scale = float(jnp.max(jnp.abs(dx_s)))
+    assert scale > 0
+    np.testing.assert_allclose(np.asarray(dx_p), np.asarray(dx_s), rtol=0, atol=1e-8 * scale)
+    with pytest.raises(ValueError, match="element_layout"):
+        fem.SimConfig(element_layout="rows")
+
+
 def _tip_loss(scene, steps=20):
     b = scene.body
     idx = jnp.asarray(b.node_set(scene.readout))
