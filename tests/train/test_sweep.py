@@ -3,6 +3,7 @@ several jax.distributed processes, bad sweep files."""
 
 import csv
 import json
+import os
 import subprocess
 import sys
 
@@ -130,9 +131,14 @@ def test_two_jax_distributed_processes_share_a_sweep(tiny_run, tmp_path):
     path = tmp_path / "tiny.json"
     path.write_text(json.dumps(TINY))
     out = tmp_path / "dist"
+    # the processes read this session's compilation cache (tests/conftest.py): the chunks of
+    # two configurations they compile are the ones the single-process sweep compiled
+    cache = dict(JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
+                 JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1")
     res = subprocess.run([sys.executable, "-m", "tripod.sweep", str(path), "--run-dir",
                           str(out), "--local-processes", "2", "--no-progress"],
-                         capture_output=True, text=True, timeout=600)
+                         capture_output=True, text=True, timeout=600,
+                         env=dict(os.environ, **cache))
     assert res.returncode == 0, res.stderr[-3000:]
     rows = _rows(out)
     assert [r["process"] for r in rows] == [0, 1, 0, 1]
