@@ -167,8 +167,9 @@ def test_held_actions_and_the_progress_term(walk):
     s1 = jax.jit(held.step)(s0, a)
     ps = s0.pipeline_state
     u = held.commands(a, s0.info)
+    one = jax.jit(walk._step)  # three eager steps took 35 s, compiling one 12 s
     for _ in range(3):
-        ps = walk._step(s0.info["params"], ps, u)
+        ps = one(s0.info["params"], ps, u)
     np.testing.assert_allclose(s1.pipeline_state.x, ps.x, rtol=1e-5, atol=1e-4)
     d0, d1 = float(s0.metrics["distance"]), float(s1.metrics["distance"])
     assert abs(d0 - d1) > 1e-3  # it moved
