@@ -76,6 +76,10 @@ PRESETS = {
             "the study's task from raw cable commands, no gait prior: absolute shortenings "
             "held 0.05 s, proprioceptive observation, 500k actions (2.5M physics steps, "
             "≈ 60 min on a 2-core CPU)"),
+    "raw-step": ("TripodWalk", {**RAW_ENV, "control_steps": 1},
+                 {**RAW_PPO, **dict(episode_length=1000, num_evals=2)},
+                 "raw with the study's control period, a new command every 0.01 s: 500k "
+                 "actions = 500k physics steps (≈ 21 min on a 2-core CPU)"),
     "raw-gpu": ("TripodWalk", RAW_ENV, {**RAW_PPO, **dict(
         num_timesteps=30_000_000, num_envs=2048, batch_size=512, num_minibatches=4,
         num_evals=20, num_eval_envs=128)}, "raw, sized for one H100: 30M actions"),
