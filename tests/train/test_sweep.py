@@ -134,7 +134,8 @@ def test_two_jax_distributed_processes_share_a_sweep(tiny_run, tmp_path):
     # the processes read this session's compilation cache (tests/conftest.py): the chunks of
     # two configurations they compile are the ones the single-process sweep compiled
     cache = dict(JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
-                 JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1")
+                 JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=str(
+                     jax.config.jax_persistent_cache_min_compile_time_secs))
     res = subprocess.run([sys.executable, "-m", "tripod.sweep", str(path), "--run-dir",
                           str(out), "--local-processes", "2", "--no-progress"],
                          capture_output=True, text=True, timeout=600,

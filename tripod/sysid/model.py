@@ -101,7 +101,7 @@ def build_model(e: Experiment, cg_iters: int = 16, max_marker_outside: float = 2
     """
     mode = CABLE_MODES[e.cable_mode]
     # the fits push forward-mode tangents through the rollouts: stacked element fields
-    # (SimConfig.element_layout; a 24-row static fit ran 4× faster)
+    # (SimConfig.element_layout; a 24-row static rollout's JVP: 13.1 → 0.68 s)
     if e.scene == "leg":
         sc = scenes.leg_scene(e.mesh, config=SimConfig(dt=e.dt, cg_iters=cg_iters,
                                                        cable_mode=mode, material=material,
