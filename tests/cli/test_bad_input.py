@@ -40,6 +40,7 @@ CASES = [
     (train, ["--preset", "smoke", "--ppo-set", "num_envs=7"], "multiple of num_envs"),
     (train, ["--preset", "smoke", "--ppo-set", "lr=1"], "lr"),
     (train, ["--preset", "smoke", "--env-set", "goal_radius=abc"], "goal_radius"),
+    (train, ["--preset", "raw", "--env-set", "friction_model=sticky"], "friction_model"),
     (train, ["--steps", "many"], "invalid int"),
     (train, ["--resume", "{tmp}/run", "--preset", "smoke"], "own config"),
     (train, ["--resume", "{tmp}/no_run"], "no config.json"),

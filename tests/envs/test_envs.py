@@ -201,6 +201,9 @@ def test_registry_and_bad_config():
         envs.make_config("TripodWalk", {"d_max": [1, 2]})
     with pytest.raises(ValueError, match="goal_min < goal_max"):
         envs.make_config("TripodWalk", {"goal_min": 120.0})
+    with pytest.raises(ValueError, match="friction_model must be one of"):
+        envs.make_config("TripodWalk", {"friction_model": "sticky"})
+    assert envs.make_config("TripodWalk", {"friction_model": "smooth"}).friction_model == "smooth"
     cfg = envs.make_config("TripodWalk", {"success_bonus": "1000", "obs_velocity": "true"})
     assert cfg.success_bonus == 1000.0 and cfg.obs_velocity is True
 

@@ -38,9 +38,10 @@ from brax.envs.base import Env, State
 
 from tripod.envs.base import check_spreads, hyper_values, randomize_params
 from tripod.fem import pipeline
+from tripod.fem.contact import FRICTION_MODELS
 from tripod.fem.types import Params, load_params
 from tripod.robot.gait import GaitController
-from tripod.robot.scenes import ROBOT_CONFIG, tripod_scene
+from tripod.robot.scenes import ROBOT_CONFIG, study_floor, tripod_scene
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,6 +50,9 @@ class WalkConfig:
 
     Attributes:
       mesh: robot mesh (``tripod_coarse``); cg_iters: CG iterations per physics step.
+      friction_model: the floor's friction model (``Floor.friction_model``): ``projected``
+        (the scene default: exact Coulomb cones, two contact solves per step) or ``smooth``
+        (penalty and regularised friction, one solve, smooth in the state).
       control_steps: physics steps (0.01 s) per action.
       action_mode: ``absolute``, ``delta`` or ``residual``; max_shortening: mm; delta_scale:
         mm per step; residual_mm: largest correction (mm) of the ``residual`` mode.
@@ -68,6 +72,7 @@ class WalkConfig:
 
     mesh: str = "tripod_coarse"
     cg_iters: int = 4
+    friction_model: str = "projected"
     control_steps: int = 1
     action_mode: str = "absolute"
     max_shortening: float = 25.0
@@ -98,6 +103,9 @@ class WalkConfig:
 
     def __post_init__(self):
         check_spreads(self)
+        if self.friction_model not in FRICTION_MODELS:
+            raise ValueError(f"friction_model must be one of {FRICTION_MODELS}, got "
+                             f"{self.friction_model!r}")
         if self.action_mode not in ("absolute", "delta", "residual"):
             raise ValueError(f"action_mode must be 'absolute', 'delta' or 'residual', got "
                              f"{self.action_mode!r}")
@@ -116,8 +124,9 @@ class WalkConfig:
                 raise ValueError(f"{k} must be positive, got {getattr(self, k)}")
 
 
-def _scene(mesh: str, cg_iters: int):
+def _scene(mesh: str, cg_iters: int, friction_model: str):
     return tripod_scene(mesh, config=ROBOT_CONFIG.replace(cg_iters=cg_iters),
+                        floor=study_floor(model=friction_model),
                         dtype=jnp.float32)
 
 
@@ -133,7 +142,7 @@ class TripodWalk(Env):
 
     def __init__(self, config: WalkConfig | None = None, scene=None):
         self.config = config = config or WalkConfig()
-        self.scene = scene or _scene(config.mesh, config.cg_iters)
+        self.scene = scene or _scene(config.mesh, config.cg_iters, config.friction_model)
         p = self.scene.params
         if config.params_file:
             p = load_params(config.params_file, p)
