@@ -367,17 +367,21 @@ def step_batch(body: Body, params: Params, state: State, u) -> State:
 
 
 def chunk_size(config, batch: int) -> int:
-    """Copies per chunk of a batched step (``SimConfig.batch_chunk``; see there)."""
+    """Copies per chunk of a batched step: ``SimConfig.batch_chunk`` (see there) at most,
+    evened out over the chunks the batch needs (50 copies in chunks of at most 32: two of 25,
+    not 32 + 18 and 14 copies of padding)."""
     c = config.batch_chunk
     if c == "auto":
         c = CPU_BATCH_CHUNK if jax.default_backend() == "cpu" else None
-    return batch if c is None else min(int(c), batch)
+    if c is None or c >= batch:
+        return batch
+    return -(-batch // -(-batch // int(c)))
 
 
 def _chunked_core(body: Body, pb, *fields):
     """:func:`_step_core` over chunks of the batch (copies last in every input and output),
     run one after another by ``lax.map``; the last chunk is padded with copies of the last
-    copy."""
+    copy (fewer than one per chunk)."""
     batch = fields[0].shape[-1]
     c = chunk_size(body.config, batch)
     if c >= batch:

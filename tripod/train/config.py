@@ -72,10 +72,10 @@ PRESETS = {
     "gpu": ("TripodWalk", {}, dict(num_timesteps=50_000_000, num_envs=2048, batch_size=1024,
                                    num_minibatches=16, unroll_length=32, num_evals=20,
                                    num_eval_envs=128), "long GPU run: 50M env steps"),
-    "raw": ("TripodWalk", RAW_ENV, RAW_PPO,
+    "raw": ("TripodWalk", RAW_ENV, {**RAW_PPO, **dict(num_timesteps=600_000, num_evals=7)},
             "the study's task from raw cable commands, no gait prior: absolute shortenings "
-            "held 0.05 s, proprioceptive observation, 500k actions (2.5M physics steps, "
-            "≈ 60 min on a 2-core CPU)"),
+            "held 0.05 s, proprioceptive observation, 600k actions (3M physics steps, "
+            "≈ 75 min on a 2-core CPU)"),
     "raw-step": ("TripodWalk", {**RAW_ENV, "control_steps": 1},
                  {**RAW_PPO, **dict(episode_length=1000, num_evals=2)},
                  "raw with the study's control period, a new command every 0.01 s: 500k "
