@@ -64,7 +64,6 @@ CASES = [
     (bench, ["--copies", "0"], "--copies"),
     (bench, ["--meshes", "{tmp}/nothing.msh", "--copies", "1"], "nothing.msh"),
     (bench, ["--friction-model", "sticky"], "invalid choice"),
-    (bench, ["--batch-chunks", "0"], "--batch-chunks"),
     (sweep, ["{tmp}/missing.yaml"], "not found"),
     (sweep, ["{tmp}/bad.yaml"], "bad.yaml"),
     (sweep, ["{tmp}/unknown.json", "--dry-run"], "nope"),

@@ -96,45 +96,6 @@ def test_element_layouts_compute_the_same_step_and_tangent(leg64):
         fem.SimConfig(element_layout="rows")
 
 
-def test_batch_chunks_compute_the_same_steps_and_tangents(leg64):
-    """``SimConfig.batch_chunk`` changes the schedule, not the result: 40 per-copy different
-    copies (E and commands) stepped twice in chunks of at most 16 (three of 14, the last padded
-    with 2 copies of the last copy) agree with one batch to round-off, and so do their
-    forward-mode tangents in E (float64); the per-copy results are really per copy (the last
-    chunk's padding is dropped)."""
-    n = 40
-    rng = np.random.default_rng(3)
-    u = jnp.asarray(rng.uniform(0, 4, (n, 3)))
-    es = jnp.asarray(rng.uniform(12000.0, 24000.0, n))
-    batch = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + a.shape),
-                                   fem.init_state(leg64.body))
-    out = {}
-    for chunk in (None, 16):
-        sc = leg_scene(leg64.mesh, config=fem.SimConfig(cg_iters=3, batch_chunk=chunk))
-        assert pl.chunk_size(sc.body.config, n) == (n if chunk is None else 14)
-
-        def moved(E, sc=sc):
-            s = fem.step_batch(sc.body, sc.params.replace(E=E), batch, u)
-            return fem.step_batch(sc.body, sc.params.replace(E=E), s, u).x
-
-        out[chunk] = jax.jit(lambda E, f=moved: jax.jvp(f, (E,), (jnp.ones_like(E),)))(es)
-    (x_1, dx_1), (x_c, dx_c) = out[None], out[16]
-    assert x_c.shape == (n,) + leg64.body.rest_x.shape
-    np.testing.assert_allclose(np.asarray(x_c), np.asarray(x_1), rtol=0, atol=1e-9)
-    scale = float(jnp.max(jnp.abs(dx_1)))
-    assert scale > 0
-    np.testing.assert_allclose(np.asarray(dx_c), np.asarray(dx_1), rtol=0, atol=1e-8 * scale)
-    assert float(jnp.abs(x_1[0] - x_1[-1]).max()) > 0.05  # copies really differ
-    assert pl.chunk_size(fem.SimConfig(), 1024) == (
-        xla.CPU_BATCH_CHUNK if jax.default_backend() == "cpu" else 1024)
-    assert pl.chunk_size(fem.SimConfig(), 8) == 8
-    cfg = fem.SimConfig(batch_chunk=32)
-    assert [pl.chunk_size(cfg, b) for b in (32, 33, 50, 64, 100, 1000)] == [32, 17, 25, 32, 25, 32]
-    for bad in (0, 2.5, "big", True):
-        with pytest.raises(ValueError, match="batch_chunk"):
-            fem.SimConfig(batch_chunk=bad)
-
-
 def _tip_loss(scene, steps=20):
     b = scene.body
     idx = jnp.asarray(b.node_set(scene.readout))

@@ -25,8 +25,6 @@ Examples::
     python -m tripod.bench --meshes tripod_coarse --copies 256 1024 --tangents element warped
     python -m tripod.bench --floor --meshes tripod_coarse --copies 1024 --tangents element \
         --floor-passes 1 --max-cable-tension 0 --cg-iters 2   # a cheaper solver variant
-    python -m tripod.bench --meshes tripod_coarse --tangents element --copies 1024 \
-        --batch-chunks none 16 32 64 auto                      # chunked against one batch
 """
 
 from __future__ import annotations
@@ -35,7 +33,6 @@ import json
 import os
 import platform
 import time
-from argparse import ArgumentTypeError
 from pathlib import Path
 
 import jax
@@ -91,17 +88,15 @@ def bench_one(mesh_name: str, copies: int, tangent: str, cg_iters: int, steps: i
               repeats: int = 3, max_cable_speed: float | None = 500.0,
               floor: bool = False, floor_passes: int = 2,
               max_cable_tension: float | None = 1.0e5,
-              friction_model: str | None = None, batch_chunk="auto") -> dict:
+              friction_model: str | None = None) -> dict:
     """Time ``steps`` jitted steps (one ``lax.scan``) for ``copies`` copies; best of repeats.
 
     ``floor_passes`` (contact solves per step: 2 = projected friction, the scene default; 1 =
     lagged friction), ``friction_model`` (``Floor.friction_model``; None: chosen by the
     passes) and ``max_cable_tension`` (mN, None = no limit and no clamp re-solve) set the
-    floor scene's solver variant; they are ignored without ``floor``. ``batch_chunk``:
-    ``SimConfig.batch_chunk``.
+    floor scene's solver variant; they are ignored without ``floor``.
     """
-    cfg = fem.SimConfig(tangent=tangent, cg_iters=cg_iters, max_cable_speed=max_cable_speed,
-                        batch_chunk=batch_chunk)
+    cfg = fem.SimConfig(tangent=tangent, cg_iters=cg_iters, max_cable_speed=max_cable_speed)
     body, params, s0 = _scene(mesh_name, cfg, floor, floor_passes, max_cable_tension,
                               friction_model)
     state = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (copies,) + a.shape), s0)
@@ -137,7 +132,6 @@ def bench_one(mesh_name: str, copies: int, tangent: str, cg_iters: int, steps: i
                            else None),
         "max_cable_tension_mN": body.config.max_cable_tension,
         "copies": copies, "tangent": tangent,
-        "batch_chunk": batch_chunk, "copies_per_chunk": fem.chunk_size(body.config, copies),
         "cg_iters": cg_iters,
         "max_cable_speed_mm_s": max_cable_speed,
         "preconditioner": "dense" if body.dense_precond else "block_jacobi",
@@ -150,19 +144,6 @@ def bench_one(mesh_name: str, copies: int, tangent: str, cg_iters: int, steps: i
         "residual_median": float(jnp.median(out.diag.residual)),
         "cable_error_max_mm": float(jnp.max(out.diag.cable_error)),
     }
-
-
-def _chunk_arg(text: str):
-    if text in ("auto", "none"):
-        return None if text == "none" else text
-    try:
-        n = int(text)
-    except ValueError:
-        n = 0
-    if n < 1:
-        raise ArgumentTypeError(f"--batch-chunks takes 'auto', 'none' or an int >= 1, got "
-                                f"{text!r}")
-    return n
 
 
 def parser() -> ArgumentParser:
@@ -185,9 +166,6 @@ def parser() -> ArgumentParser:
     p.add_argument("--max-cable-tension", type=float, default=1.0e5,
                    help="actuator force limit (mN) of the floor scene; 0 = none (no clamp "
                         "re-solve)")
-    p.add_argument("--batch-chunks", nargs="+", type=_chunk_arg, default=["auto"],
-                   help="SimConfig.batch_chunk values to time: 'auto' (the default), 'none' "
-                        "(the whole batch at once) or copies per chunk")
     p.add_argument("--quick", action="store_true", help="1 and 64 copies, leg only")
     add_common(p, out=None, seed=False, out_help="JSON path (default runs/bench/bench-<dev>.json)")
     return p
@@ -205,22 +183,18 @@ def run(argv=None) -> Path:
         a.meshes, a.copies, a.tangents = ["leg_coarse"], [1, 64], ["element"]
     machine = _machine()
     rows = []
-    jobs = [(m, c, t, k) for m in a.meshes for t in a.tangents for k in a.batch_chunks
-            for c in a.copies]
+    jobs = [(m, c, t) for m in a.meshes for t in a.tangents for c in a.copies]
     print(f"device: {machine['device']} ({machine['platform']}), cpu: {machine.get('cpu')}")
-    print(f"{'mesh':14s} {'tets':>6s} {'tangent':8s} {'chunk':>5s} {'copies':>6s} "
-          f"{'env-steps/s':>12s} "
+    print(f"{'mesh':14s} {'tets':>6s} {'tangent':8s} {'copies':>6s} {'env-steps/s':>12s} "
           f"{'Melem-it/s':>11s} {'us/copy-step':>12s} {'compile s':>9s} {'residual':>9s}")
-    for mesh, copies, tangent, chunk in tqdm(jobs, desc="bench", leave=False,
-                                             disable=a.no_progress):
+    for mesh, copies, tangent in tqdm(jobs, desc="bench", leave=False, disable=a.no_progress):
         r = bench_one(mesh, copies, tangent, a.cg_iters, a.steps,
                       max_cable_speed=a.max_cable_speed or None, floor=a.floor,
                       floor_passes=a.floor_passes,
                       max_cable_tension=a.max_cable_tension or None,
-                      friction_model=a.friction_model, batch_chunk=chunk)
+                      friction_model=a.friction_model)
         rows.append(r)
-        tqdm.write(f"{mesh:14s} {r['n_tets']:6d} {tangent:8s} {r['copies_per_chunk']:5d} "
-                   f"{copies:6d} "
+        tqdm.write(f"{mesh:14s} {r['n_tets']:6d} {tangent:8s} {copies:6d} "
                    f"{r['env_steps_per_s']:12.0f} {r['element_iterations_per_s'] / 1e6:11.2f} "
                    f"{r['us_per_copy_step']:12.1f} {r['compile_plus_first_run_s']:9.1f} "
                    f"{r['residual_max']:9.1e}"

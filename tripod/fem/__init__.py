@@ -18,7 +18,6 @@ from tripod.fem.mesh import Mesh, MeshError, load_mesh, load_surface
 from tripod.fem.pipeline import (
     SimulationError,
     check_finite,
-    chunk_size,
     elastic_forces,
     init_state,
     kinetic_energy,
@@ -33,7 +32,7 @@ from tripod.fem.types import Diagnostics, Params, SimConfig, State
 __all__ = [
     "Body", "Diagnostics", "Floor", "Mesh", "MeshError", "Params", "SimConfig",
     "SimulationError", "State",
-    "check_finite", "chunk_size", "elastic_forces", "init_state", "kinetic_energy", "load_mesh",
+    "check_finite", "elastic_forces", "init_state", "kinetic_energy", "load_mesh",
     "load_surface", "make_body", "min_volume_ratio",
     "potential_energy", "rollout", "step", "step_batch",
 ]

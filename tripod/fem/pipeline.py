@@ -55,7 +55,7 @@ from tripod.fem.operators import (
     to_internal,
 )
 from tripod.fem.types import Diagnostics, Params, State
-from tripod.fem.xla import CPU_BATCH_CHUNK, materialise, materialise_contact
+from tripod.fem.xla import materialise, materialise_contact
 
 
 class SimulationError(RuntimeError):
@@ -358,49 +358,12 @@ def step_batch(body: Body, params: Params, state: State, u) -> State:
     batch = state.x.shape[0]
     u = check_controls(body, u, batch)
     pb = batched_params(params, batch, body.rest_x.dtype)
-    x, v, ten, fc, res, err = _chunked_core(body, pb, to_internal(state.x),
-                                            to_internal(state.v), state.tension.T, u.T,
-                                            to_internal(state.contact))
+    x, v, ten, fc, res, err = _step_core(body, pb, to_internal(state.x),
+                                         to_internal(state.v), state.tension.T, u.T,
+                                         to_internal(state.contact))
     return State(x=from_internal(x), v=from_internal(v), t=state.t + body.config.dt,
                  tension=ten.T, contact=from_internal(fc),
                  diag=Diagnostics(residual=res, cable_error=err))
-
-
-def chunk_size(config, batch: int) -> int:
-    """Copies per chunk of a batched step: ``SimConfig.batch_chunk`` (see there) at most,
-    evened out over the chunks the batch needs (50 copies in chunks of at most 32: two of 25,
-    not 32 + 18 and 14 copies of padding)."""
-    c = config.batch_chunk
-    if c == "auto":
-        c = CPU_BATCH_CHUNK if jax.default_backend() == "cpu" else None
-    if c is None or c >= batch:
-        return batch
-    return -(-batch // -(-batch // int(c)))
-
-
-def _chunked_core(body: Body, pb, *fields):
-    """:func:`_step_core` over chunks of the batch (copies last in every input and output),
-    run one after another by ``lax.map``; the last chunk is padded with copies of the last
-    copy (fewer than one per chunk)."""
-    batch = fields[0].shape[-1]
-    c = chunk_size(body.config, batch)
-    if c >= batch:
-        return _step_core(body, pb, *fields)
-    k = -(-batch // c)
-    pad = k * c - batch
-
-    def split(a):  # (..., B) → (k, ..., c)
-        if pad:
-            a = jnp.concatenate([a, jnp.repeat(a[..., -1:], pad, axis=-1)], axis=-1)
-        return jnp.moveaxis(a.reshape(a.shape[:-1] + (k, c)), -2, 0)
-
-    def join(a):  # (k, ..., c) → (..., B)
-        a = jnp.moveaxis(a, 0, -2)
-        return a.reshape(a.shape[:-2] + (k * c,))[..., :batch]
-
-    out = jax.lax.map(lambda args: _step_core(body, *args),
-                      jax.tree_util.tree_map(split, (pb, *fields)))
-    return jax.tree_util.tree_map(join, out)
 
 
 def step(body: Body, params: Params, state: State, u) -> State:

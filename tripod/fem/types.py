@@ -231,12 +231,6 @@ class SimConfig:
         the JVP of the planes kernel 13× slower than the stacked one (the leg's stiffness
         product at 24 copies: 253 against 20 µs per copy and CG iteration; tripod_coarse at
         256: 830 against 113), while their plain costs are alike (9 against 6; 37 against 38).
-      batch_chunk: copies per chunk of a batched step: a batch larger than this runs as a
-        sequential ``lax.map`` over chunks of it (the last padded with copies of its last
-        copy, whose results are dropped), so each chunk's element fields stay in the CPU's
-        caches. ``"auto"``: :data:`tripod.fem.xla.CPU_BATCH_CHUNK` on the CPU backend, one
-        chunk elsewhere (a GPU wants the whole batch at once); ``None``: one chunk. It
-        changes the schedule, not the result (up to round-off).
     """
 
     dt: float = 0.01
@@ -258,7 +252,6 @@ class SimConfig:
     rigid_balance: bool = True
     max_cable_tension: float | None = None
     element_layout: str = "auto"
-    batch_chunk: int | str | None = "auto"
 
     def __post_init__(self):
         checks = dict(integrator=INTEGRATORS, tangent=TANGENTS, preconditioner=PRECONDITIONERS,
@@ -284,11 +277,6 @@ class SimConfig:
                 isinstance(self.cg_tol, (int, float)) and 0 < self.cg_tol < 1)):
             raise ValueError(f"SimConfig.cg_tol must be None, 'auto' or a number in (0, 1), "
                              f"got {self.cg_tol!r}")
-        if not (self.batch_chunk is None or self.batch_chunk == "auto" or (
-                isinstance(self.batch_chunk, int) and not isinstance(self.batch_chunk, bool)
-                and self.batch_chunk >= 1)):
-            raise ValueError(f"SimConfig.batch_chunk must be None, 'auto' or an int >= 1, got "
-                             f"{self.batch_chunk!r}")
         for k in ("newton_iters", "cg_iters", "substeps"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"SimConfig.{k} must be >= 1, got {getattr(self, k)}")

@@ -3,8 +3,7 @@
 They change how a computation is scheduled, never what it computes: ``materialise`` forces a
 value into memory once (XLA would recompute cheap producers inside every consumer),
 ``sparse_matmul`` pads BCSR products to a column count XLA handles well,
-``PLANES_MIN_BATCH`` is where the element kernels switch to lists of (E, B) planes,
-``CPU_BATCH_CHUNK`` is how many copies a CPU step takes at once, and
+``PLANES_MIN_BATCH`` is where the element kernels switch to lists of (E, B) planes, and
 ``SYSID_COMPILER_OPTIONS`` keeps the fits clear of a YNNPACK crash.
 """
 
@@ -18,13 +17,6 @@ import jax.numpy as jnp
 #: From this many copies on, the element kernels run on lists of (E, B) planes (for a few
 #: copies the stacked arrays are faster: 1 copy of the leg ran 35 % slower on planes).
 PLANES_MIN_BATCH = 16
-
-#: Copies per chunk of a batched step on the CPU (``SimConfig.batch_chunk="auto"``). The
-#: element fields of a CG iteration, (3, 4, E, B) node gathers, (3, 3, E, B) rotations and the
-#: element vectors, are ≈ 150 MB for tripod_coarse at 1,024 copies and stream from memory;
-#: in chunks of 32 copies they stay in cache (free robot, one core, 1,024 copies: 808–870 →
-#: 618 µs per copy-step; chunks of 8 were slower, 1,127).
-CPU_BATCH_CHUNK = 32
 
 #: Compiler options of the system identification programs (``jax.jit(...,
 #: compiler_options=SYSID_COMPILER_OPTIONS)``): YNNPACK limited to single dot products. With
