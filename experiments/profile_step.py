@@ -40,6 +40,7 @@ def main(argv=None) -> None:
     p.add_argument("--cg-iters", type=int, default=None, help="override the scene's CG iterations")
     p.add_argument("--friction-model", default=None,
                    help="Floor.friction_model (default: the scene's)")
+    p.add_argument("--no-floor", action="store_true", help="the free robot (no floor)")
     p.add_argument("--max-cable-tension", type=float, default=None,
                    help="actuator force limit (mN; 0 = none; default: the scene's)")
     a = p.parse_args(argv)
@@ -51,6 +52,8 @@ def main(argv=None) -> None:
     if a.max_cable_tension is not None:
         cfg = cfg.replace(max_cable_tension=a.max_cable_tension or None)
     floor = STUDY_FLOOR if a.friction_model is None else study_floor(model=a.friction_model)
+    if a.no_floor:
+        floor = None
     sc = tripod_scene(a.mesh, dtype=jnp.float32, config=cfg, floor=floor)
     b = a.copies
     state = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), sc.settled)
