@@ -51,8 +51,9 @@ class WalkConfig:
     Attributes:
       mesh: robot mesh (``tripod_coarse``); cg_iters: CG iterations per physics step.
       friction_model: the floor's friction model (``Floor.friction_model``): ``projected``
-        (the scene default: exact Coulomb cones, two contact solves per step) or ``smooth``
-        (penalty and regularised friction, one solve, smooth in the state).
+        (the scene default: Coulomb cones per friction patch, two contact solves per step),
+        ``lagged`` (stick or slide per node from the previous step) or ``smooth`` (penalty
+        and regularised friction, one solve, smooth in the state).
       control_steps: physics steps (0.01 s) per action.
       action_mode: ``absolute``, ``delta`` or ``residual``; max_shortening: mm; delta_scale:
         mm per step; residual_mm: largest correction (mm) of the ``residual`` mode.
