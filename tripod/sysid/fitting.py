@@ -150,35 +150,33 @@ class _Transform:
         self.sim_index = simulation_index([(k, shape) for k, _, shape, _ in self.slots])
         self.spans = [(k, j, starts[i], sizes[i]) for i, (k, j, _, _) in enumerate(self.slots)]
 
+    def flat_values(self, z):
+        """The physical value of every entry of z (..., p), in z's layout: a sigmoid onto
+        (lo, hi), linear or logarithmic, entry by entry."""
+        vals = []
+        for (_, _, _, (kind, lo, hi)), (_, _, i, size) in zip(self.slots, self.spans,
+                                                               strict=True):
+            f = jax.nn.sigmoid(z[..., i:i + size])
+            vals.append(jnp.exp(math.log(lo) + (math.log(hi) - math.log(lo)) * f)
+                        if kind == "log" else lo + (hi - lo) * f)
+        return jnp.concatenate(vals, axis=-1)
+
     def to_values(self, z) -> list[dict]:
         """One dict of fitted values per experiment (shared ones repeated)."""
+        flat = self.flat_values(z)
         out = [{} for _ in range(self.n_exp)]
-        i = 0
-        for k, j, shape, (kind, lo, hi) in self.slots:
-            size = int(np.prod(shape))
-            f = jax.nn.sigmoid(z[..., i:i + size])
-            i += size
-            v = jnp.exp(math.log(lo) + (math.log(hi) - math.log(lo)) * f) if kind == "log" \
-                else lo + (hi - lo) * f
+        for (k, j, shape, _), (_, _, i, size) in zip(self.slots, self.spans, strict=True):
+            v = flat[..., i:i + size]
             v = v.reshape(v.shape[:-1] + shape)
             for jj in (range(self.n_exp) if j is None else (j,)):
                 out[jj][k] = v
         return out
 
     def value_derivative(self, z) -> np.ndarray:
-        """d value / d z (p,) of every entry of z (p,) (host, float64): the transform is
-        elementwise, a sigmoid onto (lo, hi), linear or logarithmic."""
-        z = np.asarray(z, float)
-        out = np.empty_like(z)
-        for (_, _, _, (kind, lo, hi)), (_, _, i, size) in zip(self.slots, self.spans,
-                                                               strict=True):
-            f = 1.0 / (1.0 + np.exp(-z[i:i + size]))
-            if kind == "log":
-                span = math.log(hi) - math.log(lo)
-                out[i:i + size] = np.exp(math.log(lo) + span * f) * span * f * (1.0 - f)
-            else:
-                out[i:i + size] = (hi - lo) * f * (1.0 - f)
-        return out
+        """d value / d z (p,) of every entry of z (p,): the transform is elementwise, so one
+        forward-mode product with ones gives the whole diagonal of its Jacobian."""
+        z = jnp.asarray(z)
+        return np.asarray(jax.jvp(self.flat_values, (z,), (jnp.ones_like(z),))[1], float)
 
     def to_z(self, values: list[dict]) -> np.ndarray:
         zs = []
