@@ -1,5 +1,6 @@
 """Brax environments: shapes, reward terms, termination edges, goal resampling, bad input."""
 
+import dataclasses
 import math
 
 import jax
@@ -115,6 +116,25 @@ def test_walk_shapes_termination_and_nan_guards(walk):
     r = step(bad, a)
     assert float(r.done) == 1.0 and bool(jnp.all(jnp.isfinite(r.obs)))
     assert bool(jnp.all(jnp.isfinite(r.pipeline_state.x)))
+
+
+def test_goal_quadrant_weights_set_the_odds_of_each_quadrant_and_keep_the_ranges(walk):
+    cls = type(walk)
+    w = (1.0, 1.0, 1.0, 3.0)  # quadrant order: +x+y, -x+y, -x-y, +x-y
+    env = cls(dataclasses.replace(walk.config, goal_quadrant_weights=w), scene=walk.scene)
+    g = np.asarray(jax.vmap(env.sample_goal)(jax.random.split(jax.random.PRNGKey(0), 6000)))
+    rel = g - np.asarray(walk._xy0)
+    assert np.abs(rel).min() > 40.0 and np.abs(rel).max() < 100.0
+    sx, sy = rel[:, 0] > 0, rel[:, 1] > 0
+    frac = [np.mean(sx & sy), np.mean(~sx & sy), np.mean(~sx & ~sy), np.mean(sx & ~sy)]
+    np.testing.assert_allclose(frac, np.asarray(w) / sum(w), atol=0.02)
+    only = cls(dataclasses.replace(walk.config, goal_quadrant_weights=(0, 0, 1, 0)),
+               scene=walk.scene)
+    g = np.asarray(jax.vmap(only.sample_goal)(jax.random.split(jax.random.PRNGKey(1), 200)))
+    assert np.all(g - np.asarray(walk._xy0) < -40.0)
+    for bad in ((1, 1, 1), (1, 1, -1, 1), (0, 0, 0, 0), (1, 1, True, 1)):
+        with pytest.raises(ValueError, match="goal_quadrant_weights"):
+            envs.make_config("TripodWalk", {"goal_quadrant_weights": bad})
 
 
 def test_goals_follow_the_study_distribution_and_are_redrawn_on_reset(walk):

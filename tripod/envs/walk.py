@@ -58,6 +58,10 @@ class WalkConfig:
       action_mode: ``absolute``, ``delta`` or ``residual``; max_shortening: mm; delta_scale:
         mm per step; residual_mm: largest correction (mm) of the ``residual`` mode.
       goal_min, goal_max: goal coordinates uniform in goal_min < |x_g|, |y_g| < goal_max (mm).
+      goal_quadrant_weights: relative odds (4,) of the goal's quadrant, in the order
+        (+x +y, −x +y, −x −y, +x −y); uniform (the study's draw) by default. A training
+        curriculum: oversampling the quadrant a policy walks slowest to gives it more of
+        those episodes; evaluation (:mod:`tripod.train.evaluate`) always draws uniformly.
       success_radius: planar distance that ends an episode as a success (mm).
       d_max: distance scale of the reward's log term (mm).
       w_distance, w_roll, w_pitch, w_velocity: reward term scales; success_bonus: reward
@@ -81,6 +85,7 @@ class WalkConfig:
     residual_mm: float = 3.0
     goal_min: float = 40.0
     goal_max: float = 100.0
+    goal_quadrant_weights: tuple = (1.0, 1.0, 1.0, 1.0)
     success_radius: float = 20.0
     d_max: float = 20.0
     w_distance: float = 1.0
@@ -116,6 +121,12 @@ class WalkConfig:
         if not 0 <= self.goal_min < self.goal_max:
             raise ValueError(f"need 0 <= goal_min < goal_max, got {self.goal_min}, "
                              f"{self.goal_max}")
+        w = self.goal_quadrant_weights
+        if (not isinstance(w, tuple) or len(w) != 4
+                or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                           and x >= 0 for x in w) or not sum(w) > 0):
+            raise ValueError("goal_quadrant_weights must be 4 non-negative numbers, not all "
+                             f"zero (quadrants +x+y, -x+y, -x-y, +x-y), got {w!r}")
         for k in ("control_steps", "cg_iters"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"{k} must be >= 1, got {getattr(self, k)}")
@@ -129,6 +140,10 @@ def _scene(mesh: str, cg_iters: int, friction_model: str):
     return tripod_scene(mesh, config=ROBOT_CONFIG.replace(cg_iters=cg_iters),
                         floor=study_floor(model=friction_model),
                         dtype=jnp.float32)
+
+
+#: (4, 2) signs of (x_g, y_g) in the quadrants of ``WalkConfig.goal_quadrant_weights``
+_QUADRANT_SIGNS = ((1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0))
 
 
 class TripodWalk(Env):
@@ -186,7 +201,12 @@ class TripodWalk(Env):
         c = self.config
         k1, k2 = jax.random.split(rng)
         mag = jax.random.uniform(k1, (2,), minval=c.goal_min, maxval=c.goal_max)
-        sign = jnp.where(jax.random.bernoulli(k2, 0.5, (2,)), 1.0, -1.0)
+        w = c.goal_quadrant_weights
+        if len(set(w)) == 1:  # the study's draw: independent random signs
+            sign = jnp.where(jax.random.bernoulli(k2, 0.5, (2,)), 1.0, -1.0)
+        else:
+            q = jax.random.choice(k2, 4, p=jnp.asarray(w, jnp.float32) / sum(w))
+            sign = jnp.asarray(_QUADRANT_SIGNS, jnp.float32)[q]
         return (mag * sign + jnp.asarray(self._xy0, jnp.float32)).astype(jnp.float32)
 
     def _goal_info(self, rng) -> dict:

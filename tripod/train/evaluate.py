@@ -248,6 +248,10 @@ def load_waypoints(path: str | Path) -> np.ndarray:
     return wp
 
 
+#: env settings that only shape training: evaluation resets them to the env's defaults
+PROTOCOL_KEYS = ("goal_quadrant_weights",)
+
+
 def evaluate_run(run_or_ckpt: str | Path = SHIPPED, out: str | Path | None = None,
                  n_goals: int = 50, seed: int = 0, max_steps: int = 1000,
                  path_steps: int = 2000, radius: float = 100.0, spacing: float = 20.0,
@@ -259,8 +263,10 @@ def evaluate_run(run_or_ckpt: str | Path = SHIPPED, out: str | Path | None = Non
     observation and action must stay the policy's)."""
     ckpt = latest_checkpoint(run_or_ckpt)
     policy, rc = load_policy(ckpt)
-    if env_overrides:
-        rc = dict(rc, env_config={**rc["env_config"], **env_overrides})
+    # the protocol draws the study's goals: a training curriculum's goal odds do not carry over
+    protocol = {k: getattr(envs.default_config(rc["env"]), k) for k in PROTOCOL_KEYS
+                if k in rc["env_config"]}
+    rc = dict(rc, env_config={**rc["env_config"], **protocol, **(env_overrides or {})})
     run = Path(run_or_ckpt)
     out = Path(out) if out is not None else (run if run.is_dir() and (run / "config.json")
                                              .exists() else ckpt.parent)
