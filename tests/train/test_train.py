@@ -1,5 +1,6 @@
 """Training (smoke on TripodLeg), exact resume, checkpoints, the eval CLI on the shipped policy."""
 
+import dataclasses
 import json
 import shutil
 
@@ -205,6 +206,24 @@ def test_eval_cli_runs_on_the_shipped_policy(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         eval_cli.main([str(tmp_path / "none"), "--no-progress"])
     assert e.value.code == 2 and "no run or checkpoint" in capsys.readouterr().err
+
+
+def test_the_raw_policy_is_the_raw_preset_and_is_evaluated_on_the_studys_goals():
+    """``policies/tripod_walk_raw`` is what ``--preset raw`` trains (its env and PPO settings,
+    the goal curriculum included), and evaluation gives it the study's uniform goals."""
+    rc = json.loads((ev.SHIPPED.parent / "tripod_walk_raw" / "config.json").read_text())
+    _, env_cfg, ppo_cfg = config.resolve("raw")
+    assert rc["env_config"] == json.loads(json.dumps(dataclasses.asdict(env_cfg)))
+    assert rc["ppo"] == json.loads(json.dumps(dataclasses.asdict(ppo_cfg)))
+    assert tuple(rc["env_config"]["goal_quadrant_weights"]) == (1.0, 1.0, 1.0, 2.0)
+    cfg = ev.protocol_env_config("TripodWalk", rc["env_config"])
+    assert tuple(cfg["goal_quadrant_weights"]) == (1.0, 1.0, 1.0, 1.0)
+    assert {k: v for k, v in cfg.items() if k != "goal_quadrant_weights"} == \
+        {k: v for k, v in rc["env_config"].items() if k != "goal_quadrant_weights"}
+    mine = ev.protocol_env_config("TripodWalk", rc["env_config"],
+                                  {"goal_quadrant_weights": (0, 0, 0, 1)})
+    assert mine["goal_quadrant_weights"] == (0, 0, 0, 1)
+    assert ev.protocol_env_config("TripodLeg", {"n_targets": 16}) == {"n_targets": 16}
 
 
 def test_eval_cli_runs_the_gait_controller(tmp_path):

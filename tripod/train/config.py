@@ -59,6 +59,9 @@ class PPOConfig:
 RAW_ENV = dict(control_steps=5, action_mode="absolute", obs_velocity=True,
                obs_goal_relative=True, obs_prev_action=True, success_bonus=1000.0,
                w_progress=1.0)
+#: The raw preset's goal curriculum: twice the goals in the quadrant x > 0, y < 0, the direction
+#: the uniform draw's policy walked slowest and missed all its goals in (experiments/README.md).
+RAW_CURRICULUM = dict(goal_quadrant_weights=(1.0, 1.0, 1.0, 2.0))
 RAW_PPO = dict(num_timesteps=600_000, num_envs=128, episode_length=200, unroll_length=16,
                batch_size=32, num_minibatches=4, num_updates_per_batch=4, entropy_cost=1e-2,
                discounting=0.97, num_evals=7, num_eval_envs=16, policy_hidden=(128, 128),
@@ -72,15 +75,16 @@ PRESETS = {
     "gpu": ("TripodWalk", {}, dict(num_timesteps=50_000_000, num_envs=2048, batch_size=1024,
                                    num_minibatches=16, unroll_length=32, num_evals=20,
                                    num_eval_envs=128), "long GPU run: 50M env steps"),
-    "raw": ("TripodWalk", RAW_ENV, RAW_PPO,
+    "raw": ("TripodWalk", {**RAW_ENV, **RAW_CURRICULUM}, RAW_PPO,
             "the study's task from raw cable commands, no gait prior: absolute shortenings "
-            "held 0.05 s, proprioceptive observation, 600k actions (3M physics steps, "
-            "≈ 75 min on a 2-core CPU)"),
+            "held 0.05 s, proprioceptive observation, twice the goals toward +x −y, 600k "
+            "actions (3M physics steps, ≈ 74 min on a 2-core CPU, then ≈ 3 min of "
+            "evaluation)"),
     "raw-step": ("TripodWalk", {**RAW_ENV, "control_steps": 1},
                  {**RAW_PPO, **dict(num_timesteps=500_000, episode_length=1000, num_evals=2)},
                  "raw with the study's control period, a new command every 0.01 s: 500k "
                  "actions = 500k physics steps (≈ 21 min on a 2-core CPU)"),
-    "raw-gpu": ("TripodWalk", RAW_ENV, {**RAW_PPO, **dict(
+    "raw-gpu": ("TripodWalk", {**RAW_ENV, **RAW_CURRICULUM}, {**RAW_PPO, **dict(
         num_timesteps=30_000_000, num_envs=2048, batch_size=512, num_minibatches=4,
         num_evals=20, num_eval_envs=128)}, "raw, sized for one H100: 30M actions"),
     "residual": ("TripodWalk", {"action_mode": "residual"}, dict(num_timesteps=400_000),

@@ -252,6 +252,15 @@ def load_waypoints(path: str | Path) -> np.ndarray:
 PROTOCOL_KEYS = ("goal_quadrant_weights",)
 
 
+def protocol_env_config(name: str, env_config: dict, overrides: dict | None = None) -> dict:
+    """The env config a run is evaluated with: its own, with the training-only settings
+    (``PROTOCOL_KEYS``: a goal curriculum's odds) back at the env's defaults, so that every
+    policy meets the study's goals, then the caller's ``overrides``."""
+    default = envs.default_config(name)
+    protocol = {k: getattr(default, k) for k in PROTOCOL_KEYS if k in env_config}
+    return {**env_config, **protocol, **(overrides or {})}
+
+
 def evaluate_run(run_or_ckpt: str | Path = SHIPPED, out: str | Path | None = None,
                  n_goals: int = 50, seed: int = 0, max_steps: int = 1000,
                  path_steps: int = 2000, radius: float = 100.0, spacing: float = 20.0,
@@ -263,10 +272,7 @@ def evaluate_run(run_or_ckpt: str | Path = SHIPPED, out: str | Path | None = Non
     observation and action must stay the policy's)."""
     ckpt = latest_checkpoint(run_or_ckpt)
     policy, rc = load_policy(ckpt)
-    # the protocol draws the study's goals: a training curriculum's goal odds do not carry over
-    protocol = {k: getattr(envs.default_config(rc["env"]), k) for k in PROTOCOL_KEYS
-                if k in rc["env_config"]}
-    rc = dict(rc, env_config={**rc["env_config"], **protocol, **(env_overrides or {})})
+    rc = dict(rc, env_config=protocol_env_config(rc["env"], rc["env_config"], env_overrides))
     run = Path(run_or_ckpt)
     out = Path(out) if out is not None else (run if run.is_dir() and (run / "config.json")
                                              .exists() else ckpt.parent)
