@@ -41,6 +41,8 @@ CASES = [
     (train, ["--preset", "smoke", "--ppo-set", "lr=1"], "lr"),
     (train, ["--preset", "smoke", "--env-set", "goal_radius=abc"], "goal_radius"),
     (train, ["--preset", "raw", "--env-set", "friction_model=sticky"], "friction_model"),
+    (train, ["--preset", "raw", "--env-set", "goal_quadrant_weights=[1,2]"],
+     "goal_quadrant_weights"),
     (train, ["--steps", "many"], "invalid int"),
     (train, ["--resume", "{tmp}/run", "--preset", "smoke"], "own config"),
     (train, ["--resume", "{tmp}/no_run"], "no config.json"),

@@ -59,8 +59,8 @@ class PPOConfig:
 RAW_ENV = dict(control_steps=5, action_mode="absolute", obs_velocity=True,
                obs_goal_relative=True, obs_prev_action=True, success_bonus=1000.0,
                w_progress=1.0)
-#: The raw preset's goal curriculum: twice the goals in the quadrant x > 0, y < 0, the direction
-#: the uniform draw's policy walked slowest and missed all its goals in (experiments/README.md).
+#: The raw preset's goal curriculum: twice the goals in the quadrant x > 0, y < 0, where the
+#: policy trained on the uniform draw walked slowest and had all its misses (experiments/README.md).
 RAW_CURRICULUM = dict(goal_quadrant_weights=(1.0, 1.0, 1.0, 2.0))
 RAW_PPO = dict(num_timesteps=600_000, num_envs=128, episode_length=200, unroll_length=16,
                batch_size=32, num_minibatches=4, num_updates_per_batch=4, entropy_cost=1e-2,
