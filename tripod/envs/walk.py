@@ -125,8 +125,8 @@ class WalkConfig:
         if (not isinstance(w, tuple) or len(w) != 4
                 or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
                            and x >= 0 for x in w) or not sum(w) > 0):
-            raise ValueError("goal_quadrant_weights must be 4 non-negative numbers, not all "
-                             f"zero (quadrants +x+y, -x+y, -x-y, +x-y), got {w!r}")
+            raise ValueError("goal_quadrant_weights must be a tuple of 4 non-negative numbers, not "
+                             f"all zero (quadrants +x+y, -x+y, -x-y, +x-y), got {w!r}")
         for k in ("control_steps", "cg_iters"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"{k} must be >= 1, got {getattr(self, k)}")
