@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import shutil
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -11,7 +12,7 @@ import pytest
 from orbax import checkpoint as ocp
 
 from tripod.cli import eval as eval_cli
-from tripod.train import checkpoints, config, ppo
+from tripod.train import batched, checkpoints, config, ppo
 from tripod.train import evaluate as ev
 
 
@@ -135,6 +136,32 @@ def test_killed_run_resumes_to_the_same_parameters_bit_for_bit(uninterrupted, tm
         ppo.train(resume=run, progress=False)
     with pytest.raises(ValueError, match="own config"):
         ppo.train(resume=run, ppo_overrides={"seed": 1})
+
+
+def test_the_progress_bar_moves_between_evaluations_and_only_with_a_bar(tmp_path, monkeypatch):
+    """With a bar, the epoch program tells the host the env steps of every unroll (a
+    ``jax.debug.callback``), so the bar moves between evaluations: in all, exactly the env
+    steps trained. Without one the trainer runs the quiet program (no host callback, which
+    JAX's persistent compilation cache cannot keep): no ticks, and the same parameters."""
+    ticks = []
+    monkeypatch.setattr(ppo._Logger, "tick", lambda self, n: ticks.append(n))
+    name, env_cfg, cfg = config.resolve("smoke", ppo_overrides=SHORT)
+    prog = batched.program(name, env_cfg, cfg)
+    bar = ppo.train("smoke", ppo_overrides=SHORT, out=tmp_path, run_name="bar", progress=True,
+                    evaluate=False)
+    per_unroll = cfg.num_envs * cfg.unroll_length
+    unrolls = (cfg.num_evals - 1) * prog.training_steps_per_epoch * (
+        cfg.batch_size * cfg.num_minibatches // cfg.num_envs)
+    assert ticks == [per_unroll] * unrolls
+    assert sum(ticks) == (cfg.num_evals - 1) * prog.training_steps_per_epoch \
+        * prog.steps_per_training_step
+    quiet = ppo.train("smoke", ppo_overrides=SHORT, out=tmp_path, run_name="quiet",
+                      progress=False, evaluate=False)
+    assert len(ticks) == unrolls
+    for a, b in zip(_leaves(bar / "final"), _leaves(quiet / "final"), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # the quiet epoch program is in this session's persistent cache (tests/conftest.py)
+    assert any(Path(jax.config.jax_compilation_cache_dir).glob("jit__epoch_one-*"))
 
 
 def test_checkpoint_save_load_gives_identical_actions(tmp_path):

@@ -127,7 +127,11 @@ class Program:
         #: between evaluations; one ``jax.debug.callback`` per unroll, for all K at once)
         self.on_step = None
         self._init = jax.jit(jax.vmap(self._init_one))
-        self._epoch = jax.jit(jax.vmap(self._epoch_one))
+        # Two epoch programs: with the progress callback (on_step set) and without. A program
+        # with a host callback is never written to JAX's persistent compilation cache, so the
+        # quiet one is what another process (a resumed run, a sweep's second process) reuses.
+        self._epoch = jax.jit(jax.vmap(functools.partial(self._epoch_one, tick=True)))
+        self._epoch_quiet = jax.jit(jax.vmap(functools.partial(self._epoch_one, tick=False)))
         self._evaluate = jax.jit(jax.vmap(self._evaluate_one))
 
     # ------------------------------------------------------------------ one configuration
@@ -158,7 +162,7 @@ class Program:
         if self.on_step is not None:
             self.on_step(self.cfg.num_envs * self.cfg.unroll_length)
 
-    def _training_step(self, ts: TrainState, hp):
+    def _training_step(self, ts: TrainState, hp, tick: bool):
         c = self.cfg
         env = _wrap(self.env, c.episode_length, self.env_hyper(hp))
         opt = _optimizer(hp)
@@ -171,7 +175,8 @@ class Program:
             k, k_next = jax.random.split(k)
             state, data = acting.generate_unroll(env, state, policy, k, c.unroll_length,
                                                  extra_fields=("truncation",))
-            jax.debug.callback(self._tick)
+            if tick:
+                jax.debug.callback(self._tick)
             return (state, k_next), data
 
         (state, _), data = jax.lax.scan(unroll, (ts.env_state, key_unroll), (),
@@ -213,9 +218,9 @@ class Program:
                         diverged=ts.diverged | ~finite)
         return ts, metrics
 
-    def _epoch_one(self, ts, hp):
+    def _epoch_one(self, ts, hp, tick: bool):
         self.traces["epoch"] += 1
-        ts, metrics = jax.lax.scan(lambda t, _: self._training_step(t, hp), ts, (),
+        ts, metrics = jax.lax.scan(lambda t, _: self._training_step(t, hp, tick), ts, (),
                                    length=self.training_steps_per_epoch)
         return ts, jax.tree_util.tree_map(lambda m: m[-1], metrics)
 
@@ -297,8 +302,9 @@ class Program:
             done, ts, saved = resume
             curves = {k: list(v) for k, v in saved.items()}
             first = done + 1
+        epoch = self._epoch if self.on_step is not None else self._epoch_quiet
         for i in range(first, n_evals):
-            ts, train_metrics = self._epoch(ts, hp)
+            ts, train_metrics = epoch(ts, hp)
             ev = dict(self._evaluate(ts, hp, eval_keys[:, min(i, self.cfg.num_evals - 1)]))
             ev.update({f"training/{k}": v for k, v in train_metrics.items()})
             record(i, ev, ts)

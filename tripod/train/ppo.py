@@ -191,7 +191,8 @@ def train_brax(preset: str = "residual", env: str | None = None,
     t0 = time.perf_counter()
     try:
         make_policy, params, _ = ppo.train(
-            environment=environment, wrap_env_fn=_ticking_wrap(log.tick),
+            environment=environment,
+            wrap_env_fn=_ticking_wrap(log.tick) if progress else wrap_for_training,
             network_factory=network_factory(cfg), progress_fn=log,
             save_checkpoint_path=str((run / "checkpoints").absolute()),
             restore_checkpoint_path=None if restore is None else str(restore), **kw)
@@ -253,7 +254,7 @@ def train(preset: str = "residual", env: str | None = None, env_overrides: dict 
             _after_checkpoint(i)
 
     t0 = time.perf_counter()
-    prog.on_step = log.tick
+    prog.on_step = log.tick if progress else None  # no bar: the cacheable quiet program
     try:
         _, ts = prog.run([cfg.seed], {k: [v] for k, v in hyper.items()}, on_eval,
                          resume=state, on_checkpoint=on_checkpoint)
