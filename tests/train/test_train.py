@@ -132,6 +132,8 @@ def test_killed_run_resumes_to_the_same_parameters_bit_for_bit(uninterrupted, tm
     ref = [json.loads(x) for x in (uninterrupted / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [r["step"] for r in ref]  # each evaluation once
     assert [r["eval/episode_reward"] for r in rows] == [r["eval/episode_reward"] for r in ref]
+    # the training time counts the killed part's too (up to the checkpoint resumed from)
+    assert json.loads((run / "config.json").read_text())["train_seconds"] >= rows[-1]["wall_s"]
     with pytest.raises(ValueError, match="finished"):
         ppo.train(resume=run, progress=False)
     with pytest.raises(ValueError, match="own config"):

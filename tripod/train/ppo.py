@@ -253,7 +253,6 @@ def train(preset: str = "residual", env: str | None = None, env_overrides: dict 
         if _after_checkpoint is not None:  # tests: stop here as a killed run would
             _after_checkpoint(i)
 
-    t0 = time.perf_counter()
     prog.on_step = log.tick if progress else None  # no bar: the cacheable quiet program
     try:
         _, ts = prog.run([cfg.seed], {k: [v] for k, v in hyper.items()}, on_eval,
@@ -262,8 +261,9 @@ def train(preset: str = "residual", env: str | None = None, env_overrides: dict 
         prog.on_step = None
         log.close()
     save_params(run / "final", prog.policy_params(ts, 0))
-    resolved["train_seconds"] = round(resolved.get("train_seconds", 0.0)
-                                      + time.perf_counter() - t0, 1)
+    # the metrics' clock: a resumed run's own time plus its parts' up to the checkpoint it
+    # resumed from (a killed part never wrote train_seconds; its work after that is redone)
+    resolved["train_seconds"] = round(time.perf_counter() - log.t0, 1)
     (run / "config.json").write_text(json.dumps(resolved, indent=1))
     if evaluate and name in ("TripodWalk", "TripodLeg"):
         evaluate_run(run, progress=progress)
