@@ -238,10 +238,11 @@ def test_eval_cli_runs_on_the_shipped_policy(tmp_path, capsys):
 
 
 def test_the_raw_policy_is_the_raw_preset_and_is_evaluated_on_the_studys_goals():
-    """``policies/tripod_walk_raw`` is what ``--preset raw`` trains (its env and PPO settings,
-    the goal curriculum included), and evaluation gives it the study's uniform goals."""
+    """``policies/tripod_walk_raw`` is what ``--preset raw --seed 1`` trains (its env and PPO
+    settings, the goal curriculum included), and evaluation gives it the study's uniform
+    goals."""
     rc = json.loads((ev.SHIPPED.parent / "tripod_walk_raw" / "config.json").read_text())
-    _, env_cfg, ppo_cfg = config.resolve("raw")
+    _, env_cfg, ppo_cfg = config.resolve("raw", ppo_overrides={"seed": 1})
     assert rc["env_config"] == json.loads(json.dumps(dataclasses.asdict(env_cfg)))
     assert rc["ppo"] == json.loads(json.dumps(dataclasses.asdict(ppo_cfg)))
     assert tuple(rc["env_config"]["goal_quadrant_weights"]) == (1.0, 1.0, 1.0, 2.0)
