@@ -124,7 +124,8 @@ class Program:
         self.make_policy = ppo_networks.make_inference_fn(self.net)
         self.traces = {"init": 0, "epoch": 0, "evaluate": 0}  # Python traces = compiles
         #: host function told the env steps of each unroll as it finishes (a progress bar
-        #: between evaluations; one ``jax.debug.callback`` per unroll, for all K at once)
+        #: between evaluations; one ``jax.debug.callback`` per unroll, for all K at once).
+        #: Set it before ``run``: ``run`` picks the ticking program only if it is set then.
         self.on_step = None
         self._init = jax.jit(jax.vmap(self._init_one))
         # Two epoch programs: with the progress callback (on_step set) and without. A program
