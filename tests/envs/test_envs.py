@@ -83,7 +83,7 @@ def test_walk_shapes_termination_and_nan_guards(walk):
     np.testing.assert_allclose(s1.obs[6:8], s0.info["goal"])
     # success: goal at the robot → done, success
     here = walk.pose(s0.pipeline_state).position[:2]
-    s_goal = s0.replace(info=dict(s0.info, goal=here + jnp.array([5.0, 0.0])))
+    s_goal = s0.replace(info=dict(s0.info, goal=here + jnp.array([5.0, 0.0], jnp.float32)))
     r = step(s_goal, a)
     assert float(r.done) == 1.0 and float(r.metrics["success"]) == 1.0
     # failure edges: 40° of roll or pitch, 40 mm of height drop

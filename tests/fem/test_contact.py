@@ -133,13 +133,14 @@ def test_contact_jit_vmap_and_gradient(rollout_fn):
     s1 = jax.jit(fem.step)(b, p, s0, jnp.zeros(0))
     s_e = fem.step(b, p, s0, jnp.zeros(0))
     np.testing.assert_allclose(np.asarray(s1.x), np.asarray(s_e.x), atol=1e-9)
-    # vmap over μ == python loop
+    # vmap over μ == python loop, over the 150 steps of the incline tests above (whose
+    # compiled rollout the loop reuses)
     mus = jnp.asarray([0.3, 0.5, 0.9])
     sb = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (3,) + a.shape), s0)
     pb = p.replace(friction=mus)
-    _, tb = rollout_fn(b, pb, sb, jnp.zeros((30, 3, 0)), batched=True)
+    _, tb = rollout_fn(b, pb, sb, jnp.zeros((150, 3, 0)), batched=True)
     for i in range(3):
-        _, ti = rollout_fn(b, p.replace(friction=mus[i]), s0, jnp.zeros((30, 0)))
+        _, ti = rollout_fn(b, p.replace(friction=mus[i]), s0, jnp.zeros((150, 0)))
         np.testing.assert_allclose(np.asarray(tb.x[:, i]), np.asarray(ti.x), atol=1e-7)
 
     # d(distance slid in 50 steps)/dμ: finite, equal to central differences, and close to
@@ -150,10 +151,14 @@ def test_contact_jit_vmap_and_gradient(rollout_fn):
                              save_every=50)
         return jnp.mean(fin.x, 0) @ jnp.asarray(down)
 
+    def slid_fd(mu):  # the same distance, from the loop's compiled rollout (step 50 of 150)
+        _, tr = rollout_fn(b, p.replace(friction=mu), s0, jnp.zeros((150, 0)))
+        return float(jnp.mean(tr.x[49], 0) @ jnp.asarray(down))
+
     g = jax.jit(jax.grad(slid))(0.3)
-    slid_j = jax.jit(slid)  # one compilation for both evaluations
     eps = 1e-5
-    fd = (slid_j(0.3 + eps) - slid_j(0.3 - eps)) / (2 * eps)
+    mu_fd = jnp.asarray([0.3 + eps, 0.3 - eps])  # typed like mus[i]: no new compilation
+    fd = (slid_fd(mu_fd[0]) - slid_fd(mu_fd[1])) / (2 * eps)
     assert np.isfinite(float(g))
     assert float(g) == pytest.approx(float(fd), rel=1e-5)
     rigid = -0.5 * G * np.cos(np.deg2rad(35.0)) * 0.5**2
