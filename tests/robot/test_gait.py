@@ -24,6 +24,7 @@ def test_gait_commands_are_in_range_and_periodic():
         gait_commands(("bad",), 10)
 
 
+@pytest.mark.slow
 def test_tuned_gaits_walk_100_mm_in_four_directions():
     """Issue #3: the committed gait moves the robot ≥ 100 mm in 1,000 steps (10 s) toward each
     of 4 directions (heading within 45°), without falling (|roll|, |pitch| < 40°)."""

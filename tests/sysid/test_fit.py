@@ -63,6 +63,7 @@ def test_split_jacobian_equals_forward_mode_through_everything(tmp_path):
     assert J.shape == (r.size, sum(sizes)) and float(jnp.max(jnp.abs(J[:, cut[4]:]))) > 0
 
 
+@pytest.mark.slow
 def test_static_leg_fit_recovers_E_and_nu_from_3x_away(static_exp):
     model = sysid.build_model(static_exp, dtype=jnp.float32)  # as the CLI fits
     cfg = sysid.FitConfig(fit=("E", "nu"), init=dict(E=27000.0, nu=0.0822), starts=2,
@@ -93,7 +94,7 @@ def test_dynamic_leg_fit_without_tensions_recovers_E():
     assert 0.8 < res.reduced_chi2 < 1.2
 
 
-@pytest.mark.parametrize("optimizer", ["adam", "lbfgs"])
+@pytest.mark.parametrize("optimizer", ["adam", pytest.param("lbfgs", marks=pytest.mark.slow)])
 def test_optax_optimizers_reduce_the_loss(optimizer):
     """The optax alternatives to the default LM (reverse-mode gradients through the rollout)."""
     exp = sysid.generate("leg", "static", dict(E=9000.0), rows=3, seed=0)

@@ -124,6 +124,7 @@ def test_shape_settings_form_groups():
     assert sorted(c.id for s in shares for c in s) == list(range(8))
 
 
+@pytest.mark.slow
 def test_two_jax_distributed_processes_share_a_sweep(tiny_run, tmp_path):
     """``--local-processes 2``: each process runs half the configurations, process 0 merges;
     the results equal the single-process sweep's."""

@@ -30,21 +30,19 @@ def _rewards(run):
             for x in (run / "metrics.jsonl").read_text().splitlines()]
 
 
-def test_ppo_smoke_on_the_leg_improves_reward_like_brax_ppo_and_writes_the_run(tmp_path):
-    """The project's trainer (Brax's parts, vmapped; K = 1) learns the smoke task as Brax's
-    own ``ppo.train`` does with the same settings: over seeds 0 and 1 both improve the eval
-    reward by far more than they differ (measured, 3 seeds each: final −60, −61, −95 for
-    Brax against −66, −64, −106, from about −210)."""
-    run = ppo.train("smoke", out=tmp_path, run_name="smoke", progress=False)
-    ours = [_rewards(run), _rewards(ppo.train("smoke", ppo_overrides={"seed": 1}, out=tmp_path,
-                                              run_name="s1", progress=False, evaluate=False))]
-    ref = [_rewards(ppo.train_brax("smoke", ppo_overrides={"seed": s}, out=tmp_path,
-                                   run_name=f"brax{s}", progress=False, evaluate=False))
-           for s in (0, 1)]
-    for curve in ours + ref:
-        assert curve[-1] > curve[0] + 0.3 * abs(curve[0]), curve
-    gain = np.mean([c[-1] - c[0] for c in ref])
-    assert abs(np.mean([c[-1] for c in ours]) - np.mean([c[-1] for c in ref])) < 0.35 * gain
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    """The smoke preset trained on its defaults (seed 0), with its final evaluation."""
+    return ppo.train("smoke", out=tmp_path_factory.mktemp("runs"), run_name="smoke",
+                     progress=False)
+
+
+def test_ppo_smoke_on_the_leg_improves_reward_and_writes_the_run(smoke_run):
+    """The project's trainer (Brax's parts, vmapped; K = 1) learns the smoke task and writes
+    its run folder: config, metrics, curve, final evaluation, checkpoints."""
+    run = smoke_run
+    curve = _rewards(run)
+    assert curve[-1] > curve[0] + 0.3 * abs(curve[0]), curve
     for f in ("config.json", "metrics.csv", "learning_curve.png", "eval.json"):
         assert (run / f).exists(), f
     assert (run / "final").is_dir() and any((run / "checkpoints").iterdir())
@@ -60,6 +58,24 @@ def test_ppo_smoke_on_the_leg_improves_reward_like_brax_ppo_and_writes_the_run(t
                                   np.asarray(pol_ckpt(obs, k)[0]))
     res = json.loads((run / "eval.json").read_text())
     assert res["mean_final_distance_mm"] < 40.0
+
+
+@pytest.mark.slow
+def test_ppo_smoke_learns_like_brax_ppo(smoke_run, tmp_path):
+    """The trainer learns the smoke task as Brax's own ``ppo.train`` does with the same
+    settings: over seeds 0 and 1 both improve the eval reward by far more than they differ
+    (measured, 3 seeds each: final −60, −61, −95 for Brax against −66, −64, −106, from about
+    −210)."""
+    ours = [_rewards(smoke_run), _rewards(ppo.train("smoke", ppo_overrides={"seed": 1},
+                                                    out=tmp_path, run_name="s1",
+                                                    progress=False, evaluate=False))]
+    ref = [_rewards(ppo.train_brax("smoke", ppo_overrides={"seed": s}, out=tmp_path,
+                                   run_name=f"brax{s}", progress=False, evaluate=False))
+           for s in (0, 1)]
+    for curve in ours + ref:
+        assert curve[-1] > curve[0] + 0.3 * abs(curve[0]), curve
+    gain = np.mean([c[-1] - c[0] for c in ref])
+    assert abs(np.mean([c[-1] for c in ours]) - np.mean([c[-1] for c in ref])) < 0.35 * gain
 
 
 def test_raw_action_ppo_learns_the_study_tilt_terms(tmp_path):
