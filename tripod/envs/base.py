@@ -106,6 +106,11 @@ class AutoResetWrapper(Wrapper):
 
     def reset(self, rng: jax.Array) -> State:
         state = self.env.reset(rng)
+        # Brax's EpisodeWrapper draws these as the default float (float64 under x64) at reset
+        # but returns them in ``done``'s dtype from step: one dtype, so step compiles once
+        for k in ("truncation", "episode_done"):
+            if k in state.info:
+                state.info[k] = state.info[k].astype(state.done.dtype)
         state.info["reset_rng"] = jax.vmap(lambda k: jax.random.split(k)[0])(rng)
         return state
 

@@ -143,6 +143,9 @@ class Program:
                                              value=self.net.value_network.init(k_val))
         norm = running_statistics.init_state(
             jax.ShapeDtypeStruct((self.env.observation_size,), jnp.float32))
+        # a restored checkpoint holds a plain float32 std_eps; the fresh one is a weakly typed
+        # Python 0.0, and the epoch program compiled for one did not serve the other
+        norm = norm.replace(std_eps=jnp.asarray(norm.std_eps, jnp.float32))
         env = _wrap(self.env, self.cfg.episode_length, self.env_hyper(hp))
         env_state = env.reset(jax.random.split(k_env, self.cfg.num_envs))
         return TrainState(params=params, opt_state=_optimizer(hp).init(params), normalizer=norm,
