@@ -114,11 +114,12 @@ def test_tripod_settles_and_stands_still(tripod32, rollout_fn):
 def test_tripod_static_friction_holds_a_sideways_load(tripod32, rollout_fn):
     sc = tripod32
     p = sc.params.replace(gravity=jnp.asarray([0.3 * G, 0.0, -G], jnp.float32))  # tan = 0.3 < 5
-    _, traj = rollout_fn(sc.body, p, sc.settled, jnp.zeros((200, 9), jnp.float32),
-                         save_every=10)
+    # 5 s saved every 0.5 s: the settling test's compiled rollout (gravity is a parameter)
+    _, traj = rollout_fn(sc.body, p, sc.settled, jnp.zeros((500, 9), jnp.float32),
+                         save_every=50)
     tips = np.concatenate([sc.body.node_set(f"leg{i}_tip") for i in range(3)])
     x = np.asarray(traj.x)
-    creep = np.abs(x[-1, tips, :2] - x[5, tips, :2]).max()
+    creep = np.abs(x[-1, tips, :2] - x[1, tips, :2]).max()  # from 1 s to 5 s
     assert creep < 0.01
     f = np.asarray(traj.contact[-1]).sum(0)
     assert f[0] == pytest.approx(-0.3 * G * 2.0, rel=0.01)
