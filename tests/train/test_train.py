@@ -78,6 +78,7 @@ def test_ppo_smoke_learns_like_brax_ppo(smoke_run, tmp_path):
     assert abs(np.mean([c[-1] for c in ours]) - np.mean([c[-1] for c in ref])) < 0.35 * gain
 
 
+@pytest.mark.slow
 def test_raw_action_ppo_learns_the_study_tilt_terms(tmp_path):
     """PPO from the study's raw cable commands (the ``raw`` preset: absolute shortenings held
     0.05 s, no gait prior), scaled down to seconds, on the study's tilt terms alone
