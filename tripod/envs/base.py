@@ -1,4 +1,5 @@
-"""Shared pieces of the environments: configs with checked overrides, the auto-reset wrapper.
+"""Shared pieces of the environments: configs with checked overrides, the episode and auto-reset
+wrappers.
 
 Brax's ``AutoResetWrapper`` swaps in the cached first state of each env when it is done, so
 anything drawn at reset (goals, targets) would never be redrawn. :class:`AutoResetWrapper`
@@ -15,7 +16,8 @@ import json
 import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State, Wrapper
-from brax.envs.wrappers.training import DomainRandomizationVmapWrapper, EpisodeWrapper, VmapWrapper
+from brax.envs.wrappers import training as brax_training
+from brax.envs.wrappers.training import DomainRandomizationVmapWrapper, VmapWrapper
 
 #: info keys owned by the wrappers (never replaced by a reset's values)
 _EPISODE_KEYS = ("steps", "truncation", "episode_done", "episode_metrics", "reset_rng")
@@ -96,6 +98,21 @@ def as_dict(cfg) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
 
 
+class EpisodeWrapper(brax_training.EpisodeWrapper):
+    """Brax's ``EpisodeWrapper`` with one dtype for its done flags.
+
+    Brax draws ``truncation`` and ``episode_done`` in the default float at reset (float64
+    under x64) but returns them in ``done``'s dtype from step, so a step compiled for the
+    reset's state compiled again for its own output. Here reset returns them in ``done``'s
+    dtype too (a no-op in float32)."""
+
+    def reset(self, rng: jax.Array) -> State:
+        state = super().reset(rng)
+        for k in ("truncation", "episode_done"):
+            state.info[k] = state.info[k].astype(state.done.dtype)
+        return state
+
+
 class AutoResetWrapper(Wrapper):
     """Reset done envs with ``env.reset`` and a fresh key (new goals), keep episode metrics.
 
@@ -106,11 +123,6 @@ class AutoResetWrapper(Wrapper):
 
     def reset(self, rng: jax.Array) -> State:
         state = self.env.reset(rng)
-        # Brax's EpisodeWrapper draws these as the default float (float64 under x64) at reset
-        # but returns them in ``done``'s dtype from step: one dtype, so step compiles once
-        for k in ("truncation", "episode_done"):
-            if k in state.info:
-                state.info[k] = state.info[k].astype(state.done.dtype)
         state.info["reset_rng"] = jax.vmap(lambda k: jax.random.split(k)[0])(rng)
         return state
 

@@ -35,7 +35,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from brax.envs.wrappers.training import EpisodeWrapper
 from brax.training import acting
 from brax.training.acme import running_statistics
 from brax.training.agents.ppo import losses as ppo_losses
@@ -43,7 +42,7 @@ from brax.training.agents.ppo import networks as ppo_networks
 from flax import struct
 
 from tripod import envs
-from tripod.envs.base import AutoResetWrapper
+from tripod.envs.base import AutoResetWrapper, EpisodeWrapper
 from tripod.train.config import PPOConfig, make_env, network_factory
 
 #: PPOConfig fields that may differ inside one compiled group (vmapped arrays)
