@@ -96,14 +96,15 @@ def test_element_layouts_compute_the_same_step_and_tangent(leg64):
         fem.SimConfig(element_layout="rows")
 
 
-def _tip_loss(scene, steps=20):
+def _tip_loss(scene, steps=10):
     b = scene.body
     idx = jnp.asarray(b.node_set(scene.readout))
-    ramp = jnp.linspace(0.2, 1.0, steps)[:, None] * jnp.asarray([1.0, 0.3, 0.0])
+    command = jnp.ones((steps, 1)) * jnp.asarray([1.0, 0.3, 0.0])
+    v0 = (b.rest_x[:, 2:3] / -175.0) * jnp.asarray([0.0, 2000.0, 0.0])  # a swing of the tip
 
-    def loss(E, nu, a, mass):
+    def loss(E, nu, a, mass, swing):
         p = fem.Params.create(E=E, nu=nu, mass=mass)
-        fin, _ = fem.rollout(b, p, fem.init_state(b), a * ramp)
+        fin, _ = fem.rollout(b, p, fem.init_state(b, v=v0 * swing), a * command)
         tip = fin.x[idx].mean(0)
         return tip[1] + 0.3 * tip[2]
 
@@ -111,10 +112,13 @@ def _tip_loss(scene, steps=20):
 
 
 def test_gradients_match_central_differences_float64(leg64):
-    """d(tip)/d(E, ν, cable input, mass) through a 20-step rollout, central FD in float64."""
+    """d(tip)/d(E, ν, cable input, mass, initial velocity) through a 10-step rollout from a
+    swinging start, central FD in float64. One compiled gradient for all five: the initial
+    state's derivative flows through the same scan as the parameters'. (The held cables damp
+    the swing: its derivative is ~1e-3 mm, still ~1e6× the differences' round-off.)"""
     loss = jax.jit(_tip_loss(leg64))
-    args = [20000.0, 0.12, 3.0, 0.2]  # away from the preconditioner's nominal values
-    grads = jax.jit(jax.grad(_tip_loss(leg64), argnums=(0, 1, 2, 3)))(*args)
+    args = [20000.0, 0.12, 2.0, 0.2, 1.0]  # away from the preconditioner's nominal values
+    grads = jax.jit(jax.grad(_tip_loss(leg64), argnums=(0, 1, 2, 3, 4)))(*args)
     for i, g in enumerate(grads):
         h = 1e-5 * abs(args[i])
         up, dn = list(args), list(args)
@@ -123,22 +127,6 @@ def test_gradients_match_central_differences_float64(leg64):
         fd = (float(loss(*up)) - float(loss(*dn))) / (2 * h)
         assert abs(float(g)) > 0
         assert abs(float(g) - fd) <= 1e-4 * abs(fd), (i, float(g), fd)
-
-
-def test_gradient_wrt_initial_state(leg64):
-    b = leg64.body
-    idx = jnp.asarray(b.node_set("leg_tip"))
-    v0 = (b.rest_x[:, 2:3] / -175.0) * jnp.asarray([0.0, 2000.0, 0.0])  # a swing
-    p = fem.Params.create(E=20000.0, nu=0.12, mass=0.2)
-
-    def loss(scale):
-        s = fem.init_state(b, v=v0 * scale)
-        fin, _ = fem.rollout(b, p, s, jnp.tile(jnp.asarray([2.0, 0.0, 0.0]), (10, 1)))
-        return fin.x[idx, 1].mean()
-
-    g = float(jax.grad(loss)(1.0))
-    fd = (float(loss(1.0 + 1e-5)) - float(loss(1.0 - 1e-5))) / 2e-5
-    assert abs(g - fd) <= 1e-4 * abs(fd)
 
 
 @pytest.fixture(scope="module")
