@@ -121,6 +121,8 @@ def uninterrupted(tmp_path_factory):
                      evaluate=False)
 
 
+#: Three epochs of two training steps each: the epoch of the smoke preset (eight of two), so the
+#: resume tests run the smoke run's compiled programs.
 SHORT = dict(num_evals=4, num_timesteps=6000)
 
 

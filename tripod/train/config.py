@@ -92,7 +92,7 @@ PRESETS = {
                  "(≈ 13 min on a 2-core CPU, then ≈ 3 min of evaluation)"),
     "smoke": ("TripodLeg", {}, dict(num_timesteps=20_000, num_envs=32, episode_length=50,
                                     unroll_length=10, batch_size=32, num_minibatches=4,
-                                    num_evals=2, num_eval_envs=16, learning_rate=1e-3),
+                                    num_evals=9, num_eval_envs=16, learning_rate=1e-3),
               "seconds: TripodLeg smoke run (tests)"),
 }
 
