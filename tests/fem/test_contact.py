@@ -166,16 +166,36 @@ def test_contact_jit_vmap_and_gradient(rollout_fn):
     assert float(g) == pytest.approx(rigid, rel=0.05)
 
 
-def test_tripod_gradient_through_50_steps_with_contact(tripod32):
-    sc = tripod32
+def _tripod_height(sc):
+    """The platform height after 50 steps of a ramped cable-0 command, as a function of E."""
     u = jnp.zeros((50, 9), jnp.float32).at[:, 0].set(jnp.linspace(0, 5.0, 50, dtype=jnp.float32))
 
     def height(E):
         fin, _ = fem.rollout(sc.body, sc.params.replace(E=E), sc.settled, u, save_every=50)
         return sc.pose(fin.x).position[2]
 
-    g = jax.grad(height)(jnp.float32(sc.params.E))
+    return height
+
+
+def test_tripod_derivative_through_50_steps_with_contact(tripod32):
+    """Forward mode (what system identification's Jacobians use) through the robot walking on
+    the floor: finite and nonzero. (Reverse mode through the same rollout is the slow tier's
+    test below; reverse mode through contact against central differences is the block's.)"""
+    E = jnp.float32(tripod32.params.E)
+    _, dh = jax.jit(lambda E: jax.jvp(_tripod_height(tripod32), (E,), (jnp.ones_like(E),)))(E)
+    assert np.isfinite(float(dh)) and float(dh) != 0.0
+
+
+@pytest.mark.slow
+def test_tripod_gradient_through_50_steps_with_contact(tripod32):
+    """Reverse mode through the same 50 steps: finite, nonzero, and equal to forward mode
+    (float32; measured −4.2028e-6 against −4.2031e-6 mm/kPa)."""
+    height = _tripod_height(tripod32)
+    E = jnp.float32(tripod32.params.E)
+    g = jax.grad(height)(E)
+    _, dh = jax.jvp(height, (E,), (jnp.ones_like(E),))
     assert np.isfinite(float(g)) and float(g) != 0.0
+    assert float(g) == pytest.approx(float(dh), rel=1e-3)
 
 
 def test_pose_recovers_a_known_rigid_transform():
