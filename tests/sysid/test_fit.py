@@ -78,10 +78,13 @@ def test_static_leg_fit_recovers_E_and_nu_from_3x_away(static_exp):
     assert res.gn_gain < 1.0  # a Gauss–Newton step from the result would gain < 1 in χ²
 
 
+@pytest.mark.slow
 def test_dynamic_leg_fit_without_tensions_recovers_E():
     """Dynamic data alone (markers only, no tensions) identifies E through the transient: the
     fit is consistent with the truth within 3σ and σ_E is about 1 % (with tensions it is
-    0.03 %, see experiments/sysid/validation-cpu-2core.json)."""
+    0.03 %, see experiments/sysid/validation-cpu-2core.json). A 200-row validation (slow tier);
+    the default run fits dynamic lab data in the two-lab test and checks the dynamic loss's
+    gradient against central differences."""
     exp = sysid.generate("leg", "dynamic", dict(E=12000.0, nu=0.25), rows=200, seed=5,
                          with_tensions=False)
     model = sysid.build_model(exp, dtype=jnp.float32)
