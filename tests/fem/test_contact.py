@@ -125,7 +125,7 @@ def test_tripod_static_friction_holds_a_sideways_load(tripod32, rollout_fn):
     assert f[0] == pytest.approx(-0.3 * G * 2.0, rel=0.01)
 
 
-def test_contact_jit_vmap_and_gradient(rollout_fn):
+def test_contact_jit_vmap_and_derivative(rollout_fn):
     jax.config.update("jax_enable_x64", True)
     b, p, n, down = _block_on_incline(35.0, 0.5)
     # start sliding down the slope, resting on it
@@ -144,26 +144,49 @@ def test_contact_jit_vmap_and_gradient(rollout_fn):
         _, ti = rollout_fn(b, p.replace(friction=mus[i]), s0, jnp.zeros((150, 0)))
         np.testing.assert_allclose(np.asarray(tb.x[:, i]), np.asarray(ti.x), atol=1e-7)
 
-    # d(distance slid in 50 steps)/dμ: finite, equal to central differences, and close to
-    # the rigid-block value −½ g cos θ t². (At μ = 0.5 a stick/slide switch of some node sits
-    # right at the evaluation point, a jump: the step is differentiable almost everywhere.)
+    # d(distance slid in 50 steps)/dμ by forward mode: finite, equal to central differences,
+    # and close to the rigid-block value (reverse mode: the slow tier's test below)
+    slid, fd = _slid_and_central_difference(rollout_fn, b, p, s0, down)
+    _, d = jax.jit(lambda mu: jax.jvp(slid, (mu,), (jnp.ones_like(mu),)))(0.3)
+    _check_slid_derivative(d, fd)
+
+
+def _slid_and_central_difference(rollout_fn, b, p, s0, down):
+    """The distance slid in 50 steps as a function of μ, and its central difference at μ = 0.3
+    (from the incline tests' compiled 150-step rollout, step 50 of 150)."""
     def slid(mu):
         fin, _ = fem.rollout(b, p.replace(friction=mu), s0, jnp.zeros((50, 0)),
                              save_every=50)
         return jnp.mean(fin.x, 0) @ jnp.asarray(down)
 
-    def slid_fd(mu):  # the same distance, from the loop's compiled rollout (step 50 of 150)
+    def slid_fd(mu):
         _, tr = rollout_fn(b, p.replace(friction=mu), s0, jnp.zeros((150, 0)))
         return float(jnp.mean(tr.x[49], 0) @ jnp.asarray(down))
 
-    g = jax.jit(jax.grad(slid))(0.3)
     eps = 1e-5
     mu_fd = jnp.asarray([0.3 + eps, 0.3 - eps])  # typed like mus[i]: no new compilation
-    fd = (slid_fd(mu_fd[0]) - slid_fd(mu_fd[1])) / (2 * eps)
-    assert np.isfinite(float(g))
-    assert float(g) == pytest.approx(float(fd), rel=1e-5)
+    return slid, (slid_fd(mu_fd[0]) - slid_fd(mu_fd[1])) / (2 * eps)
+
+
+def _check_slid_derivative(d, fd):
+    """Equal to central differences, and close to the rigid block's −½ g cos θ t². (At μ = 0.5
+    a stick/slide switch of some node sits right at the evaluation point, a jump: the step is
+    differentiable almost everywhere.)"""
+    assert np.isfinite(float(d))
+    assert float(d) == pytest.approx(float(fd), rel=1e-5)
     rigid = -0.5 * G * np.cos(np.deg2rad(35.0)) * 0.5**2
-    assert float(g) == pytest.approx(rigid, rel=0.05)
+    assert float(d) == pytest.approx(rigid, rel=0.05)
+
+
+@pytest.mark.slow
+def test_contact_gradient_by_reverse_mode(rollout_fn):
+    """The same derivative as the test above by reverse mode (``jax.grad``, 80 s of compile)."""
+    jax.config.update("jax_enable_x64", True)
+    b, p, n, down = _block_on_incline(35.0, 0.5)
+    s0 = fem.init_state(b)
+    s0 = s0.replace(x=s0.x - jnp.asarray(n) * 2.0)
+    slid, fd = _slid_and_central_difference(rollout_fn, b, p, s0, down)
+    _check_slid_derivative(jax.jit(jax.grad(slid))(0.3), fd)
 
 
 def _tripod_height(sc):
