@@ -19,8 +19,8 @@ def test_fisher_matrix_equals_central_differences_and_design_beats_random_excita
     found: this scene has no contact and no force limit); the designed excitation's
     information is above that of the earlier default random excitation (same duration, same
     markers)."""
-    steps = 20
-    plan = sysid.design("leg", ("E", "nu"), budget=steps * 0.01, seeds=1)
+    steps = 10  # the design CLI test's plan (its defaults): one compiled design for both
+    plan = sysid.design("leg", ("E", "nu"), budget=steps * 0.01)
     assert plan.commands.shape == (steps, 3) and plan.candidates[0]["log_det_info"] >= \
         plan.candidates[-1]["log_det_info"]
     _, gentle = candidate_commands("leg", "displacement", steps, 5, 15.0, seed=0)
@@ -34,9 +34,11 @@ def test_fisher_matrix_equals_central_differences_and_design_beats_random_excita
         mk, _ = sysid.simulate(model, dict(vals, E=E, nu=nu))
         return mk.reshape(-1) / 0.5
 
-    def f(E, nu):
-        return np.asarray(jax.jit(obs)(E, nu))
-    E0, nu0 = vals["E"], vals["nu"]
+    obs_c = jax.jit(obs)
+
+    def f(E, nu):  # Python floats throughout: one compiled program
+        return np.asarray(obs_c(float(E), float(nu)))
+    E0, nu0 = float(vals["E"]), float(vals["nu"])
     hE, hn = 1e-4, 1e-5  # relative in E (F is in ln E), absolute in ν
     J = np.stack([(f(E0 * np.exp(hE), nu0) - f(E0 * np.exp(-hE), nu0)) / (2 * hE),
                   (f(E0, nu0 + hn) - f(E0, nu0 - hn)) / (2 * hn)], 1)
