@@ -64,8 +64,8 @@ def test_ppo_smoke_on_the_leg_improves_reward_and_writes_the_run(smoke_run):
 def test_ppo_smoke_learns_like_brax_ppo(smoke_run, tmp_path):
     """The trainer learns the smoke task as Brax's own ``ppo.train`` does with the same
     settings: over seeds 0 and 1 both improve the eval reward by far more than they differ
-    (measured, 3 seeds each: final −60, −61, −95 for Brax against −66, −64, −106, from about
-    −210)."""
+    (measured when the preset evaluated twice, 3 seeds each: final −60, −61, −95 for Brax
+    against −66, −64, −106, from about −210; it passes with today's 9 evaluations)."""
     ours = [_rewards(smoke_run), _rewards(ppo.train("smoke", ppo_overrides={"seed": 1},
                                                     out=tmp_path, run_name="s1",
                                                     progress=False, evaluate=False))]
