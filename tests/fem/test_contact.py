@@ -203,7 +203,8 @@ def _tripod_height(sc):
 def test_tripod_derivative_through_50_steps_with_contact(tripod32):
     """Forward mode (what system identification's Jacobians use) through the robot walking on
     the floor: finite and nonzero. (Reverse mode through the same rollout is the slow tier's
-    test below; reverse mode through contact against central differences is the block's.)"""
+    test below. Reverse mode through contact against central differences: the smooth block's
+    test in the default run, the projected block's in the slow tier.)"""
     E = jnp.float32(tripod32.params.E)
     _, dh = jax.jit(lambda E: jax.jvp(_tripod_height(tripod32), (E,), (jnp.ones_like(E),)))(E)
     assert np.isfinite(float(dh)) and float(dh) != 0.0
