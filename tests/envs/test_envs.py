@@ -185,12 +185,14 @@ def test_held_actions_and_the_progress_term(walk):
     s0 = held.reset(jax.random.PRNGKey(3))
     a = jnp.linspace(-0.8, 0.8, 9).astype(jnp.float32)
     s1 = jax.jit(held.step)(s0, a)
-    ps = s0.pipeline_state
-    u = held.commands(a, s0.info)
-    one = jax.jit(walk._step)  # three eager steps took 35 s, compiling one 12 s
+    # three steps of the same env holding nothing (absolute commands: the same shortenings
+    # each step), by the compiled step the default-reward check below uses too
+    walk_step = jax.jit(walk.step)
+    w = walk.reset(jax.random.PRNGKey(3))
+    np.testing.assert_array_equal(w.pipeline_state.x, s0.pipeline_state.x)
     for _ in range(3):
-        ps = one(s0.info["params"], ps, u)
-    np.testing.assert_allclose(s1.pipeline_state.x, ps.x, rtol=1e-5, atol=1e-4)
+        w = walk_step(w, a)
+    np.testing.assert_allclose(s1.pipeline_state.x, w.pipeline_state.x, rtol=1e-5, atol=1e-4)
     d0, d1 = float(s0.metrics["distance"]), float(s1.metrics["distance"])
     assert abs(d0 - d1) > 1e-3  # it moved
     assert float(s1.metrics["reward_progress"]) == pytest.approx(2.0 * (d0 - d1) / 0.03,
@@ -200,7 +202,7 @@ def test_held_actions_and_the_progress_term(walk):
                                              rel=1e-5)
     np.testing.assert_allclose(s1.obs[-9:], a, atol=1e-6)  # the last command, observed
     # the default (study) reward has no progress term
-    assert float(jax.jit(walk.step)(walk.reset(jax.random.PRNGKey(3)), a)
+    assert float(walk_step(walk.reset(jax.random.PRNGKey(3)), a)
                  .metrics["reward_progress"]) == 0.0
     # 7 physics steps of the protocol = 3 held actions, reported as 9 physics steps
     res = evaluate_goals(held, lambda obs, key: (jnp.zeros(obs.shape[:-1] + (9,)), None),
