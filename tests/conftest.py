@@ -5,6 +5,7 @@ runtime, so XLA sizes its thread pool to one thread and the workers do not overs
 the CPU (two multi-threaded XLA processes on two cores slow each other far more than 2x).
 """
 
+import functools
 import os
 import shutil
 from pathlib import Path
@@ -29,6 +30,14 @@ _CACHE = os.environ.get("TRIPOD_TEST_CACHE") or os.path.join(
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
+#: Compiler options of a program that a test runs once or a few times, a derivative check
+#: above all: LLVM at -O0 (XLA's HLO passes are unchanged). Compiling such a program is most of
+#: its test's time and running it a few milliseconds: the block-on-incline derivative's test
+#: took 115 s at the default level and 76 s with its forward-mode program at -O0 (one core,
+#: AMD EPYC VM). Not for programs that iterate (fits, training, long rollouts): at -O0 the
+#: clamped beam's 0.6 s of CG iterations ran 8× longer and the sysid tests 1.8×.
+ONCE = {"xla_backend_optimization_level": 0}
+
 REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "sofa_tripod"
 
 
@@ -38,6 +47,12 @@ def reference_dir():
     if not (REFERENCE / "robot_50mm.vtk").exists():
         pytest.skip(f"study reference assets not found at {REFERENCE}")
     return REFERENCE
+
+
+@pytest.fixture(scope="session")
+def jit_once():
+    """``jax.jit`` for a program a test runs once or a few times (see ``ONCE``)."""
+    return functools.partial(jax.jit, compiler_options=ONCE)
 
 
 @pytest.fixture(scope="session")

@@ -125,7 +125,7 @@ def test_tripod_static_friction_holds_a_sideways_load(tripod32, rollout_fn):
     assert f[0] == pytest.approx(-0.3 * G * 2.0, rel=0.01)
 
 
-def test_contact_jit_vmap_and_derivative(rollout_fn):
+def test_contact_jit_vmap_and_derivative(rollout_fn, jit_once):
     jax.config.update("jax_enable_x64", True)
     b, p, n, down = _block_on_incline(35.0, 0.5)
     # start sliding down the slope, resting on it
@@ -147,7 +147,7 @@ def test_contact_jit_vmap_and_derivative(rollout_fn):
     # d(distance slid in 50 steps)/dμ by forward mode: finite, equal to central differences,
     # and close to the rigid-block value (reverse mode: the slow tier's test below)
     slid, fd = _slid_and_central_difference(rollout_fn, b, p, s0, down)
-    _, d = jax.jit(lambda mu: jax.jvp(slid, (mu,), (jnp.ones_like(mu),)))(0.3)
+    _, d = jit_once(lambda mu: jax.jvp(slid, (mu,), (jnp.ones_like(mu),)))(0.3)
     _check_slid_derivative(d, fd)
 
 
@@ -200,13 +200,13 @@ def _tripod_height(sc):
     return height
 
 
-def test_tripod_derivative_through_50_steps_with_contact(tripod32):
+def test_tripod_derivative_through_50_steps_with_contact(tripod32, jit_once):
     """Forward mode (what system identification's Jacobians use) through the robot walking on
     the floor: finite and nonzero. (Reverse mode through the same rollout is the slow tier's
     test below. Reverse mode through contact against central differences: the smooth block's
     test in the default run, the projected block's in the slow tier.)"""
     E = jnp.float32(tripod32.params.E)
-    _, dh = jax.jit(lambda E: jax.jvp(_tripod_height(tripod32), (E,), (jnp.ones_like(E),)))(E)
+    _, dh = jit_once(lambda E: jax.jvp(_tripod_height(tripod32), (E,), (jnp.ones_like(E),)))(E)
     assert np.isfinite(float(dh)) and float(dh) != 0.0
 
 

@@ -70,7 +70,7 @@ def test_vmap_and_batch_equal_python_loop(leg32):
     assert float(jnp.abs(sb.x[0] - sb.x[3]).max()) > 0.05
 
 
-def test_element_layouts_compute_the_same_step_and_tangent(leg64):
+def test_element_layouts_compute_the_same_step_and_tangent(leg64, jit_once):
     """``SimConfig.element_layout`` changes the schedule, not the result: 16 copies (where
     "auto" switches to planes) stepped with stacked and with planes element fields agree to
     round-off, and so do their forward-mode tangents in E (float64)."""
@@ -85,7 +85,7 @@ def test_element_layouts_compute_the_same_step_and_tangent(leg64):
         def moved(E, sc=sc):
             return fem.step_batch(sc.body, sc.params.replace(E=E), batch, u).x
 
-        out[layout] = jax.jit(lambda E, f=moved: jax.jvp(f, (E,), (jnp.ones_like(E),)))(
+        out[layout] = jit_once(lambda E, f=moved: jax.jvp(f, (E,), (jnp.ones_like(E),)))(
             leg64.params.E)
     (x_s, dx_s), (x_p, dx_p) = out["stacked"], out["planes"]
     np.testing.assert_allclose(np.asarray(x_p), np.asarray(x_s), rtol=0, atol=1e-9)
@@ -111,14 +111,14 @@ def _tip_loss(scene, steps=10):
     return loss
 
 
-def test_gradients_match_central_differences_float64(leg64):
+def test_gradients_match_central_differences_float64(leg64, jit_once):
     """d(tip)/d(E, ν, cable input, mass, initial velocity) through a 10-step rollout from a
     swinging start, central FD in float64. One compiled gradient for all five: the initial
     state's derivative flows through the same scan as the parameters'. (The held cables damp
     the swing: its derivative is ~1e-3 mm, still ~1e6× the differences' round-off.)"""
-    loss = jax.jit(_tip_loss(leg64))
+    loss = jit_once(_tip_loss(leg64))
     args = [20000.0, 0.12, 2.0, 0.2, 1.0]  # away from the preconditioner's nominal values
-    grads = jax.jit(jax.grad(_tip_loss(leg64), argnums=(0, 1, 2, 3, 4)))(*args)
+    grads = jit_once(jax.grad(_tip_loss(leg64), argnums=(0, 1, 2, 3, 4)))(*args)
     for i, g in enumerate(grads):
         h = 1e-5 * abs(args[i])
         up, dn = list(args), list(args)

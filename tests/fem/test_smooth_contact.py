@@ -170,7 +170,7 @@ def test_smooth_slot_correction_is_the_exact_inverse_with_the_contact_stiffness(
         jnp.abs(w).max())
 
 
-def test_smooth_contact_jit_vmap_and_gradients_match_central_differences():
+def test_smooth_contact_jit_vmap_and_gradients_match_central_differences(jit_once):
     """jit == eager, a batch over μ == one copy at a time, and the gradient of the distance
     slid in 25 steps with respect to μ, E and the initial speed equals central differences
     (float64): the smooth step is differentiable everywhere, landing and sliding included."""
@@ -199,8 +199,8 @@ def test_smooth_contact_jit_vmap_and_gradients_match_central_differences():
         return jnp.mean(fin.x, 0) @ jnp.asarray(down)
 
     args = (0.3, float(p.E), 50.0)
-    grads = jax.jit(jax.grad(slid, argnums=(0, 1, 2)))(*args)
-    f = jax.jit(slid)
+    grads = jit_once(jax.grad(slid, argnums=(0, 1, 2)))(*args)
+    f = jit_once(slid)
     for i, (g, h) in enumerate(zip(grads, (1e-5, 1.0, 1e-3), strict=True)):
         hi = list(args)
         lo = list(args)

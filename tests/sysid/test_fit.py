@@ -9,7 +9,7 @@ import pytest
 from tripod import sysid
 
 
-def test_loss_gradient_matches_central_differences():
+def test_loss_gradient_matches_central_differences(jit_once):
     """d loss / d(E, ν, μ-free offsets) through a short dynamic leg rollout, float64."""
     exp = sysid.generate("leg", "dynamic", dict(E=12000.0, nu=0.15), rows=12, seed=0,
                          cg_iters=8)
@@ -22,15 +22,15 @@ def test_loss_gradient_matches_central_differences():
         return 0.5 * jnp.mean(sysid.residuals(model, vals) ** 2)
 
     p0 = jnp.array([14000.0, 0.1, 0.3, -0.2, 0.1])
-    g = np.asarray(jax.grad(loss)(p0))
-    lf = jax.jit(loss)
+    g = np.asarray(jit_once(jax.grad(loss))(p0))
+    lf = jit_once(loss)
     for i, h in enumerate([1.0, 1e-4, 1e-4, 1e-4, 1e-4]):
         e = jnp.zeros(5).at[i].set(h)
         fd = (float(lf(p0 + e)) - float(lf(p0 - e))) / (2 * h)
         assert g[i] == pytest.approx(fd, rel=1e-4, abs=1e-9 * abs(float(lf(p0))) / h)
 
 
-def test_split_jacobian_equals_forward_mode_through_everything(tmp_path):
+def test_split_jacobian_equals_forward_mode_through_everything(tmp_path, jit_once):
     """The fit's Jacobian pushes only the simulation's parameters (E, cable offsets) through
     the rollout and the observation ones (camera frame, clock, marker offsets) through the
     camera model alone; it equals ``jax.jacfwd`` of the whole residual (float64)."""
@@ -54,10 +54,10 @@ def test_split_jacobian_equals_forward_mode_through_everything(tmp_path):
 
     p0 = jnp.concatenate([jnp.asarray(vals[k], jnp.float64).reshape(-1) for k in names])
     sim_idx = np.arange(cut[2])  # E and the cable offsets
-    r, J = jax.jit(lambda p: sysid.model.jacobian(
+    r, J = jit_once(lambda p: sysid.model.jacobian(
         lambda q: sysid.model.simulate_raw(model, values(q)),
         lambda q, s: sysid.model.residuals_of(model, values(q), *s), p, sim_idx))(p0)
-    J_ref = jax.jit(jax.jacfwd(lambda p: sysid.residuals(model, values(p))))(p0)
+    J_ref = jit_once(jax.jacfwd(lambda p: sysid.residuals(model, values(p))))(p0)
     np.testing.assert_allclose(r, sysid.residuals(model, values(p0)), rtol=1e-12, atol=1e-9)
     np.testing.assert_allclose(J, J_ref, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(J_ref))))
     assert J.shape == (r.size, sum(sizes)) and float(jnp.max(jnp.abs(J[:, cut[4]:]))) > 0
