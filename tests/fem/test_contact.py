@@ -179,14 +179,15 @@ def _check_slid_derivative(d, fd):
 
 
 @pytest.mark.slow
-def test_contact_gradient_by_reverse_mode(rollout_fn):
-    """The same derivative as the test above by reverse mode (``jax.grad``, 80 s of compile)."""
+def test_contact_gradient_by_reverse_mode(rollout_fn, jit_once):
+    """The same derivative as the test above by reverse mode (``jax.grad``; its program at
+    -O0, ``jit_once``: the test 34 s against 48 s at the default level, alone on the VM)."""
     jax.config.update("jax_enable_x64", True)
     b, p, n, down = _block_on_incline(35.0, 0.5)
     s0 = fem.init_state(b)
     s0 = s0.replace(x=s0.x - jnp.asarray(n) * 2.0)
     slid, fd = _slid_and_central_difference(rollout_fn, b, p, s0, down)
-    _check_slid_derivative(jax.jit(jax.grad(slid))(0.3), fd)
+    _check_slid_derivative(jit_once(jax.grad(slid))(0.3), fd)
 
 
 def _tripod_height(sc):
@@ -211,13 +212,13 @@ def test_tripod_derivative_through_50_steps_with_contact(tripod32, jit_once):
 
 
 @pytest.mark.slow
-def test_tripod_gradient_through_50_steps_with_contact(tripod32):
+def test_tripod_gradient_through_50_steps_with_contact(tripod32, jit_once):
     """Reverse mode through the same 50 steps: finite, nonzero, and equal to forward mode
     (float32; measured −4.2028e-6 against −4.2031e-6 mm/kPa)."""
     height = _tripod_height(tripod32)
     E = jnp.float32(tripod32.params.E)
-    g = jax.grad(height)(E)
-    _, dh = jax.jvp(height, (E,), (jnp.ones_like(E),))
+    g = jit_once(jax.grad(height))(E)
+    _, dh = jit_once(lambda E: jax.jvp(height, (E,), (jnp.ones_like(E),)))(E)
     assert np.isfinite(float(g)) and float(g) != 0.0
     assert float(g) == pytest.approx(float(dh), rel=1e-3)
 
