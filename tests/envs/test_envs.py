@@ -190,8 +190,10 @@ def test_held_actions_and_the_progress_term(walk):
     walk_step = jax.jit(walk.step)
     w = walk.reset(jax.random.PRNGKey(3))
     np.testing.assert_array_equal(w.pipeline_state.x, s0.pipeline_state.x)
+    steps = []
     for _ in range(3):
         w = walk_step(w, a)
+        steps.append(w)
     np.testing.assert_allclose(s1.pipeline_state.x, w.pipeline_state.x, rtol=1e-5, atol=1e-4)
     d0, d1 = float(s0.metrics["distance"]), float(s1.metrics["distance"])
     assert abs(d0 - d1) > 1e-3  # it moved
@@ -201,9 +203,8 @@ def test_held_actions_and_the_progress_term(walk):
     assert float(s1.reward) == pytest.approx(sum(float(s1.metrics[k]) for k in terms),
                                              rel=1e-5)
     np.testing.assert_allclose(s1.obs[-9:], a, atol=1e-6)  # the last command, observed
-    # the default (study) reward has no progress term
-    assert float(walk_step(walk.reset(jax.random.PRNGKey(3)), a)
-                 .metrics["reward_progress"]) == 0.0
+    # the default (study) reward has no progress term (its first step from the same reset)
+    assert float(steps[0].metrics["reward_progress"]) == 0.0
     # 7 physics steps of the protocol = 3 held actions, reported as 9 physics steps
     res = evaluate_goals(held, lambda obs, key: (jnp.zeros(obs.shape[:-1] + (9,)), None),
                          n_goals=2, max_steps=7, progress=False)
