@@ -5,6 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from tripod.fem.contact import FRICTION_MODELS
 from tripod.fem.mesh import load_mesh
 from tripod.robot import scenes
 from tripod.robot.pose import rotation_zyx
@@ -18,6 +19,17 @@ def test_study_floor_variants():
     assert s.smooth and s.passes == 1
     with pytest.raises(ValueError):
         dataclasses.replace(scenes.STUDY_FLOOR, friction_model="sticky")
+
+
+def test_cable_force_limit_follows_the_friction_model(smooth_robot):
+    assert set(scenes.CABLE_TENSION_LIMIT) == set(FRICTION_MODELS)
+    assert scenes.robot_config().max_cable_tension == 1.0e5  # the study floor's (projected)
+    assert scenes.robot_config("smooth").max_cable_tension == 2.0e5
+    assert scenes.robot_config("smooth").max_cable_speed == scenes.ROBOT_CONFIG.max_cable_speed
+    # a scene built without a config takes its floor's limit
+    assert smooth_robot.body.config.max_cable_tension == 2.0e5
+    with pytest.raises(ValueError, match="sticky"):
+        scenes.robot_config("sticky")
 
 
 def test_feet_are_the_lowest_surface_nodes():

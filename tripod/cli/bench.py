@@ -43,7 +43,7 @@ from tqdm.auto import tqdm
 from tripod import fem
 from tripod.cli.common import ArgumentParser, add_common, guard
 from tripod.fem.contact import FRICTION_MODELS
-from tripod.robot.scenes import ANCHOR_RADIUS, LEG_MASS, study_floor, tripod_scene
+from tripod.robot.scenes import ANCHOR_RADIUS, LEG_MASS, robot_config, study_floor, tripod_scene
 
 PROG = "python -m tripod.bench"
 
@@ -65,11 +65,15 @@ def _machine() -> dict:
 
 
 def _scene(mesh_name: str, cfg, floor: bool = False, floor_passes: int = 2,
-           max_cable_tension: float | None = 1.0e5, friction_model: str | None = None):
+           max_cable_tension: float | None | str = "scene",
+           friction_model: str | None = None):
     """(body, params, initial state) of the benchmarked scene."""
     if floor and not mesh_name.startswith("leg"):
+        fl = study_floor(floor_passes, friction_model)
+        if max_cable_tension == "scene":
+            max_cable_tension = robot_config(fl.friction_model).max_cable_tension
         sc = tripod_scene(mesh_name, config=cfg.replace(max_cable_tension=max_cable_tension),
-                          floor=study_floor(floor_passes, friction_model), dtype=jnp.float32)
+                          floor=fl, dtype=jnp.float32)
         return sc.body, sc.params, sc.settled
 
     mesh = fem.load_mesh(mesh_name)
@@ -87,14 +91,15 @@ def _scene(mesh_name: str, cfg, floor: bool = False, floor_passes: int = 2,
 def bench_one(mesh_name: str, copies: int, tangent: str, cg_iters: int, steps: int,
               repeats: int = 3, max_cable_speed: float | None = 500.0,
               floor: bool = False, floor_passes: int = 2,
-              max_cable_tension: float | None = 1.0e5,
+              max_cable_tension: float | None | str = "scene",
               friction_model: str | None = None) -> dict:
     """Time ``steps`` jitted steps (one ``lax.scan``) for ``copies`` copies; best of repeats.
 
     ``floor_passes`` (contact solves per step: 2 = projected friction, the scene default; 1 =
     lagged friction), ``friction_model`` (``Floor.friction_model``; None: chosen by the
-    passes) and ``max_cable_tension`` (mN, None = no limit and no clamp re-solve) set the
-    floor scene's solver variant; they are ignored without ``floor``.
+    passes) and ``max_cable_tension`` (mN, None = no limit and no clamp re-solve, ``"scene"``
+    = the scene's for the friction model) set the floor scene's solver variant; they are
+    ignored without ``floor``.
     """
     cfg = fem.SimConfig(tangent=tangent, cg_iters=cg_iters, max_cable_speed=max_cable_speed)
     body, params, s0 = _scene(mesh_name, cfg, floor, floor_passes, max_cable_tension,
@@ -163,9 +168,9 @@ def parser() -> ArgumentParser:
     p.add_argument("--friction-model", choices=FRICTION_MODELS, default=None,
                    help="floor friction model (default: by --floor-passes; 'smooth' is one "
                         "solve with penalty contact and regularised friction)")
-    p.add_argument("--max-cable-tension", type=float, default=1.0e5,
+    p.add_argument("--max-cable-tension", type=float, default=None,
                    help="actuator force limit (mN) of the floor scene; 0 = none (no clamp "
-                        "re-solve)")
+                        "re-solve); default: the scene's for the friction model")
     p.add_argument("--quick", action="store_true", help="1 and 64 copies, leg only")
     add_common(p, out=None, seed=False, out_help="JSON path (default runs/bench/bench-<dev>.json)")
     return p
@@ -191,7 +196,8 @@ def run(argv=None) -> Path:
         r = bench_one(mesh, copies, tangent, a.cg_iters, a.steps,
                       max_cable_speed=a.max_cable_speed or None, floor=a.floor,
                       floor_passes=a.floor_passes,
-                      max_cable_tension=a.max_cable_tension or None,
+                      max_cable_tension=("scene" if a.max_cable_tension is None
+                                         else a.max_cable_tension or None),
                       friction_model=a.friction_model)
         rows.append(r)
         tqdm.write(f"{mesh:14s} {r['n_tets']:6d} {tangent:8s} {copies:6d} "

@@ -41,7 +41,7 @@ from tripod.fem import pipeline
 from tripod.fem.contact import FRICTION_MODELS
 from tripod.fem.types import Params, load_params
 from tripod.robot.gait import GaitController
-from tripod.robot.scenes import ROBOT_CONFIG, study_floor, tripod_scene
+from tripod.robot.scenes import robot_config, study_floor, tripod_scene
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,7 +53,8 @@ class WalkConfig:
       friction_model: the floor's friction model (``Floor.friction_model``): ``projected``
         (the scene default: Coulomb cones per friction patch, two contact solves per step),
         ``lagged`` (stick or slide per node from the previous step) or ``smooth`` (penalty
-        and regularised friction, one solve, smooth in the state).
+        and regularised friction, one solve, smooth in the state); the cables' force limit
+        is that model's (:data:`tripod.robot.scenes.CABLE_TENSION_LIMIT`).
       control_steps: physics steps (0.01 s) per action.
       action_mode: ``absolute``, ``delta`` or ``residual``; max_shortening: mm; delta_scale:
         mm per step; residual_mm: largest correction (mm) of the ``residual`` mode.
@@ -137,7 +138,7 @@ class WalkConfig:
 
 
 def _scene(mesh: str, cg_iters: int, friction_model: str):
-    return tripod_scene(mesh, config=ROBOT_CONFIG.replace(cg_iters=cg_iters),
+    return tripod_scene(mesh, config=robot_config(friction_model).replace(cg_iters=cg_iters),
                         floor=study_floor(model=friction_model),
                         dtype=jnp.float32)
 

@@ -76,6 +76,25 @@ SETTLE_STEPS = 200
 #: clean (``experiments/soak.py``). Override by passing ``config``.
 ROBOT_CONFIG = SimConfig(max_cable_speed=500.0, max_cable_tension=1.0e5)
 
+#: The cables' force limit (mN) on each floor friction model (:func:`robot_config`): the
+#: limit that model's soak and gaits are validated at. The ``smooth`` contact's per-node
+#: Coulomb friction at the current load holds a μ = 5 foot against 100 N cables (the best
+#: searched gaits walked ≈ 45 mm in 10 s); at 200 N its searched gaits walk ≥ 100 mm in 10 s
+#: in all 12 directions and the random-command soak stays finite with no inverted element
+#: (at 400 N, 4 CG iterations diverged in it). The constraint contacts' results (shipped
+#: gaits, policies, sysid) stand on 100 N. See ``experiments/README.md``, "Smooth contact".
+CABLE_TENSION_LIMIT = {"projected": 1.0e5, "lagged": 1.0e5, "smooth": 2.0e5}
+
+
+def robot_config(friction_model: str | None = None) -> SimConfig:
+    """:data:`ROBOT_CONFIG` with the cable force limit of the floor's friction model
+    (:data:`CABLE_TENSION_LIMIT`; None: the study floor's model, also used for no floor)."""
+    model = STUDY_FLOOR.friction_model if friction_model is None else friction_model
+    if model not in CABLE_TENSION_LIMIT:
+        raise ValueError(f"friction model must be one of {tuple(CABLE_TENSION_LIMIT)}, got "
+                         f"{model!r}")
+    return ROBOT_CONFIG.replace(max_cable_tension=CABLE_TENSION_LIMIT[model])
+
 
 @dataclasses.dataclass(frozen=True)
 class Scene:
@@ -192,8 +211,9 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
       mesh: ``tripod_coarse`` (RL), ``tripod_fine`` (validation), a path (e.g. the study's
         ``robot_50mm.vtk``, with cables from :func:`tripod.robot.geometry.study_tripod_cables`
         attached), or a :class:`Mesh` with ``platform`` and ``leg{i}_c…`` cables.
-      config: solver configuration (default :data:`ROBOT_CONFIG`); its ``floor`` is replaced
-        by ``floor`` (default: the study's floor). Pass ``floor=None`` for a falling robot.
+      config: solver configuration (default :func:`robot_config` of the floor's friction
+        model); its ``floor`` is replaced by ``floor`` (default: the study's floor). Pass
+        ``floor=None`` for a falling robot.
       params: physical parameters (default: the study's; μ = 5).
       settle_steps: drop-and-settle steps for :attr:`Scene.settled`.
       cable_max_outside: tolerance (mm) for cable points outside the mesh (the study's
@@ -208,7 +228,8 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
     if len(m.cables) != 9:
         raise ValueError(f"tripod mesh {m.name!r} must carry 9 cables, got {sorted(m.cables)}")
     m = m.with_node_sets(feet=feet_nodes(m))
-    config = (config or ROBOT_CONFIG).replace(floor=floor)
+    config = (config or robot_config(None if floor is None else floor.friction_model)
+              ).replace(floor=floor)
     params = params or Params.create(dtype=dtype)
     # smooth contact: every foot node is its own slot (a static layout, no per-copy choice);
     # a contact elsewhere is a force the preconditioner does not see, not an inexact constraint
