@@ -21,7 +21,7 @@ from tripod import fem
 from tripod.fem.contact import Floor
 from tripod.fem.types import Params
 from tripod.robot.gait import gait_commands, tuned_gait
-from tripod.robot.scenes import ROBOT_CONFIG, STUDY_FLOOR, tripod_scene
+from tripod.robot.scenes import STUDY_FLOOR, robot_config, tripod_scene
 
 #: name → (SimConfig overrides, Floor overrides, Params overrides[, tripod_scene overrides])
 VARIANTS = {
@@ -36,6 +36,7 @@ VARIANTS = {
     "projected_friction_1": ({}, {"friction_model": "projected"}, {"friction": 1.0}),
     "projected_node": ({}, {"friction_model": "projected"}, {}, {"contact_patches": "node"}),
     "smooth": ({}, {"friction_model": "smooth", "passes": 1}, {}),
+    "smooth_100N": ({"max_cable_tension": 1.0e5}, {"friction_model": "smooth", "passes": 1}, {}),
 }
 
 
@@ -45,7 +46,7 @@ def spread(variant: str, copies: int, steps: int, noise: float, direction: float
     scene_kw = scene_kw[0] if scene_kw else {}
     floor = Floor(**{**{f: getattr(STUDY_FLOOR, f) for f in STUDY_FLOOR.__dataclass_fields__},
                      **floor_kw})
-    sc = tripod_scene(config=ROBOT_CONFIG.replace(**cfg_kw), floor=floor,
+    sc = tripod_scene(config=robot_config(floor.friction_model).replace(**cfg_kw), floor=floor,
                       params=Params.create(dtype=jnp.float32, **par_kw), dtype=jnp.float32,
                       **scene_kw)
     body, s0 = sc.body, sc.settled
@@ -64,7 +65,8 @@ def spread(variant: str, copies: int, steps: int, noise: float, direction: float
     tilt = np.degrees(np.abs(np.asarray(pose.rpy)[:, :, :2])).max(axis=(0, 2))
     r = np.deg2rad(direction)
     along = pos @ np.array([np.cos(r), np.sin(r)])  # (T/10, copies)
-    out = {"variant": variant, "sim": {**cfg_kw, **floor_kw, **par_kw, **scene_kw}, "wall_s": round(
+    out = {"variant": variant, "sim": {**cfg_kw, **floor_kw, **par_kw, **scene_kw},
+           "max_cable_tension_mN": body.config.max_cable_tension, "wall_s": round(
         time.perf_counter() - t0, 1), "fell": int((tilt > 40.0).sum()),
         "max_tilt_deg": round(float(tilt.max()), 1)}
     for k in (250, 500, 1000):

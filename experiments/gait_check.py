@@ -21,20 +21,26 @@ import numpy as np
 
 from tripod import fem
 from tripod.robot.gait import gait_commands, tuned_gait
-from tripod.robot.scenes import study_floor, tripod_scene
+from tripod.robot.scenes import robot_config, study_floor, tripod_scene
 
 
 def walk(directions=(0.0, 90.0, 180.0, 270.0), steps: int = 1000, mesh="tripod_coarse",
-         robust: int = 1, spread: float = 0.1, gait_dir=None, passes: int = 2):
+         robust: int = 1, spread: float = 0.1, gait_dir=None, passes: int = 2,
+         model: str | None = None, tension="scene"):
     """Per direction: along (mm), side (mm), max tilt (deg), finite, gait parameters.
 
     With ``robust`` = R > 1 every gait also runs on R copies whose friction μ is spread
     evenly over ±``spread``/2 around the study's (the stick–slip motion is chaotic, so one
     run's distance is one sample); ``along_mm`` etc. are then the nominal copy's and
-    ``robust`` holds the min / mean / max over the R copies.
+    ``robust`` holds the min / mean / max over the R copies. ``model``: the floor's friction
+    model (default: by ``passes``); ``tension``: the cables' force limit (mN, None: unbounded,
+    ``"scene"``: the scene's for the model).
     """
-    sc = tripod_scene(mesh, floor=study_floor(passes),
-                      dtype=jnp.float32)
+    floor = study_floor(passes, model)
+    cfg = robot_config(floor.friction_model)
+    if tension != "scene":
+        cfg = cfg.replace(max_cable_tension=tension)
+    sc = tripod_scene(mesh, config=cfg, floor=floor, dtype=jnp.float32)
     body, s0 = sc.body, sc.settled
     gps = [tuned_gait(d, gait_dir) for d in directions]
     nd = len(gps)
@@ -84,10 +90,18 @@ def main(argv=None):
     p.add_argument("--gait-dir", default=None, help="gait JSON folder (default: committed)")
     p.add_argument("--passes", type=int, default=2,
                    help="contact solves per step (Floor); 1 = the lagged friction model")
+    p.add_argument("--friction-model", default=None,
+                   help="Floor.friction_model (default: by --passes)")
+    p.add_argument("--max-cable-tension", type=float, default=None,
+                   help="cable force limit (mN; 0 = unbounded, SOFA's); default: the scene's "
+                        "for the friction model")
     a = p.parse_args(argv)
     t0 = time.perf_counter()
+    model = a.friction_model or ("projected" if a.passes == 2 else "lagged")
+    tension = (robot_config(model).max_cable_tension if a.max_cable_tension is None
+               else a.max_cable_tension or None)
     res = walk(tuple(a.directions), steps=a.steps, robust=a.robust, gait_dir=a.gait_dir,
-               passes=a.passes)
+               passes=a.passes, model=a.friction_model, tension=tension)
     for r in res:
         print(f"{r['direction_deg']:5.0f}°: along {r['along_mm']:7.1f} mm, side "
               f"{r['side_mm']:7.1f} mm, max tilt {r['max_tilt_deg']:5.1f}°")
@@ -100,12 +114,17 @@ def main(argv=None):
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     doc = {"steps": a.steps, "robust": a.robust, "passes": a.passes,
+           "friction_model": a.friction_model, "max_cable_tension_mN": tension,
            "wall_s": time.perf_counter() - t0, "results": res}
     if a.merge and out.exists():
         old = json.loads(out.read_text())
-        for k in ("steps", "robust", "passes"):
-            if old.get(k) != doc[k]:
-                raise SystemExit(f"--merge: {out} has {k}={old.get(k)}, this run {doc[k]}")
+        # checks written before these keys existed ran on the scene's defaults
+        was = {"friction_model": None,
+               "max_cable_tension_mN": robot_config("projected").max_cable_tension}
+        for k in ("steps", "robust", "passes", "friction_model", "max_cable_tension_mN"):
+            if old.get(k, was.get(k)) != doc[k]:
+                raise SystemExit(f"--merge: {out} has {k}={old.get(k, was.get(k))}, this run "
+                                 f"{doc[k]}")
         new = {round(r["direction_deg"]) % 360 for r in res}
         doc["results"] = sorted([r for r in old["results"]
                                  if round(r["direction_deg"]) % 360 not in new] + res,

@@ -31,7 +31,7 @@ import numpy as np
 
 from tripod import fem
 from tripod.robot.gait import GaitParams, gait_commands, tuned_gait
-from tripod.robot.scenes import study_floor, tripod_scene
+from tripod.robot.scenes import robot_config, study_floor, tripod_scene
 
 #: searched parameters and their ranges
 SPACE = {"amplitude": (2.0, 15.0), "lift": (0.0, 25.0), "bend_offset_deg": (-180.0, 180.0),
@@ -56,13 +56,18 @@ def to_vector(gp: GaitParams) -> np.ndarray:
 
 
 def search_many(directions, pop=24, generations=6, steps=1000, seed=0, warm=False, passes=2,
-                robust=1, spread=0.05, model=None):
+                robust=1, spread=0.05, model=None, tension="scene"):
     """CEM for several directions in one batch (``pop`` candidates per direction per
     generation). With ``robust`` = R > 1 every candidate runs on R copies whose friction μ
     spans ±``spread``/2 around the study's, and scores its worst copy. Returns, per
     direction, (best score, best GaitParams, history). ``model``: the floor's friction model
-    (default: by ``passes``)."""
-    sc = tripod_scene(floor=study_floor(passes, model), dtype=jnp.float32)
+    (default: by ``passes``); ``tension``: the cables' force limit (mN, None = unbounded,
+    ``"scene"``: the scene's for the model)."""
+    floor = study_floor(passes, model)
+    cfg = robot_config(floor.friction_model)
+    if tension != "scene":
+        cfg = cfg.replace(max_cable_tension=tension)
+    sc = tripod_scene(config=cfg, floor=floor, dtype=jnp.float32)
     body, s0 = sc.body, sc.settled
     p0 = np.asarray(sc.pose(s0.x).position)
     nd = len(directions)
@@ -125,6 +130,9 @@ def main(argv=None):
                    help="contact solves per step (Floor); 1 = the lagged friction model")
     p.add_argument("--friction-model", default=None,
                    help="Floor.friction_model (default: by --passes)")
+    p.add_argument("--max-cable-tension", type=float, default=None,
+                   help="cable force limit (mN; 0 = unbounded, SOFA's); default: the scene's "
+                        "for the friction model")
     p.add_argument("--robust", type=int, default=1,
                    help="score each candidate's worst of R copies with μ spread ±2.5 %%")
     p.add_argument("--pop", type=int, default=40)
@@ -133,9 +141,12 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/gait_search.json")
     a = p.parse_args(argv)
+    model = a.friction_model or ("projected" if a.passes == 2 else "lagged")
+    tension = (robot_config(model).max_cable_tension if a.max_cable_tension is None
+               else a.max_cable_tension or None)
     if len(a.direction) > 1 or a.out_dir or a.warm or a.friction_model:
         res = search_many(a.direction, a.pop, a.generations, a.steps, a.seed, a.warm,
-                          a.passes, a.robust, model=a.friction_model)
+                          a.passes, a.robust, model=a.friction_model, tension=tension)
         out_dir = Path(a.out_dir or "runs")
         out_dir.mkdir(parents=True, exist_ok=True)
         for d, (score, gp, hist) in zip(a.direction, res, strict=True):
@@ -143,6 +154,7 @@ def main(argv=None):
             f.write_text(json.dumps({"direction_deg": d, "score": score, "steps": a.steps,
                                      "passes": a.passes, "robust": a.robust,
                                      "friction_model": a.friction_model,
+                                     "max_cable_tension_mN": tension,
                                      "params": dataclasses.asdict(gp), "history": hist},
                                     indent=1))
             print(f"dir {d}: best {score:.1f}: {gp} → {f}")

@@ -46,9 +46,11 @@ def main(argv=None) -> None:
     a = p.parse_args(argv)
 
     from tripod import fem
-    from tripod.robot.scenes import ROBOT_CONFIG, STUDY_FLOOR, study_floor, tripod_scene
+    from tripod.robot.scenes import STUDY_FLOOR, robot_config, study_floor, tripod_scene
 
-    cfg = ROBOT_CONFIG if a.cg_iters is None else ROBOT_CONFIG.replace(cg_iters=a.cg_iters)
+    cfg = robot_config(a.friction_model)
+    if a.cg_iters is not None:
+        cfg = cfg.replace(cg_iters=a.cg_iters)
     if a.max_cable_tension is not None:
         cfg = cfg.replace(max_cable_tension=a.max_cable_tension or None)
     floor = STUDY_FLOOR if a.friction_model is None else study_floor(model=a.friction_model)

@@ -24,7 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from tripod import fem
-from tripod.robot.scenes import ROBOT_CONFIG, STUDY_FLOOR, study_floor, tripod_scene
+from tripod.robot.scenes import STUDY_FLOOR, robot_config, study_floor, tripod_scene
 
 
 def main(argv=None) -> dict:
@@ -36,8 +36,8 @@ def main(argv=None) -> dict:
     p.add_argument("--mesh", default="tripod_coarse")
     p.add_argument("--max-cable-speed", type=float, default=500.0,
                    help="mm/s; 0 = none (SOFA); default: the robot scene's")
-    p.add_argument("--max-cable-tension", type=float, default=1.0e5,
-                   help="mN; 0 = none (SOFA); default: the robot scene's")
+    p.add_argument("--max-cable-tension", type=float, default=None,
+                   help="mN; 0 = none (SOFA); default: the robot scene's for the friction model")
     p.add_argument("--cg-iters", type=int, default=4)
     p.add_argument("--newton-iters", type=int, default=1)
     p.add_argument("--friction-model", default=None,
@@ -47,9 +47,11 @@ def main(argv=None) -> dict:
     a = p.parse_args(argv)
     if a.steps % a.chunk:
         p.error("--steps must be a multiple of --chunk")
-    cfg = ROBOT_CONFIG.replace(cg_iters=a.cg_iters, max_cable_speed=a.max_cable_speed or None,
-                               max_cable_tension=a.max_cable_tension or None,
-                               newton_iters=a.newton_iters)
+    cfg = robot_config(a.friction_model).replace(
+        cg_iters=a.cg_iters, max_cable_speed=a.max_cable_speed or None,
+        newton_iters=a.newton_iters)
+    if a.max_cable_tension is not None:
+        cfg = cfg.replace(max_cable_tension=a.max_cable_tension or None)
     floor = STUDY_FLOOR if a.friction_model is None else study_floor(model=a.friction_model)
     sc = tripod_scene(a.mesh, config=cfg, floor=floor, dtype=jnp.float32)
     body, params = sc.body, sc.params

@@ -21,7 +21,7 @@ import numpy as np
 
 from tripod import fem
 from tripod.robot.gait import gait_commands, tuned_gait
-from tripod.robot.scenes import study_floor, tripod_scene
+from tripod.robot.scenes import robot_config, study_floor, tripod_scene
 
 
 def main(argv=None):
@@ -32,12 +32,17 @@ def main(argv=None):
     p.add_argument("--direction", type=float, default=90.0)
     p.add_argument("--steps", type=int, default=200, help="horizon of the FD check")
     p.add_argument("--horizons", type=int, nargs="+", default=[100, 200, 500, 1000])
+    p.add_argument("--max-cable-tension", type=float, default=None,
+                   help="cable force limit (mN; 0 = unbounded); default: the scene's")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/walk_gradient.json")
     a = p.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
 
-    sc = tripod_scene(floor=study_floor(model=a.friction_model), dtype=jnp.float64)
+    cfg = robot_config(a.friction_model)
+    if a.max_cable_tension is not None:
+        cfg = cfg.replace(max_cable_tension=a.max_cable_tension or None)
+    sc = tripod_scene(config=cfg, floor=study_floor(model=a.friction_model), dtype=jnp.float64)
     body, s0 = sc.body, sc.settled
     gp = tuned_gait(a.direction, a.gait_dir)
     r = np.deg2rad(a.direction)
@@ -59,21 +64,25 @@ def main(argv=None):
         return walked
 
     args = (0.0, float(sc.params.E), float(sc.params.friction))
-    steps_fd = (1e-3, 1.0, 1e-4)  # mm of command, kPa, μ
+    # central differences at three steps each (mm of command, kPa, μ): a step large enough to
+    # straddle a switch of the cables' force limit (which cable is held) is off by the jump
+    steps_fd = ((1e-3, 1e-4, 1e-5), (1.0, 0.1, 0.01), (1e-4, 1e-5, 1e-6))
     walked = make(a.steps)
     f = jax.jit(walked)
     t0 = time.perf_counter()
     grads = jax.jit(jax.grad(walked, argnums=(0, 1, 2)))(*args)
     rows = []
-    for name, g, h, i in zip(("commands", "E", "mu"), grads, steps_fd, range(3), strict=True):
-        hi, lo = list(args), list(args)
-        hi[i] += h
-        lo[i] -= h
-        fd = float((f(*hi) - f(*lo)) / (2 * h))
-        rows.append({"wrt": name, "grad": float(g), "central_difference": fd, "step": h,
-                     "rel_err": abs(float(g) - fd) / max(abs(fd), 1e-30)})
-        print(json.dumps(rows[-1]), flush=True)
+    for name, g, hs, i in zip(("commands", "E", "mu"), grads, steps_fd, range(3), strict=True):
+        for h in hs:
+            hi, lo = list(args), list(args)
+            hi[i] += h
+            lo[i] -= h
+            fd = float((f(*hi) - f(*lo)) / (2 * h))
+            rows.append({"wrt": name, "grad": float(g), "central_difference": fd, "step": h,
+                         "rel_err": abs(float(g) - fd) / max(abs(fd), 1e-30)})
+            print(json.dumps(rows[-1]), flush=True)
     out = {"friction_model": a.friction_model, "direction_deg": a.direction,
+           "max_cable_tension_mN": cfg.max_cable_tension,
            "gait": gp.__dict__, "steps": a.steps, "distance_mm": float(f(*args)),
            "fd_check": rows, "fd_wall_s": round(time.perf_counter() - t0, 1), "horizon": []}
     for t in a.horizons:
