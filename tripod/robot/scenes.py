@@ -80,9 +80,10 @@ ROBOT_CONFIG = SimConfig(max_cable_speed=500.0, max_cable_tension=1.0e5)
 #: limit that model's soak and gaits are validated at. The ``smooth`` contact's per-node
 #: Coulomb friction at the current load holds a μ = 5 foot against 100 N cables (the best
 #: searched gaits walked ≈ 45 mm in 10 s); at 200 N its searched gaits walk ≥ 100 mm in 10 s
-#: in all 12 directions and the random-command soak stays finite with no inverted element
-#: (at 400 N, 4 CG iterations diverged in it). The constraint contacts' results (shipped
-#: gaits, policies, sysid) stand on 100 N. See ``experiments/README.md``, "Smooth contact".
+#: in all 12 directions. Not yet safe under random commands: the 1,024-copy soak at 200 N
+#: stays finite but inverts elements in some copies (128 copies ran clean; at 400 N, 4 CG
+#: iterations diverged). The constraint contacts' results (shipped gaits, policies, sysid)
+#: stand on 100 N. See ``experiments/README.md``, "The smooth contact walks with 200 N".
 CABLE_TENSION_LIMIT = {"projected": 1.0e5, "lagged": 1.0e5, "smooth": 2.0e5}
 
 
