@@ -97,7 +97,7 @@ def main(argv=None):
                         "for the friction model")
     a = p.parse_args(argv)
     t0 = time.perf_counter()
-    model = a.friction_model or ("projected" if a.passes == 2 else "lagged")
+    model = study_floor(a.passes, a.friction_model).friction_model
     tension = (robot_config(model).max_cable_tension if a.max_cable_tension is None
                else a.max_cable_tension or None)
     res = walk(tuple(a.directions), steps=a.steps, robust=a.robust, gait_dir=a.gait_dir,

@@ -141,7 +141,7 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/gait_search.json")
     a = p.parse_args(argv)
-    model = a.friction_model or ("projected" if a.passes == 2 else "lagged")
+    model = study_floor(a.passes, a.friction_model).friction_model
     tension = (robot_config(model).max_cable_tension if a.max_cable_tension is None
                else a.max_cable_tension or None)
     if len(a.direction) > 1 or a.out_dir or a.warm or a.friction_model:
