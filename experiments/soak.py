@@ -8,6 +8,10 @@ progress bar), checks every saved state, writes JSON::
     python experiments/soak.py --copies 64 --steps 1000 --out experiments/soak-64.json
     python experiments/soak.py --max-cable-speed 0 --max-cable-tension 0   # SOFA's semantics
     python experiments/soak.py --friction-model smooth          # the one-solve smooth contact
+
+Copies are counted one by one (non-finite, inverted, energy above ``--ke-limit``). With
+``--dump FILE.npz`` the start state of the chunk in which each bad copy first went bad is
+kept with that chunk's commands, so ``experiments/soak_replay.py`` can replay it alone.
 """
 
 from __future__ import annotations
@@ -44,6 +48,10 @@ def main(argv=None) -> dict:
                    help="Floor.friction_model (default: the scene's, projected)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/soak.json")
+    p.add_argument("--ke-limit", type=float, default=1.0e7,
+                   help="kinetic energy (kg·mm²/s² = µJ) above which a copy counts as blown up")
+    p.add_argument("--dump", default=None,
+                   help="npz file for the bad copies' chunk-start states and commands")
     a = p.parse_args(argv)
     if a.steps % a.chunk:
         p.error("--steps must be a multiple of --chunk")
@@ -58,10 +66,12 @@ def main(argv=None) -> dict:
     s = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (a.copies,) + x.shape), sc.settled)
     key = jax.random.PRNGKey(a.seed)
 
+    def commands(key):
+        return jax.random.uniform(key, (a.chunk, a.copies, body.n_cables), jnp.float32, 0.0,
+                                  25.0)
+
     @jax.jit
     def chunk(s, key):
-        u = jax.random.uniform(key, (a.chunk, a.copies, body.n_cables), jnp.float32, 0.0, 25.0)
-
         def f(s, u):
             s = fem.step_batch(body, params, s, u)
             ok = jnp.all(jnp.isfinite(s.x), axis=(1, 2))
@@ -69,7 +79,7 @@ def main(argv=None) -> dict:
             ke = 0.5 * params.mass * jnp.sum(body.mass_w[None, :, None] * s.v**2, axis=(1, 2))
             return s, (ok, det, ke)
 
-        return jax.lax.scan(f, s, u)
+        return jax.lax.scan(f, s, commands(key))
 
     t0 = time.perf_counter()
     s, _ = chunk(s, key)  # compile + first chunk (repeated below, not counted twice)
@@ -78,15 +88,29 @@ def main(argv=None) -> dict:
     s = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (a.copies,) + x.shape),
                                sc.settled)
     bad_copies = np.zeros(a.copies, bool)
-    min_det, max_ke = np.inf, 0.0
+    copy_det = np.full(a.copies, np.inf)
+    copy_ke = np.zeros(a.copies)
+    first_bad = np.full(a.copies, -1)
+    dumped = {}
     t0 = time.perf_counter()
-    for _ in tqdm(range(a.steps // a.chunk), desc=f"soak {a.copies} copies"):
+    for i in tqdm(range(a.steps // a.chunk), desc=f"soak {a.copies} copies"):
         key, sub = jax.random.split(key)
+        s0 = s
         s, (ok, det, ke) = chunk(s, sub)
         ok, det, ke = np.asarray(ok), np.asarray(det), np.asarray(ke)
         bad_copies |= ~ok.all(0)
-        min_det = min(min_det, float(np.nanmin(np.where(ok, det, np.inf))))
-        max_ke = max(max_ke, float(np.nanmax(np.where(ok, ke, 0.0))))
+        copy_det = np.minimum(copy_det, np.where(ok, det, np.inf).min(0))
+        copy_ke = np.maximum(copy_ke, np.where(ok, ke, 0.0).max(0))
+        bad_step = (~ok) | (det <= 0) | (ke > a.ke_limit)  # (chunk, copies)
+        new = np.flatnonzero(bad_step.any(0) & (first_bad < 0))
+        first_bad[new] = i * a.chunk + bad_step[:, new].argmax(0)
+        if a.dump and new.size:
+            u = np.asarray(commands(sub))[:, new]
+            for j, c in enumerate(new):
+                dumped[int(c)] = (i, jax.tree_util.tree_map(lambda z, c=c: np.asarray(z[c]), s0),
+                                  u[:, j])
+    min_det = float(copy_det.min())
+    max_ke = float(copy_ke.max())
     wall = time.perf_counter() - t0
     pose = sc.pose(s.x)
     tilt = np.degrees(np.abs(np.asarray(pose.rpy[:, :2]))).max(1)
@@ -96,7 +120,22 @@ def main(argv=None) -> dict:
            "env_steps_per_s": a.copies * a.steps / wall,
            "copies_non_finite": int(bad_copies.sum()), "min_det_F": min_det,
            "inverted": bool(min_det <= 0), "max_kinetic_energy_uJ": max_ke,
-           "copies_tilted_over_40deg_at_end": int((tilt > 40).sum())}
+           "copies_tilted_over_40deg_at_end": int((tilt > 40).sum()),
+           "copies_inverted": int((copy_det <= 0).sum()),
+           "copies_over_ke_limit": int((copy_ke > a.ke_limit).sum()),
+           "bad_copies": {int(c): {"first_bad_step": int(first_bad[c]),
+                                   "min_det_F": float(copy_det[c]),
+                                   "max_kinetic_energy_uJ": float(copy_ke[c])}
+                          for c in np.flatnonzero(first_bad >= 0)}}
+    if a.dump:
+        fields = {}
+        for c, (i, st, u) in dumped.items():
+            fields[f"c{c}_chunk"] = np.array(i)
+            fields[f"c{c}_u"] = u
+            for k, z in enumerate(jax.tree_util.tree_leaves(st)):  # State's leaves, in order
+                fields[f"c{c}_leaf{k}"] = z
+        Path(a.dump).parent.mkdir(parents=True, exist_ok=True)
+        np.savez(a.dump, **fields)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=1))
