@@ -41,6 +41,8 @@ def main(argv=None) -> None:
     p.add_argument("--friction-model", default=None,
                    help="Floor.friction_model (default: the scene's)")
     p.add_argument("--no-floor", action="store_true", help="the free robot (no floor)")
+    p.add_argument("--roaming-slots", type=int, default=None,
+                   help="preconditioner slots off the feet (default: the scene's)")
     p.add_argument("--max-cable-tension", type=float, default=None,
                    help="actuator force limit (mN; 0 = none; default: the scene's)")
     a = p.parse_args(argv)
@@ -56,7 +58,8 @@ def main(argv=None) -> None:
     floor = STUDY_FLOOR if a.friction_model is None else study_floor(model=a.friction_model)
     if a.no_floor:
         floor = None
-    sc = tripod_scene(a.mesh, dtype=jnp.float32, config=cfg, floor=floor)
+    sc = tripod_scene(a.mesh, dtype=jnp.float32, config=cfg, floor=floor,
+                      roaming_slots=a.roaming_slots)
     b = a.copies
     state = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), sc.settled)
     u = jnp.asarray(np.random.default_rng(0).uniform(0, 25, (b, sc.body.n_cables)), jnp.float32)

@@ -170,6 +170,60 @@ def test_smooth_slot_correction_is_the_exact_inverse_with_the_contact_stiffness(
         jnp.abs(w).max())
 
 
+def test_roaming_slots_make_the_preconditioner_exact_off_the_static_slot_set():
+    """Contacts off the static slot set (a robot on its platform: the feet are the static
+    set) get exact roaming slots, the K stiffest per copy: with K ≥ the contacts off the set
+    the corrected preconditioner inverts ``A0 + D`` at rest; with fewer it does not. Many
+    columns at once (the cables' P Jᵀ) equal the columns one by one."""
+
+    m = box_mesh((40.0, 40.0, 20.0), (3, 3, 2))
+    bottom = np.flatnonzero(m.nodes[:, 2] < 1e-9)  # 16 nodes
+    floor = fem.Floor(height=-5.0, distance=5.0, friction_model="smooth")
+    p = fem.Params.create(mass=0.1)
+    n, b = m.n_nodes, 2
+    rng = np.random.default_rng(2)
+    x = np.repeat(m.nodes.T[:, :, None], b, 2)
+    v = np.zeros((3, n, b))
+    x[2, bottom[:11], 0] -= rng.uniform(0.5, 3.0, 11)  # copy 0: 3 contacts off the set
+    x[2, bottom[4:15], 1] -= rng.uniform(0.5, 3.0, 11)  # copy 1: 7 off the set
+    v[:2, bottom] = rng.normal(0.0, 1.0, (2, 16, b)) * rng.choice([0.1, 10.0, 300.0],
+                                                                   (1, 16, b))
+    xr = jnp.broadcast_to(jnp.asarray(m.nodes.T)[:, :, None], (3, n, b))
+    w = jax.random.normal(jax.random.PRNGKey(0), (3, n, b), jnp.float64)
+    scale = float(jnp.abs(w).max())
+
+    def ops_with(roaming):
+        body = fem.make_body(m, config=fem.SimConfig(floor=floor), params=p, contact_slots=8,
+                             contact_slot_nodes=bottom[:8], contact_roaming_slots=roaming)
+        cs = con.smooth_terms(floor, body.contact_mask, jnp.asarray(x), jnp.asarray(v),
+                              jnp.asarray([5.0, 0.5]), jnp.asarray([0.1, 0.1]), 0.01)
+        assert float(cs.act.sum()) == 22
+        return body, operators.Ops(body, operators.batched_params(p, b, jnp.float64), xr,
+                                   None, cs)
+
+    body, ops = ops_with(8)
+    roam = set(np.asarray(body.roam_nodes).tolist())
+    assert body.contact_roaming_slots == 8 and not roam & set(bottom[:8].tolist())
+    assert set(bottom[8:].tolist()) <= roam
+    np.testing.assert_allclose(np.asarray(ops.precond(ops.system(w))), np.asarray(w),
+                               atol=1e-9 * scale)
+    cols = jax.random.normal(jax.random.PRNGKey(1), (3, n, 4, b), jnp.float64)
+    one_by_one = jnp.stack([ops.precond(cols[:, :, j]) for j in range(4)], 2)
+    np.testing.assert_allclose(np.asarray(ops.precond(cols)), np.asarray(one_by_one),
+                               atol=1e-12 * float(jnp.abs(one_by_one).max()))
+    with pytest.raises(ValueError, match="contact_roaming_slots must be >= 0"):
+        fem.make_body(m, config=fem.SimConfig(floor=floor), params=p, contact_slots=8,
+                      contact_roaming_slots=-1)
+    with pytest.raises(ValueError, match="needs contact_slots"):
+        fem.make_body(m, config=fem.SimConfig(floor=floor), params=p, contact_roaming_slots=4)
+    for roaming in (0, 4):  # copy 1 has 7 contacts off the set
+        _, ops_few = ops_with(roaming)
+        err = jnp.abs(ops_few.precond(ops_few.system(w)) - w).max(axis=(0, 1))
+        assert float(err[1]) > 1e-3 * scale
+        if roaming == 4:  # copy 0's 3 fit
+            assert float(err[0]) < 1e-9 * scale
+
+
 def test_smooth_contact_jit_vmap_and_gradients_match_central_differences(jit_once):
     """jit == eager, a batch over μ == one copy at a time, and the gradient of the distance
     slid in 25 steps with respect to μ, E and the initial speed equals central differences

@@ -70,6 +70,8 @@ class Body:
         node ``slot_nodes[j]``); precond_slot_blocks: (S, S, 3, 3) its 3×3 blocks between
         candidate pairs, ``[k, l, c, d]`` = P0 entry (component c of node k, component d of
         node l), gathered per copy for the slot matrix. All empty without slots.
+      roam_nodes: (E,) int32 the contact nodes off ``slot_nodes``, among which the
+        ``contact_roaming_slots`` are chosen (empty without them).
       config: static :class:`SimConfig`.
       node_set_names, cable_names: static names; node_sets: static dict name → tuple(indices).
       dense_precond: static, whether ``precond`` is dense.
@@ -99,12 +101,14 @@ class Body:
     slot_nodes: jnp.ndarray
     precond_slot_cols: jnp.ndarray
     precond_slot_blocks: jnp.ndarray
+    roam_nodes: jnp.ndarray
     config: SimConfig = struct.field(pytree_node=False)
     cable_names: tuple = struct.field(pytree_node=False, default=())
     node_sets: dict = struct.field(pytree_node=False, default_factory=dict)
     dense_precond: bool = struct.field(pytree_node=False, default=True)
     name: str = struct.field(pytree_node=False, default="body")
     contact_slots: int = struct.field(pytree_node=False, default=0)
+    contact_roaming_slots: int = struct.field(pytree_node=False, default=0)
     has_fixed: bool = struct.field(pytree_node=False, default=False)
 
     @property
@@ -181,8 +185,8 @@ def _resolve_fixed(mesh: Mesh, fixed) -> np.ndarray:
 def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] | None = None,
               config: SimConfig | None = None, params: Params | None = None,
               anchor_radius: float = 0.0, contact_nodes="surface", contact_slots: int = 0,
-              contact_slot_nodes=None, contact_patches="body", cable_max_outside: float = 5.0,
-              dtype=None) -> Body:
+              contact_slot_nodes=None, contact_roaming_slots: int = 0, contact_patches="body",
+              cable_max_outside: float = 5.0, dtype=None) -> Body:
     """Build a :class:`Body` from a mesh.
 
     Args:
@@ -211,6 +215,13 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         the preconditioner's columns at these nodes, (3N × 3S) per copy, so a small set where
         contacts happen (the robot's feet) makes it several times cheaper than the full (3N)²
         product; contacts elsewhere are still exact constraints, but without the correction.
+      contact_roaming_slots: K more slots per copy, chosen every step among the contact nodes
+        off ``contact_slot_nodes``: the K carrying the stiffest contact (smooth contact: the
+        trace of D; projected: any active one). Their preconditioner columns are gathered
+        per copy once per step, (3K × 3N), so the robot's feet keep the cheap shared columns
+        and a robot lying on its platform or a leg's side still gets exact contacts there
+        (without them, 4 CG iterations left such contacts unresolved and a flipped robot
+        under random commands sank through the floor and inverted elements).
       contact_patches: friction patches of the ``projected`` friction model (each patch sticks
         or slides as a whole, on the cone of its summed normal force, like a foot):
         ``"body"`` (default: one patch), ``"node"`` (every contact node on its own), or a list
@@ -261,6 +272,14 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         packed["nodes"], packed["weights"], precond if use_dense else None)
     contact_slots, slot_nodes, slot_cols, slot_blocks = _slot_data(
         mesh, contact, contact_slots, contact_slot_nodes, precond if use_dense else None)
+    if contact_roaming_slots < 0:
+        raise ValueError(f"contact_roaming_slots must be >= 0, got {contact_roaming_slots}")
+    if contact_roaming_slots and not contact_slots:
+        raise ValueError("contact_roaming_slots needs contact_slots (the static slot set)")
+    roam_nodes = np.setdiff1d(np.flatnonzero(contact > 0), slot_nodes)
+    contact_roaming_slots = int(min(contact_roaming_slots, len(roam_nodes)))
+    if not contact_roaming_slots:
+        roam_nodes = np.zeros(0, np.int64)
 
     def arr(a):
         return jnp.asarray(a, dtype=dtype)
@@ -284,7 +303,8 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         precond_cable_blocks=arr(cable_blocks),
         contact_mask=arr(contact), contact_patch=arr(patch), contact_slots=contact_slots,
         slot_nodes=jnp.asarray(slot_nodes, jnp.int32), precond_slot_cols=arr(slot_cols),
-        precond_slot_blocks=arr(slot_blocks),
+        precond_slot_blocks=arr(slot_blocks), roam_nodes=jnp.asarray(roam_nodes, jnp.int32),
+        contact_roaming_slots=contact_roaming_slots,
         has_fixed=bool((free3 < 1).any()),
         config=config, cable_names=names, node_sets=node_sets, dense_precond=use_dense,
         name=mesh.name)

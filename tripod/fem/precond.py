@@ -76,6 +76,11 @@ class SlotCorrection:
     PSD stiffness ``Cᵀ D C`` added to the matrix instead of a constraint: with ``G = √D``,
     ``(A + Cᵀ G G C)⁻¹ = P − P Cᵀ G (G C P Cᵀ G + I)⁻¹ G C P``, i.e. Π replaced by G and
     ``I − Π`` by I (a node with D = 0 in a slot changes nothing).
+
+    ``body.contact_roaming_slots`` = K appends K slots per copy, chosen each step among the
+    contact nodes off the static set (the K stiffest contacts). Their P0 columns are not in
+    the shared (3N × 3S) block: they are gathered per copy once per linearisation, (B, 3K,
+    3N), and each application adds one batched mat-vec with them.
     """
 
     @jax.named_scope("slot_factor")
@@ -91,8 +96,15 @@ class SlotCorrection:
         else:  # slots: the active candidates first (stable order), the rest padding (Π = 0)
             loc = jnp.argsort(-cs.act[nodes], axis=0, stable=True)[:f]  # (F, B) into the set
         idx = nodes[loc]  # (F, B) node ids
+        smooth = isinstance(cs, con.SmoothContact)
+        self.n_roam = k = body.contact_roaming_slots
+        if k:  # the K stiffest contacts off the static set, per copy
+            score = (cs.kn + cs.ka) if smooth else cs.act
+            _, pick = jax.lax.top_k(jax.lax.stop_gradient(score[body.roam_nodes]).T, k)
+            idx_r = body.roam_nodes[pick.T]  # (K, B)
+            idx = jnp.concatenate([idx, idx_r], 0)
         self.loc, self.idx, self.body_nodes = loc, idx, nodes
-        if isinstance(cs, con.SmoothContact):
+        if smooth:
             self.proj = cs.root_at(idx)  # G = √D (3, 3, F, B)
             rest = jnp.broadcast_to(jnp.eye(3, dtype=dt)[:, :, None, None], self.proj.shape)
         else:
@@ -103,7 +115,8 @@ class SlotCorrection:
                      for b in range(3)] for a in range(3)]
             self.proj = jnp.stack([jnp.stack(r) for r in proj])  # (3, 3, F, B)
             rest = jnp.eye(3, dtype=dt)[:, :, None, None] - self.proj
-        rs = R[:, :, nodes] if self.static else jnp.take_along_axis(R, idx[None, None], 2)
+        rs = (R[:, :, nodes] if self.static and not k
+              else jnp.take_along_axis(R, idx[None, None], 2))
         self.rs = rs
         t = el.mm(self.proj, rs)  # T = Π R  (3, 3, F, B)
         self.p0s = body.precond_slot_cols  # (3N, 3S)
@@ -114,6 +127,9 @@ class SlotCorrection:
         else:
             loc_t = loc.T  # (B, F)
             g = body.precond_slot_blocks[loc_t[:, :, None], loc_t[:, None, :]]  # (B, F, F, 3, 3)
+        if k:
+            g, self.cols_r = _with_roaming_blocks(body, g, idx, k)
+        f = idx.shape[0]
         tk = [[t[a, c].T[:, :, None] for c in range(3)] for a in range(3)]  # (B, F, 1)
         tl = [[t[a, c].T[:, None, :] for c in range(3)] for a in range(3)]  # (B, 1, F)
         left = [[sum(tk[a][c] * g[..., c, d] for c in range(3)) for d in range(3)]
@@ -132,10 +148,27 @@ class SlotCorrection:
     @jax.named_scope("slot_correction")
     def correction(self, a, R):
         """``P Cᵀ (C P Cᵀ)⁻¹ C a`` for a = P r' (3, N, B) or (3, N, M, B)."""
+        k = self.n_roam
         if a.ndim == 4:
-            return jax.vmap(lambda col: self.correction(col, R), in_axes=2, out_axes=2)(a)
+            z, q_r = jax.vmap(self._static_part, in_axes=2, out_axes=2)(a)
+            if k:  # all M columns in one product: the roaming columns are read once
+                zr = jnp.einsum("bkn,bkm->nmb", self.cols_r,
+                                jnp.moveaxis(q_r.reshape(3 * k, a.shape[2], -1), -1, 0))
+                z = z + zr.reshape(a.shape)
+            return el.matvec(R[:, :, :, None, :], z)
+        z, q_r = self._static_part(a)
+        if k:  # the roaming slots' own columns, per copy (B, 3K, 3N): a batched mat-vec
+            zr = jnp.einsum("bkn,bk->nb", self.cols_r, q_r.reshape(3 * k, -1).T)
+            z = z + zr.reshape(a.shape)
+        return el.matvec(R, z)
+
+    def _static_part(self, a):
+        """For a (3, N, B): ``P0 Cᵀ W⁻¹ C a`` through the shared columns (3, N, B), before
+        the node rotations, and the roaming slots' coefficients (3, K, B), whose columns are
+        per copy (:meth:`correction` applies them)."""
         f = self.idx.shape[0]
-        at = a[:, self.body_nodes] if self.static else jnp.take_along_axis(a, self.idx[None], 1)
+        at = (a[:, self.body_nodes] if self.static and not self.n_roam
+              else jnp.take_along_axis(a, self.idx[None], 1))
         ca = el.matvec(self.proj, at)  # (3, F, B)
         # A batched matmul, not a broadcast multiply-and-sum: under vmap (the 4-D case) XLA CPU
         # in jaxlib 0.10.2 miscompiles that sum for batches of a few hundred copies and more
@@ -146,13 +179,42 @@ class SlotCorrection:
         q = el.tmatvec(self.rs, el.matvec(self.proj, y))  # Rᵀ Π y at the slot nodes
         bidx = jnp.arange(a.shape[-1])[None, :]
         s = self.p0s.shape[1] // 3
+        q, q_r = q[:, :f - self.n_roam], q[:, f - self.n_roam:]
         if self.static:
             field = q
         else:
             field = jnp.zeros((3, s, a.shape[-1]), a.dtype).at[:, self.loc, bidx].add(q)
         # only the candidates' columns of P0: (3N × 3S), not (3N)²
-        z = (self.p0s @ field.reshape(3 * s, -1)).reshape(a.shape)
-        return el.matvec(R, z)
+        return (self.p0s @ field.reshape(3 * s, -1)).reshape(a.shape), q_r
+
+
+def _with_roaming_blocks(body, g, idx, k: int):
+    """The slot matrix's P0 blocks with the K roaming slots appended, and the roaming slots'
+    P0 columns.
+
+    Args:
+      g: (F0, F0, 3, 3) shared or (B, F0, F0, 3, 3) blocks between the first F0 slots.
+      idx: (F0 + K, B) slot node ids, the roaming ones last.
+    Returns:
+      ``(blocks (B, F, F, 3, 3), columns (B, 3K, 3N))``: P0 blocks between all slot pairs
+      (``[b, i, j, c, d]`` = P0 entry (component c of node i, component d of node j)) and the
+      roaming slots' P0 columns, component-major (column c·K + j: component c of the j-th).
+    """
+    n = body.n_nodes
+    p4 = body.precond.reshape(3, n, 3, n)
+    idx_s, idx_r = idx[:-k].T, idx[-k:].T  # (B, F0), (B, K)
+    batch = idx.shape[1]
+    if g.ndim == 4:
+        g = jnp.broadcast_to(g, (batch,) + g.shape)
+    g_sr = p4[:, idx_s[:, :, None], :, idx_r[:, None, :]]  # (B, F0, K, 3, 3)
+    g_rr = p4[:, idx_r[:, :, None], :, idx_r[:, None, :]]  # (B, K, K, 3, 3)
+    g_rs = jnp.swapaxes(jnp.swapaxes(g_sr, 1, 2), 3, 4)  # P0 is symmetric
+    g = jnp.concatenate([jnp.concatenate([g, g_sr], 2), jnp.concatenate([g_rs, g_rr], 2)], 1)
+    dofs = (jnp.arange(3)[:, None, None] * n + idx[-k:][None]).reshape(3 * k, batch)
+    # batch-leading, whole rows of the symmetric P0: gathered with the copies minor, (3N, 3K,
+    # B), XLA CPU transposed them again in every application
+    cols = jnp.take(body.precond, dofs.T, axis=0)  # (B, 3K, 3N)
+    return g, cols
 
 
 def _diagonal_blocks(m, s: int):

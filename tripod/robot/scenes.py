@@ -66,6 +66,15 @@ CONTACT_SLOTS = 32
 #: next ring of the foot for a tilted or strongly bent leg (48 nodes on ``tripod_coarse``).
 SLOT_HEIGHT = 30.0
 
+#: Smooth contact: slots per copy beyond the feet, chosen every step among the other contact
+#: nodes (``make_body(contact_roaming_slots=...)``). A robot thrown onto its platform or a
+#: leg's side by random commands rests on 20–80 such nodes; without these slots 4 CG
+#: iterations left its contacts unresolved (relative residual ≈ 1), it sank through the
+#: floor and 2 of 1,024 soaked copies inverted elements (``experiments/soak_replay.py``).
+#: They cost 15–30 % of the smooth floor step's throughput (``python -m tripod.bench --floor
+#: --friction-model smooth --roaming-slots 0``; see experiments/README.md).
+ROAMING_SLOTS = 8
+
 #: Zero-command steps of the drop-and-settle that produces the reset state (2 s).
 SETTLE_STEPS = 200
 
@@ -80,9 +89,9 @@ ROBOT_CONFIG = SimConfig(max_cable_speed=500.0, max_cable_tension=1.0e5)
 #: limit that model's soak and gaits are validated at. The ``smooth`` contact's per-node
 #: Coulomb friction at the current load holds a μ = 5 foot against 100 N cables (the best
 #: searched gaits walked ≈ 45 mm in 10 s); at 200 N its searched gaits walk ≥ 100 mm in 10 s
-#: in all 12 directions. Not yet safe under random commands: the 1,024-copy soak at 200 N
-#: stays finite but inverts elements in some copies (128 copies ran clean; at 400 N, 4 CG
-#: iterations diverged). The constraint contacts' results (shipped gaits, policies, sysid)
+#: in all 12 directions, and the 1,024-copy soak of random commands runs clean with the
+#: :data:`ROAMING_SLOTS` (at 400 N, 4 CG iterations diverged on 128 copies and 20 threw most
+#: robots over). The constraint contacts' results (shipped gaits, policies, sysid)
 #: stand on 100 N. See ``experiments/README.md``, "The smooth contact walks with 200 N".
 CABLE_TENSION_LIMIT = {"projected": 1.0e5, "lagged": 1.0e5, "smooth": 2.0e5}
 
@@ -205,7 +214,7 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
                  params: Params | None = None, floor: Floor | None = STUDY_FLOOR,
                  anchor_radius: float = ANCHOR_RADIUS, settle_steps: int = SETTLE_STEPS,
                  cable_max_outside: float = 5.0, contact_patches=LEG_PATCHES,
-                 dtype=None) -> Scene:
+                 roaming_slots: int | None = None, dtype=None) -> Scene:
     """The whole robot on the floor (see the module docstring).
 
     Args:
@@ -221,6 +230,9 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
         faceted 50 mm mesh leaves cable points up to 13.5 mm outside; SOFA extrapolates them).
       contact_patches: friction patches of the ``projected`` friction model (default: each leg
         one patch, the platform another; see :func:`tripod.fem.make_body`).
+      roaming_slots: preconditioner slots per copy for contacts off the feet (default
+        :data:`ROAMING_SLOTS` for the smooth contact, 0 for the others; see
+        :func:`tripod.fem.make_body`).
     """
     m = mesh if isinstance(mesh, Mesh) else load_mesh(mesh)
     if "platform" not in m.node_sets:
@@ -232,13 +244,16 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
     config = (config or robot_config(None if floor is None else floor.friction_model)
               ).replace(floor=floor)
     params = params or Params.create(dtype=dtype)
-    # smooth contact: every foot node is its own slot (a static layout, no per-copy choice);
-    # a contact elsewhere is a force the preconditioner does not see, not an inexact constraint
+    # smooth contact: every foot node is its own slot (a static layout, no per-copy choice),
+    # and the stiffest contacts elsewhere get the roaming slots
     smooth = floor is not None and floor.smooth
     slot_nodes = feet_nodes(m, FEET_HEIGHT if smooth else SLOT_HEIGHT)
     slots = 0 if floor is None else (len(slot_nodes) if smooth else CONTACT_SLOTS)
+    if roaming_slots is None:
+        roaming_slots = ROAMING_SLOTS if smooth else 0
     body = make_body(m, config=config, params=params, anchor_radius=anchor_radius,
                      contact_slots=slots, contact_slot_nodes=slot_nodes,
+                     contact_roaming_slots=roaming_slots if slots else 0,
                      contact_patches=_patches(m, contact_patches),
                      cable_max_outside=cable_max_outside, dtype=dtype)
     return Scene(body=body, params=params, mesh=m, readout="platform", pose_set="platform",
