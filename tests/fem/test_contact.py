@@ -304,10 +304,13 @@ def test_study_robot_mesh_runs_through_the_scene_builder(reference_dir, rollout_
     assert float(sc.body.config.floor.gap(s.x).min()) > -0.5
 
 
-def test_contact_slot_correction_is_exact_at_large_batches():
-    """The Woodbury slot correction on (3, N, M, B) columns at B = 512 against float64 numpy.
-    A broadcast multiply-and-sum here was miscompiled by XLA CPU (jaxlib 0.10.2, jax-ml/jax
-    #39103) for B >= ~400: copies stopped being independent. Must fail if that comes back."""
+@pytest.mark.parametrize("roaming", [0, 4])
+def test_contact_slot_correction_is_exact_at_large_batches(roaming):
+    """The Woodbury slot correction on (3, N, M, B) columns at B = 512 against float64 numpy,
+    without and with roaming slots (the last ``roaming`` slots, whose P0 columns are per
+    copy). A broadcast multiply-and-sum here was miscompiled by XLA CPU (jaxlib 0.10.2,
+    jax-ml/jax #39103) for B >= ~400: copies stopped being independent. Must fail if that
+    comes back."""
     from tripod.fem.precond import SlotCorrection as _SlotCorrection
 
     rng = np.random.default_rng(0)
@@ -318,8 +321,10 @@ def test_contact_slot_correction_is_exact_at_large_batches():
     sc.proj = jnp.asarray(rng.normal(size=(3, 3, f, b)), jnp.float32)
     sc.rs = jnp.asarray(rng.normal(size=(3, 3, f, b)), jnp.float32)
     sc.p0s = jnp.asarray(rng.normal(size=(3 * n, 3 * n)) / n, jnp.float32)
-    sc.loc = sc.idx  # the slot candidates are all n nodes
+    sc.loc = sc.idx[:f - roaming]  # the slot candidates are all n nodes
     sc.static = False  # slots chosen per copy (F < S)
+    sc.n_roam = roaming
+    sc.cols_r = jnp.asarray(rng.normal(size=(b, 3 * roaming, 3 * n)) / n, jnp.float32)
     R = jnp.asarray(rng.normal(size=(3, 3, n, b)), jnp.float32)
     a = jnp.asarray(rng.normal(size=(3, n, m, b)), jnp.float32)
     out = np.asarray(jax.jit(sc.correction)(a, R))
@@ -332,9 +337,12 @@ def test_contact_slot_correction_is_exact_at_large_batches():
         ca = np.einsum("abf,bfm->afm", P[..., k], g).reshape(3 * f, m)
         y = (Li[k].T @ (Li[k] @ ca)).reshape(3, f, m)  # W⁻¹ = L⁻ᵀ L⁻¹
         q = np.einsum("baf,bfm->afm", Rs[..., k], np.einsum("abf,bfm->afm", P[..., k], y))
+        f0 = f - roaming
         field = np.zeros((3, n, m))
-        np.add.at(field, (slice(None), idx[:, k]), q)
+        np.add.at(field, (slice(None), idx[:f0, k]), q[:, :f0])
         z = (np.asarray(sc.p0s, np.float64) @ field.reshape(3 * n, m)).reshape(3, n, m)
+        z += (np.asarray(sc.cols_r[k], np.float64).T
+              @ q[:, f0:].reshape(3 * roaming, m)).reshape(3, n, m)
         ref[..., k] = np.einsum("abn,bnm->anm", Rn[..., k], z)
     np.testing.assert_allclose(out, ref, atol=2e-3 * np.abs(ref).max())
 
