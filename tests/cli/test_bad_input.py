@@ -66,6 +66,7 @@ CASES = [
     (bench, ["--copies", "0"], "--copies"),
     (bench, ["--meshes", "{tmp}/nothing.msh", "--copies", "1"], "nothing.msh"),
     (bench, ["--friction-model", "sticky"], "invalid choice"),
+    (bench, ["--roaming-slots", "-1"], "--roaming-slots"),
     (sweep, ["{tmp}/missing.yaml"], "not found"),
     (sweep, ["{tmp}/bad.yaml"], "bad.yaml"),
     (sweep, ["{tmp}/unknown.json", "--dry-run"], "nope"),
