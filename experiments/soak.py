@@ -31,6 +31,26 @@ from tripod import fem
 from tripod.robot.scenes import STUDY_FLOOR, robot_config, study_floor, tripod_scene
 
 
+def soak_scene(args: dict, config_overrides: dict | None = None, **scene_kw):
+    """The soaked scene from the soak's arguments (``vars`` of its parser; also read back from
+    its JSON by ``soak_replay.py``), with optional SimConfig and ``tripod_scene`` overrides."""
+    model = args["friction_model"]
+    cfg = robot_config(model).replace(
+        cg_iters=args["cg_iters"], max_cable_speed=args["max_cable_speed"] or None,
+        newton_iters=args["newton_iters"])
+    if args["max_cable_tension"] is not None:
+        cfg = cfg.replace(max_cable_tension=args["max_cable_tension"] or None)
+    cfg = cfg.replace(**(config_overrides or {}))
+    floor = STUDY_FLOOR if model is None else study_floor(model=model)
+    return tripod_scene(args["mesh"], config=cfg, floor=floor, dtype=jnp.float32, **scene_kw)
+
+
+def bad_steps(ok, det, ke, ke_limit: float):
+    """Where a copy is bad (same shape as the inputs): non-finite, an inverted element, or
+    kinetic energy (µJ) above ``ke_limit``."""
+    return (~ok) | (det <= 0) | (ke > ke_limit)
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -55,13 +75,7 @@ def main(argv=None) -> dict:
     a = p.parse_args(argv)
     if a.steps % a.chunk:
         p.error("--steps must be a multiple of --chunk")
-    cfg = robot_config(a.friction_model).replace(
-        cg_iters=a.cg_iters, max_cable_speed=a.max_cable_speed or None,
-        newton_iters=a.newton_iters)
-    if a.max_cable_tension is not None:
-        cfg = cfg.replace(max_cable_tension=a.max_cable_tension or None)
-    floor = STUDY_FLOOR if a.friction_model is None else study_floor(model=a.friction_model)
-    sc = tripod_scene(a.mesh, config=cfg, floor=floor, dtype=jnp.float32)
+    sc = soak_scene(vars(a))
     body, params = sc.body, sc.params
     s = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (a.copies,) + x.shape), sc.settled)
     key = jax.random.PRNGKey(a.seed)
@@ -101,7 +115,7 @@ def main(argv=None) -> dict:
         bad_copies |= ~ok.all(0)
         copy_det = np.minimum(copy_det, np.where(ok, det, np.inf).min(0))
         copy_ke = np.maximum(copy_ke, np.where(ok, ke, 0.0).max(0))
-        bad_step = (~ok) | (det <= 0) | (ke > a.ke_limit)  # (chunk, copies)
+        bad_step = bad_steps(ok, det, ke, a.ke_limit)  # (chunk, copies)
         new = np.flatnonzero(bad_step.any(0) & (first_bad < 0))
         first_bad[new] = i * a.chunk + bad_step[:, new].argmax(0)
         if a.dump and new.size:

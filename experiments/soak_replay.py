@@ -20,11 +20,13 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from soak import bad_steps, soak_scene  # this folder, on sys.path when run as a script
 
 from tripod import fem
-from tripod.robot.scenes import robot_config, study_floor, tripod_scene
 
-#: name → (SimConfig overrides on top of the soak's configuration, tripod_scene overrides)
+#: name → (SimConfig overrides on top of the soak's configuration, tripod_scene overrides).
+#: ``base`` is the soak's configuration on today's scene defaults (since the roaming slots,
+#: 8 on the smooth contact); ``roaming_0`` is the one before them.
 VARIANTS = {
     "base": ({}, {}),
     "cg_iters_12": ({"cg_iters": 12}, {}),
@@ -40,15 +42,9 @@ VARIANTS = {
 
 def replay(soak_args: dict, dump, copies: list[int], variant: str) -> dict:
     """Per-step traces (steps of the chunk, copies) of one variant → dict of lists."""
-    cfg = robot_config(soak_args["friction_model"]).replace(
-        cg_iters=soak_args["cg_iters"], max_cable_speed=soak_args["max_cable_speed"] or None,
-        newton_iters=soak_args["newton_iters"])
-    if soak_args["max_cable_tension"] is not None:
-        cfg = cfg.replace(max_cable_tension=soak_args["max_cable_tension"] or None)
     cfg_kw, scene_kw = VARIANTS[variant]
-    cfg = cfg.replace(**cfg_kw)
-    floor = study_floor(model=soak_args["friction_model"])
-    sc = tripod_scene(soak_args["mesh"], config=cfg, floor=floor, dtype=jnp.float32, **scene_kw)
+    sc = soak_scene(soak_args, cfg_kw, **scene_kw)
+    floor = sc.body.config.floor
     body, params = sc.body, sc.params
     treedef = jax.tree_util.tree_structure(sc.settled)
     n_leaves = treedef.num_leaves
@@ -107,7 +103,7 @@ def main(argv=None) -> dict:
         for j, c in enumerate(copies):
             det = np.asarray(tr["min_det_F"][j])
             ke = np.asarray(tr["kinetic_energy_uJ"][j])
-            bad = (~np.isfinite(ke)) | (det <= 0) | (ke > soak["args"]["ke_limit"])
+            bad = bad_steps(np.isfinite(ke), det, ke, soak["args"]["ke_limit"])
             first = int(bad.argmax()) if bad.any() else -1
             summary[c] = {"first_bad_step": chunk0[c] + first if first >= 0 else None,
                           "min_det_F": float(np.nanmin(det)), "max_ke_uJ": float(np.nanmax(ke)),
