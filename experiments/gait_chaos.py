@@ -20,7 +20,7 @@ import numpy as np
 from tripod import fem
 from tripod.fem.contact import Floor
 from tripod.fem.types import Params
-from tripod.robot.gait import gait_commands, tuned_gait
+from tripod.robot.gait import gait_commands, model_gait_dir, tuned_gait
 from tripod.robot.scenes import STUDY_FLOOR, robot_config, tripod_scene
 
 #: name → (SimConfig overrides, Floor overrides, Params overrides[, tripod_scene overrides])
@@ -50,7 +50,8 @@ def spread(variant: str, copies: int, steps: int, noise: float, direction: float
                       params=Params.create(dtype=jnp.float32, **par_kw), dtype=jnp.float32,
                       **scene_kw)
     body, s0 = sc.body, sc.settled
-    u = gait_commands(body.cable_names, steps, tuned_gait(direction, gait_dir))
+    gp = tuned_gait(direction, gait_dir or model_gait_dir(floor.friction_model))
+    u = gait_commands(body.cable_names, steps, gp)
     u = np.repeat(u[:, None], copies, 1)
     rng = np.random.default_rng(seed)
     dx = rng.normal(0.0, noise, (copies,) + s0.x.shape).astype(np.float32)
@@ -87,8 +88,8 @@ def main(argv=None):
     p.add_argument("--direction", type=float, default=0.0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--gait-dir", default=None,
-                   help="searched gaits to walk (default: the committed tripod/robot/gaits; "
-                        "experiments/gaits/smooth holds those searched on the smooth contact)")
+                   help="searched gaits to walk (default: the shipped gaits of the variant's "
+                        "friction model, tripod/robot/gaits[/smooth])")
     p.add_argument("--out", default="runs/gait_chaos.json")
     a = p.parse_args(argv)
     res = []

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tripod import fem
-from tripod.robot.gait import gait_commands, tuned_gait
+from tripod.robot.gait import gait_commands, model_gait_dir, tuned_gait
 from tripod.robot.scenes import robot_config, study_floor, tripod_scene
 
 
@@ -42,6 +42,7 @@ def walk(directions=(0.0, 90.0, 180.0, 270.0), steps: int = 1000, mesh="tripod_c
         cfg = cfg.replace(max_cable_tension=tension)
     sc = tripod_scene(mesh, config=cfg, floor=floor, dtype=jnp.float32)
     body, s0 = sc.body, sc.settled
+    gait_dir = gait_dir or model_gait_dir(floor.friction_model)
     gps = [tuned_gait(d, gait_dir) for d in directions]
     nd = len(gps)
     u = np.stack([gait_commands(body.cable_names, steps, g) for g in gps], 1)
@@ -87,7 +88,9 @@ def main(argv=None):
     p.add_argument("--out", default="runs/gait_check.json")
     p.add_argument("--robust", type=int, default=1,
                    help="also run R copies per gait with friction spread ±5 %%")
-    p.add_argument("--gait-dir", default=None, help="gait JSON folder (default: committed)")
+    p.add_argument("--gait-dir", default=None,
+                   help="gait JSON folder (default: the shipped gaits of the friction model, "
+                        "tripod/robot/gaits[/smooth])")
     p.add_argument("--passes", type=int, default=2,
                    help="contact solves per step (Floor); 1 = the lagged friction model")
     p.add_argument("--friction-model", default=None,

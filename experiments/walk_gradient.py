@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tripod import fem
-from tripod.robot.gait import gait_commands, tuned_gait
+from tripod.robot.gait import gait_commands, model_gait_dir, tuned_gait
 from tripod.robot.scenes import robot_config, study_floor, tripod_scene
 
 
@@ -28,7 +28,8 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--friction-model", default="smooth")
-    p.add_argument("--gait-dir", default="experiments/gaits/smooth")
+    p.add_argument("--gait-dir", default=None,
+                   help="gait JSON folder (default: the shipped gaits of the friction model)")
     p.add_argument("--direction", type=float, default=90.0)
     p.add_argument("--steps", type=int, default=200, help="horizon of the FD check")
     p.add_argument("--horizons", type=int, nargs="+", default=[100, 200, 500, 1000])
@@ -44,7 +45,7 @@ def main(argv=None):
         cfg = cfg.replace(max_cable_tension=a.max_cable_tension or None)
     sc = tripod_scene(config=cfg, floor=study_floor(model=a.friction_model), dtype=jnp.float64)
     body, s0 = sc.body, sc.settled
-    gp = tuned_gait(a.direction, a.gait_dir)
+    gp = tuned_gait(a.direction, a.gait_dir or model_gait_dir(a.friction_model))
     r = np.deg2rad(a.direction)
     fwd = jnp.asarray([np.cos(r), np.sin(r)])
     p0 = sc.pose(s0.x).position[:2]

@@ -32,6 +32,8 @@ def test_wheel_holds_the_package_data(wheel):
     for m in ("leg_coarse", "leg_fine", "tripod_coarse", "tripod_fine"):
         assert {f"tripod/_data/meshes/{m}.{e}" for e in ("msh", "json", "stl")} <= names
     assert {f"tripod/robot/gaits/dir{d:03d}.json" for d in (0, 90, 180, 270)} <= names
+    assert {f"tripod/robot/gaits/smooth/{f}.json"
+            for f in ("dir000", "dir090", "check-robust")} <= names
     for p in ("tripod_walk", "tripod_walk_raw"):
         assert f"tripod/_data/policies/{p}/config.json" in names
         assert any(n.startswith(f"tripod/_data/policies/{p}/final/") for n in names)

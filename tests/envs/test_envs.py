@@ -299,7 +299,7 @@ def test_residual_mode_plays_the_gait_controller_plus_the_correction(walk):
     """action_mode='residual': zero action = the scripted GaitController's commands, step by
     step (same gait choice, same phase); an action adds ±residual_mm, clipped to 0..25 mm."""
     from tripod.envs.walk import TripodWalk, WalkConfig
-    from tripod.robot.gait import GaitController
+    from tripod.robot.gait import GaitController, model_gait_dir
 
     env = TripodWalk(WalkConfig(action_mode="residual"), scene=walk.scene)
     assert env.observation_size == 12
@@ -324,3 +324,9 @@ def test_residual_mode_plays_the_gait_controller_plus_the_correction(walk):
     np.testing.assert_allclose(r.info["command"], np.minimum(base + 3.0, 25.0), atol=1e-5)
     with pytest.raises(ValueError, match="control_steps"):
         WalkConfig(action_mode="residual", control_steps=2)
+    # the gaits are those searched on the config's friction model (the scene is the test's)
+    env_s = TripodWalk(WalkConfig(action_mode="residual", friction_model="smooth"),
+                       scene=walk.scene)
+    smooth = GaitController(env.scene.body.cable_names, gait_dir=model_gait_dir("smooth"))
+    np.testing.assert_array_equal(env_s._gait.table, smooth.table)
+    assert not np.array_equal(env._gait.table, smooth.table)

@@ -113,3 +113,29 @@ def test_gaits_turned_by_120_degrees_are_the_same_gait_on_the_next_leg():
     # symmetric, so their headings are measured, not assumed)
     h = np.asarray(ctl.headings)
     assert (np.cos(h - np.deg2rad(DIRECTIONS_12)) > np.cos(np.deg2rad(30.0))).all()
+
+
+def test_each_friction_model_gets_the_gaits_searched_on_it():
+    """The smooth contact's shipped gaits were searched on it (their files say so) and its
+    controller covers the 12 directions: each walks > 100 mm per 1,000 steps within 30° of its
+    direction in the committed check; the projected and lagged models share the projected ones."""
+    import json
+
+    from tripod.robot.gait import DIRECTIONS_12, GAIT_DIR, GaitController, model_gait_dir
+
+    assert model_gait_dir("projected") == model_gait_dir("lagged") == GAIT_DIR
+    smooth = model_gait_dir("smooth")
+    assert smooth != GAIT_DIR
+    files = sorted(smooth.glob("dir*.json"))
+    assert len(files) >= 4
+    for f in files:
+        assert json.loads(f.read_text())["friction_model"] == "smooth", f
+    check = json.loads((smooth / "check-robust.json").read_text())
+    assert check["friction_model"] == "smooth"
+    ctl = GaitController(CABLES, gait_dir=smooth)
+    assert ctl.directions == DIRECTIONS_12
+    assert (ctl.speeds > 100.0).all()
+    h = np.asarray(ctl.headings)
+    assert (np.cos(h - np.deg2rad(DIRECTIONS_12)) > np.cos(np.deg2rad(30.0))).all()
+    # not the projected model's table
+    assert not np.array_equal(ctl.table, GaitController(CABLES).table)

@@ -10,9 +10,10 @@ optionally followed by the platform velocity (mm/s) and angular velocity (rad/s)
 the robot's frame (mm), and the previous action. Action: 9 values in [−1, 1] →
 shortenings in [0, ``max_shortening``] mm (``action_mode="absolute"``), increments of
 ``delta_scale`` mm per control step (``"delta"``), or corrections of ±``residual_mm`` mm on top
-of the scripted steering gait :class:`tripod.robot.gait.GaitController` (``"residual"``: residual
-policy learning; the gait's state rides in ``info``, and the observation gains the gait cycle's
-phase as cos/sin and the playing gait's heading in the robot frame as cos/sin).
+of the scripted steering gait :class:`tripod.robot.gait.GaitController` with the gaits searched
+on the floor's friction model (``"residual"``: residual policy learning; the gait's state rides
+in ``info``, and the observation gains the gait cycle's phase as cos/sin and the playing gait's
+heading in the robot frame as cos/sin).
 Reward (the paper's equation, named terms with scales):
 ``20·(1 − ln(1+d)/ln(1+d_max)) − |roll°| − |pitch°| + v_x·sign(x_g−x) + v_y·sign(y_g−y)``
 (+ an optional success bonus, and an optional progress term ``w_progress · (d_before −
@@ -40,7 +41,7 @@ from tripod.envs.base import check_spreads, hyper_values, randomize_params
 from tripod.fem import pipeline
 from tripod.fem.contact import FRICTION_MODELS
 from tripod.fem.types import Params, load_params
-from tripod.robot.gait import GaitController
+from tripod.robot.gait import GaitController, model_gait_dir
 from tripod.robot.scenes import robot_config, study_floor, tripod_scene
 
 
@@ -178,6 +179,7 @@ class TripodWalk(Env):
         self._gait = None
         if config.action_mode == "residual":
             self._gait = GaitController(self.scene.body.cable_names,
+                                        gait_dir=model_gait_dir(config.friction_model),
                                         max_shortening=config.max_shortening)
 
     # -- sizes

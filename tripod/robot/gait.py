@@ -13,7 +13,8 @@ foot does not slip. The gait therefore uses the legs' own dynamics (lift–place
 
 :func:`gait_commands` returns (T, 9) cable shortenings (mm) in the body's cable order. The
 parameters for a direction come from a batched search (``experiments/gait_search.py``);
-:data:`TUNED` holds the committed results, used by :func:`tuned_gait`.
+:data:`GAIT_DIR` holds the committed results (per friction model: :func:`model_gait_dir`), used
+by :func:`tuned_gait`.
 """
 
 from __future__ import annotations
@@ -28,8 +29,19 @@ import numpy as np
 
 _CABLE = re.compile(r"leg(\d)_c(\d{3})$")
 LEG_ANGLES_DEG = (0.0, 120.0, 240.0)
-#: The tuned gaits shipped with the package (searched by ``experiments/gait_search.py``).
+#: The tuned gaits shipped with the package (searched by ``experiments/gait_search.py``), for
+#: the projected (and lagged) contact; the smooth contact's are in its ``smooth`` subfolder
+#: (:func:`model_gait_dir`).
 GAIT_DIR = Path(__file__).resolve().parent / "gaits"
+
+
+def model_gait_dir(friction_model: str) -> Path:
+    """The shipped gaits searched on a floor friction model (``Floor.friction_model``).
+
+    The smooth contact holds a μ = 5 foot by Coulomb friction at its current load and walks
+    only with gaits searched on it (with its 200 N cables); the projected model's gaits walk
+    −8 … +18 mm on it. The lagged model has none of its own and uses the projected ones."""
+    return GAIT_DIR / "smooth" if friction_model == "smooth" else GAIT_DIR
 
 
 @dataclasses.dataclass(frozen=True)

@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 
 from tripod import envs
 from tripod.paths import data_dir
-from tripod.robot.gait import DIRECTIONS_12, GaitController
+from tripod.robot.gait import DIRECTIONS_12, GaitController, model_gait_dir
 from tripod.robot.video import write_walk_gif
 from tripod.train.checkpoints import latest_checkpoint, load_policy
 
@@ -324,7 +324,8 @@ def evaluate_controller(out: str | Path, n_goals: int = 50, seed: int = 0,
                         directions=None, video_goals: int = 0) -> dict:
     """The same protocol (``eval.json`` + PNGs in ``out``) for the scripted steering baseline
     :class:`tripod.robot.gait.GaitController` on TripodWalk's defaults (``env_overrides`` apply),
-    with its gaits for ``directions`` (deg; default its 12)."""
+    with its gaits for ``directions`` (deg; default its 12), from ``gait_dir`` (default: those
+    searched on the env's friction model, :func:`tripod.robot.gait.model_gait_dir`)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     over = dict(env_overrides or {})
@@ -333,7 +334,8 @@ def evaluate_controller(out: str | Path, n_goals: int = 50, seed: int = 0,
         raise ValueError("the gait controller needs action_mode='absolute' and control_steps=1")
     env = envs.make("TripodWalk", over)
     ctl = GaitController(env.scene.body.cable_names, directions or DIRECTIONS_12,
-                         gait_dir=gait_dir, max_shortening=env.config.max_shortening)
+                         gait_dir=gait_dir or model_gait_dir(env.config.friction_model),
+                         max_shortening=env.config.max_shortening)
     res = dict(env="TripodWalk", controller="gait", gaits=[dataclasses.asdict(g)
                                                            for g in ctl.gaits],
                directions_deg=list(ctl.directions),
