@@ -286,3 +286,34 @@ def test_eval_cli_runs_the_gait_controller(tmp_path):
     assert (tmp_path / "goals_map.png").exists() and (tmp_path / "eval.json").exists()
     with pytest.raises(ValueError, match="action_mode"):
         ev.evaluate_controller(tmp_path, env_overrides={"action_mode": "delta"})
+
+
+def test_zero_mean_initial_policy_plays_the_base_controller_and_still_learns():
+    """``init_action_std``: the initial policy's mean action is 0 for any observation (a
+    residual policy starts as its base controller) and its pre-tanh std is the one asked; the
+    output layer's gradient is not zero, so training moves it."""
+    from brax.training.acme import running_statistics
+
+    obs_size, act = 12, 9
+    cfg = config.PPOConfig(init_action_std=0.3)
+    net = config.network_factory(cfg)(obs_size, act,
+                                      preprocess_observations_fn=running_statistics.normalize)
+    pol = config.zero_mean_policy(net.policy_network.init(jax.random.PRNGKey(0)), act, 0.3)
+    norm = running_statistics.init_state(jax.ShapeDtypeStruct((obs_size,), jnp.float32))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (5, obs_size)) * 10.0
+    out = net.policy_network.apply(norm, pol, obs)
+    np.testing.assert_array_equal(out[:, :act], 0.0)
+    np.testing.assert_allclose(jax.nn.softplus(out[:, act:]) + config.MIN_STD, 0.3, rtol=1e-6)
+    dist = net.parametric_action_distribution
+    np.testing.assert_array_equal(dist.mode(out), 0.0)  # the deterministic action
+
+    def pull(p):  # a loss linear in the mean action
+        return jnp.sum(net.policy_network.apply(norm, p, obs)[:, :act] * obs[:, :act])
+
+    g = jax.grad(pull)(pol)["params"]
+    last = max(g, key=lambda n: int(n.rsplit("_", 1)[-1]))
+    assert float(jnp.abs(g[last]["kernel"]).max()) > 0
+    with pytest.raises(ValueError, match="init_action_std"):
+        config.PPOConfig(init_action_std=0.0)
+    with pytest.raises(ValueError, match="outputs"):
+        config.zero_mean_policy(pol, act + 1, 0.3)

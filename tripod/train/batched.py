@@ -43,15 +43,17 @@ from flax import struct
 
 from tripod import envs
 from tripod.envs.base import AutoResetWrapper, EpisodeWrapper
-from tripod.train.config import PPOConfig, make_env, network_factory
+from tripod.train.config import PPOConfig, make_env, network_factory, zero_mean_policy
 
 #: PPOConfig fields that may differ inside one compiled group (vmapped arrays)
 PPO_HYPER = ("learning_rate", "entropy_cost", "discounting", "gae_lambda", "clipping_epsilon",
              "reward_scaling", "max_grad_norm")
-#: PPOConfig fields that set shapes or loop counts: one compile per distinct combination
+#: PPOConfig fields that set shapes, loop counts or the initial policy: one compile per
+#: distinct combination
 PPO_STATIC = ("num_timesteps", "num_envs", "episode_length", "unroll_length", "batch_size",
               "num_minibatches", "num_updates_per_batch", "normalize_observations", "num_evals",
-              "num_eval_envs", "deterministic_eval", "policy_hidden", "value_hidden")
+              "num_eval_envs", "deterministic_eval", "policy_hidden", "value_hidden",
+              "init_action_std")
 
 
 @struct.dataclass
@@ -138,7 +140,10 @@ class Program:
     def _init_one(self, key, hp):
         self.traces["init"] += 1
         k_pol, k_val, k_env, key = jax.random.split(key, 4)
-        params = ppo_losses.PPONetworkParams(policy=self.net.policy_network.init(k_pol),
+        policy = self.net.policy_network.init(k_pol)
+        if self.cfg.init_action_std is not None:
+            policy = zero_mean_policy(policy, self.env.action_size, self.cfg.init_action_std)
+        params = ppo_losses.PPONetworkParams(policy=policy,
                                              value=self.net.value_network.init(k_val))
         norm = running_statistics.init_state(
             jax.ShapeDtypeStruct((self.env.observation_size,), jnp.float32))

@@ -5,11 +5,16 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 
+import jax.numpy as jnp
 from brax.training.agents.ppo import networks as ppo_networks
 
 from tripod import envs
 from tripod.envs.base import apply_overrides
+
+#: the smallest std of Brax's tanh-normal policy (``NormalTanhDistribution``'s ``min_std``)
+MIN_STD = 0.001
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,6 +42,11 @@ class PPOConfig:
     policy_hidden: tuple = (64, 64)
     value_hidden: tuple = (128, 128)
     seed: int = 0
+    #: None: Brax's initial policy (lecun-uniform layers: a random mean action of a few tenths,
+    #: exploration std softplus(·) ≈ 0.7 before the tanh). A number s: the output layer starts
+    #: at zero mean action and std s, so a residual policy first plays its base controller
+    #: exactly (residual policy learning, Silver et al. 2018; Johannink et al. 2019)
+    init_action_std: float | None = None
 
     def __post_init__(self):
         if (self.batch_size * self.num_minibatches) % self.num_envs:
@@ -49,6 +59,11 @@ class PPOConfig:
                 raise ValueError(f"PPOConfig.{k} must be >= 1, got {getattr(self, k)}")
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate must be positive, got {self.learning_rate}")
+        s = self.init_action_std
+        if s is not None and (not isinstance(s, (int, float)) or isinstance(s, bool)
+                              or not s > MIN_STD):
+            raise ValueError(f"init_action_std must be None or > {MIN_STD} (the policy's "
+                             f"smallest std), got {self.init_action_std}")
 
 
 #: The raw-action task (issue: PPO learns the study's task from raw cable commands). The
@@ -114,6 +129,27 @@ def network_factory(ppo_cfg: PPOConfig):
     return functools.partial(ppo_networks.make_ppo_networks,
                              policy_hidden_layer_sizes=tuple(ppo_cfg.policy_hidden),
                              value_hidden_layer_sizes=tuple(ppo_cfg.value_hidden))
+
+
+def zero_mean_policy(policy_params, action_size: int, std: float):
+    """Brax policy parameters whose output layer gives mean action 0 and std ``std`` (before
+    the tanh) for every observation (see ``PPOConfig.init_action_std``).
+
+    The last dense layer outputs (loc (A,), raw scale (A,)), std = softplus(raw) + MIN_STD:
+    its kernel is zeroed, loc's bias set to 0 and the raw scale's to softplus⁻¹(std − MIN_STD).
+    The hidden layers keep their initialisation, so the output layer's gradient is non-zero
+    from the first update."""
+    layers = policy_params["params"]
+    last = max(layers, key=lambda name: int(name.rsplit("_", 1)[-1]))
+    kernel, bias = layers[last]["kernel"], layers[last]["bias"]
+    if bias.shape[-1] != 2 * action_size:
+        raise ValueError(f"the policy's output layer has {bias.shape[-1]} outputs, expected "
+                         f"2 × {action_size} (loc, scale)")
+    raw = math.log(math.expm1(std - MIN_STD))
+    bias = jnp.concatenate([jnp.zeros(action_size, bias.dtype),
+                            jnp.full(action_size, raw, bias.dtype)])
+    return {**policy_params,
+            "params": {**layers, last: {"kernel": jnp.zeros_like(kernel), "bias": bias}}}
 
 
 def make_env(name: str, env_cfg):
