@@ -115,13 +115,19 @@ def test_gaits_turned_by_120_degrees_are_the_same_gait_on_the_next_leg():
     assert (np.cos(h - np.deg2rad(DIRECTIONS_12)) > np.cos(np.deg2rad(30.0))).all()
 
 
-def test_each_friction_model_gets_the_gaits_searched_on_it():
+def test_each_friction_model_gets_the_gaits_searched_on_it(tmp_path):
     """The smooth contact's shipped gaits were searched on it (their files say so) and its
     controller covers the 12 directions: each walks > 100 mm per 1,000 steps within 30° of its
     direction in the committed check; the projected and lagged models share the projected ones."""
     import json
 
-    from tripod.robot.gait import DIRECTIONS_12, GAIT_DIR, GaitController, model_gait_dir
+    from tripod.robot.gait import (
+        DIRECTIONS_12,
+        GAIT_DIR,
+        GaitController,
+        model_gait_dir,
+        tuned_gait,
+    )
 
     assert model_gait_dir("projected") == model_gait_dir("lagged") == GAIT_DIR
     smooth = model_gait_dir("smooth")
@@ -139,3 +145,7 @@ def test_each_friction_model_gets_the_gaits_searched_on_it():
     assert (np.cos(h - np.deg2rad(DIRECTIONS_12)) > np.cos(np.deg2rad(30.0))).all()
     # not the projected model's table
     assert not np.array_equal(ctl.table, GaitController(CABLES).table)
+    # a folder without searched gaits (a moved folder, a typo) is an error, not the defaults
+    (tmp_path / "chaos.json").write_text("{}")
+    with pytest.raises(FileNotFoundError, match="no searched gaits"):
+        tuned_gait(0.0, tmp_path)

@@ -150,13 +150,16 @@ def _gait_folder(gait_dir=None) -> Path:
     folder = Path(gait_dir) if gait_dir is not None else GAIT_DIR
     if not folder.is_dir():
         raise FileNotFoundError(f"gait folder {folder} not found")
+    # a folder without any searched gait is a wrong path, not "use the untuned defaults"
+    if not any(folder.glob("dir[0-9][0-9][0-9].json")):
+        raise FileNotFoundError(f"gait folder {folder} holds no searched gaits (dirNNN.json)")
     return folder
 
 
 def tuned_gait(direction_deg: float, gait_dir=None) -> GaitParams:
     """The searched parameters for a direction (``tripod/robot/gaits/dirNNN.json``, or in
     ``gait_dir``), or the defaults pointed that way if neither it nor a 120° turn of it was
-    searched. A missing folder raises ``FileNotFoundError``.
+    searched. A missing folder, or one with no searched gait, raises ``FileNotFoundError``.
 
     The robot is three-fold symmetric (legs and cables repeat every 120°), and every gait
     parameter is relative to the travel direction (the leading leg is the one nearest it, the
