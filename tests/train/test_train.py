@@ -306,6 +306,7 @@ def test_zero_mean_initial_policy_plays_the_base_controller_and_still_learns():
     np.testing.assert_allclose(jax.nn.softplus(out[:, act:]) + config.MIN_STD, 0.3, rtol=1e-6)
     dist = net.parametric_action_distribution
     np.testing.assert_array_equal(dist.mode(out), 0.0)  # the deterministic action
+    np.testing.assert_allclose(dist.create_dist(out).scale, 0.3, rtol=1e-6)  # Brax's own std
 
     def pull(p):  # a loss linear in the mean action
         return jnp.sum(net.policy_network.apply(norm, p, obs)[:, :act] * obs[:, :act])
