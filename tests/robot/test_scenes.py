@@ -64,3 +64,36 @@ def test_robot_scene_rejects_meshes_without_its_sets():
     leg = load_mesh("leg_coarse")
     with pytest.raises(ValueError, match="platform"):
         scenes.tripod_scene(leg)
+
+
+def test_contact_slots_follow_the_foot_mesh():
+    """The constraint contacts' preconditioner slots are a share of the foot nodes, so a finer
+    foot gets more (the coarse robot's 32 stand); above the dense limit there are none."""
+    coarse = scenes.tripod_scene("tripod_coarse")
+    assert coarse.body.contact_slots == 32 and len(coarse.body.slot_nodes) == 48
+    fine = scenes.tripod_scene("tripod_fine")
+    n_cand = len(fine.body.slot_nodes)
+    assert fine.body.contact_slots == int(np.ceil(scenes.CONTACT_SLOT_SHARE * n_cand)) == 95
+    assert scenes.tripod_scene("tripod_fine", contact_slots=40).body.contact_slots == 40
+    big = scenes.tripod_scene("tripod_coarse",
+                              config=scenes.robot_config().replace(dense_max_dofs=1000))
+    assert not big.body.dense_precond and big.body.contact_slots == 0
+    smooth_big = scenes.tripod_scene(
+        "tripod_coarse", floor=scenes.study_floor(model="smooth"),
+        config=scenes.robot_config("smooth").replace(dense_max_dofs=1000))
+    assert smooth_big.body.contact_slots == 0 and smooth_big.body.contact_roaming_slots == 0
+
+
+@pytest.mark.slow
+def test_fine_robot_first_step_under_random_commands_converges():
+    """tripod_fine's first step from rest under a random command touches with 46 nodes; with
+    the coarse robot's 32 slots its 4 CG iterations left a relative residual of 0.38."""
+    import jax
+    import jax.numpy as jnp
+
+    from tripod import fem
+
+    sc = scenes.tripod_scene("tripod_fine", dtype=jnp.float32)
+    u = jnp.asarray([10.3, 20.5, 15.7, 24.0, 9.2, 13.8, 14.8, 21.2, 3.6], jnp.float32)
+    s1 = jax.jit(fem.step)(sc.body, sc.params, sc.settled, u)
+    assert float(s1.diag.residual) < 1e-2

@@ -263,8 +263,7 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
 
     # Nominal rest system matrix and its (dense or block) inverse.
     lam, mu = el.lame(float(params.E), float(params.nu))
-    use_dense = config.preconditioner == "dense" or (
-        config.preconditioner == "auto" and 3 * n <= config.dense_max_dofs)
+    use_dense = config.dense_for(3 * n)
     precond = nominal_inverse((lam * kl + mu * km).tocsr(), mass_w * float(params.mass), free3,
                               config.dt, float(params.alpha), float(params.beta), use_dense)
 

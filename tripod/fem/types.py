@@ -281,5 +281,10 @@ class SimConfig:
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"SimConfig.{k} must be >= 1, got {getattr(self, k)}")
 
+    def dense_for(self, n_dofs: int) -> bool:
+        """Whether a body with ``n_dofs`` degrees of freedom gets the dense preconditioner."""
+        return self.preconditioner == "dense" or (
+            self.preconditioner == "auto" and n_dofs <= self.dense_max_dofs)
+
     def replace(self, **kw) -> SimConfig:
         return dataclasses.replace(self, **kw)

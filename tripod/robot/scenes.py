@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -56,11 +57,16 @@ LEG_PATCHES = ("leg0", "leg1", "leg2")
 #: Surface nodes this close to a leg's bottom (mm) form the ``feet`` set.
 FEET_HEIGHT = 15.0
 
-#: Contacts per copy the preconditioner is made exact for (``make_body(contact_slots=...)``):
-#: the standing coarse robot touches with 24 nodes. (24 slots were tried: the step was 5 %
-#: faster, but the scripted controller then needed 471 instead of 421 steps on the 50 goals,
-#: so more than 24 contacts do occur, and an unslotted contact is inexact.)
-CONTACT_SLOTS = 32
+#: Contacts per copy the preconditioner is made exact for (``make_body(contact_slots=...)``),
+#: as a share of the slot candidates (the nodes below :data:`SLOT_HEIGHT`): 32 of the 48 on
+#: ``tripod_coarse``, whose standing robot touches with 24 nodes. (24 slots were tried: the
+#: step was 5 % faster, but the scripted controller then needed 471 instead of 421 steps on
+#: the 50 goals, so more than 24 contacts do occur, and an unslotted contact is inexact.) A
+#: share, not a count, because a finer foot touches with more nodes: ``tripod_fine``'s first
+#: step under random commands touches with 46, and with 32 slots its 4 CG iterations left a
+#: relative residual of 0.38 (95 slots: 1.5e-3, the coarse robot's level; see
+#: experiments/README.md, "Solver residuals per committed mesh").
+CONTACT_SLOT_SHARE = 2 / 3
 #: The slots are chosen among the surface nodes this close to a leg's bottom (mm): every
 #: contact of the walking and soaked robot happened on the 24 ``feet`` nodes; 30 mm adds the
 #: next ring of the foot for a tilted or strongly bent leg (48 nodes on ``tripod_coarse``).
@@ -214,7 +220,8 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
                  params: Params | None = None, floor: Floor | None = STUDY_FLOOR,
                  anchor_radius: float = ANCHOR_RADIUS, settle_steps: int = SETTLE_STEPS,
                  cable_max_outside: float = 5.0, contact_patches=LEG_PATCHES,
-                 roaming_slots: int | None = None, dtype=None) -> Scene:
+                 roaming_slots: int | None = None, contact_slots: int | None = None,
+                 dtype=None) -> Scene:
     """The whole robot on the floor (see the module docstring).
 
     Args:
@@ -233,6 +240,10 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
       roaming_slots: preconditioner slots per copy for contacts off the feet (default
         :data:`ROAMING_SLOTS` for the smooth contact, 0 for the others; see
         :func:`tripod.fem.make_body`).
+      contact_slots: preconditioner slots per copy of the constraint contacts (default
+        :data:`CONTACT_SLOT_SHARE` of the foot nodes below :data:`SLOT_HEIGHT`; the smooth
+        contact always gives every such node its own slot; none with block-Jacobi, where the
+        tolerance mode converges the solve instead).
     """
     m = mesh if isinstance(mesh, Mesh) else load_mesh(mesh)
     if "platform" not in m.node_sets:
@@ -248,7 +259,14 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
     # and the stiffest contacts elsewhere get the roaming slots
     smooth = floor is not None and floor.smooth
     slot_nodes = feet_nodes(m, FEET_HEIGHT if smooth else SLOT_HEIGHT)
-    slots = 0 if floor is None else (len(slot_nodes) if smooth else CONTACT_SLOTS)
+    if floor is None or not config.dense_for(3 * m.n_nodes):  # block-Jacobi: no slots
+        slots = 0
+    elif smooth:
+        slots = len(slot_nodes)
+    elif contact_slots is None:
+        slots = math.ceil(CONTACT_SLOT_SHARE * len(slot_nodes))
+    else:
+        slots = contact_slots
     if roaming_slots is None:
         roaming_slots = ROAMING_SLOTS if smooth else 0
     body = make_body(m, config=config, params=params, anchor_radius=anchor_radius,
