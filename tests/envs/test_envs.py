@@ -132,6 +132,9 @@ def test_goal_quadrant_weights_set_the_odds_of_each_quadrant_and_keep_the_ranges
                scene=walk.scene)
     g = np.asarray(jax.vmap(only.sample_goal)(jax.random.split(jax.random.PRNGKey(1), 200)))
     assert np.all(g - np.asarray(walk._xy0) < -40.0)
+    with pytest.raises(ValueError, match="cg_iters"):  # a scene of another physics config
+        cls(dataclasses.replace(walk.config, cg_iters=walk.config.cg_iters + 1),
+            scene=walk.scene)
     for bad in ((1, 1, 1), (1, 1, -1, 1), (0, 0, 0, 0), (1, 1, True, 1)):
         with pytest.raises(ValueError, match="goal_quadrant_weights"):
             envs.make_config("TripodWalk", {"goal_quadrant_weights": bad})

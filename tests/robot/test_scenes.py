@@ -74,7 +74,7 @@ def test_contact_slots_follow_the_foot_mesh():
     fine = scenes.tripod_scene("tripod_fine")
     n_cand = len(fine.body.slot_nodes)
     assert fine.body.contact_slots == int(np.ceil(scenes.CONTACT_SLOT_SHARE * n_cand)) == 95
-    assert scenes.tripod_scene("tripod_fine", contact_slots=40).body.contact_slots == 40
+    assert scenes.tripod_scene("tripod_coarse", contact_slots=40).body.contact_slots == 40
     big = scenes.tripod_scene("tripod_coarse",
                               config=scenes.robot_config().replace(dense_max_dofs=1000))
     assert not big.body.dense_precond and big.body.contact_slots == 0

@@ -39,7 +39,10 @@ def make_config(name: str, overrides: dict | None = None):
     return apply_overrides(default_config(name), overrides)
 
 
-def make(name: str, overrides: dict | None = None, **kw):
-    """Build env ``name`` with config overrides (dict and/or keywords)."""
+def make(name: str, overrides: dict | None = None, *, scene=None, **kw):
+    """Build env ``name`` with config overrides (dict and/or keywords). ``scene``: an already
+    built scene of the same physics config to reuse (skips building and settling it again;
+    the walk envs check its mesh, CG iterations and friction model against the config)."""
     cls, _ = lookup(name)
-    return cls(make_config(name, {**(overrides or {}), **kw}))
+    cfg = make_config(name, {**(overrides or {}), **kw})
+    return cls(cfg) if scene is None else cls(cfg, scene=scene)

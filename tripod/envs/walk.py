@@ -161,6 +161,13 @@ class TripodWalk(Env):
     def __init__(self, config: WalkConfig | None = None, scene=None):
         self.config = config = config or WalkConfig()
         self.scene = scene or _scene(config.mesh, config.cg_iters, config.friction_model)
+        floor = self.scene.body.config.floor
+        have = (self.scene.mesh.name, self.scene.body.config.cg_iters,
+                floor.friction_model if floor is not None else None)
+        want = (config.mesh, config.cg_iters, config.friction_model)
+        if have != want:
+            raise ValueError(f"the scene given is (mesh, cg_iters, friction_model) = {have}; "
+                             f"the config asks for {want}")
         p = self.scene.params
         if config.params_file:
             p = load_params(config.params_file, p)

@@ -306,10 +306,11 @@ def _walk_protocol(res: dict, env, policy, over: dict, out: Path, n_goals, seed,
     res["goals"] = evaluate_goals(env, policy, n_goals, seed, max_steps, progress)
     plot_goals(out / "goals_map.png", res["goals"], tuple(np.asarray(env._xy0)))
     if path_steps:
+        # the same physics config (``over``): the walk env's scene and settled state serve
         track = envs.make("TripodTrack", {
             **over, "radius": radius, "spacing": spacing,
             "waypoints": () if waypoints is None else
-            tuple(map(tuple, np.asarray(waypoints, float).tolist()))})
+            tuple(map(tuple, np.asarray(waypoints, float).tolist()))}, scene=env.scene)
         res["path"] = evaluate_path(track, policy, path_steps, progress)
         plot_path(out / "path.png", res["path"], tuple(np.asarray(env._xy0)))
     if video_goals:
