@@ -244,3 +244,28 @@ def test_a_diverging_configuration_is_frozen_and_the_others_carry_on(tiny_run, t
         if key in ref:
             np.testing.assert_allclose(r["final/eval/episode_reward"],
                                        ref[key]["final/eval/episode_reward"], rtol=1e-3)
+
+
+def test_critic_warmup_holds_the_policy_while_the_value_learns(tiny_run):
+    """``critic_warmup_steps`` (a vmapped hyperparameter: the sweep's program serves it) over
+    the whole run: the policy stays as initialised whatever the learning rate, the value
+    network learns (and with another learning rate learns otherwise)."""
+    import dataclasses
+
+    spec, _ = tiny_run
+    cfg = sweep.expand(spec)[0]
+    hold = spec.ppo["num_timesteps"] - 1
+
+    def final(**kw):
+        ppo = dataclasses.replace(cfg.ppo_cfg, critic_warmup_steps=hold, **kw)
+        _, prog, ts = batched.train_one(spec.env, cfg.env_cfg, ppo)
+        return prog.policy_params(ts, 0)
+
+    _, pol_a, val_a = final()
+    _, pol_b, val_b = final(learning_rate=3 * cfg.ppo_cfg.learning_rate)
+    for a, b in zip(jax.tree_util.tree_leaves(pol_a), jax.tree_util.tree_leaves(pol_b),
+                    strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    diff = [float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in
+            zip(jax.tree_util.tree_leaves(val_a), jax.tree_util.tree_leaves(val_b), strict=True)]
+    assert max(diff) > 1e-4

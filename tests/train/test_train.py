@@ -235,6 +235,9 @@ def test_bad_training_config_is_rejected(tmp_path):
         config.resolve("cpu", ppo_overrides={"lr": 1e-3})
     with pytest.raises(ValueError, match="multiple of num_envs"):
         config.resolve("cpu", ppo_overrides={"num_envs": 100})
+    for bad in (-1, 2.5, 10**9):
+        with pytest.raises(ValueError, match="critic_warmup_steps"):
+            config.resolve("cpu", ppo_overrides={"critic_warmup_steps": bad})
     with pytest.raises(FileNotFoundError):
         ppo.train(out=tmp_path, resume=tmp_path / "missing", progress=False)
 

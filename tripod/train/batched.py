@@ -7,7 +7,7 @@ constants). This module assembles the same algorithm from Brax's own parts —
 setting an array argument, so ``jax.vmap`` runs K configurations in one program:
 
 - PPO: :data:`PPO_HYPER` (learning rate, entropy cost, discount, GAE λ, clip ε, reward scaling,
-  gradient-norm clip), and the seed;
+  gradient-norm clip, critic warm-up), and the seed;
 - env: the env's ``HYPER_KEYS`` (reward-term scales, domain-randomisation spreads of E, ν, μ),
   handed to ``env.reset(rng, hyper)`` at every (auto-)reset.
 
@@ -47,7 +47,7 @@ from tripod.train.config import PPOConfig, make_env, network_factory, zero_mean_
 
 #: PPOConfig fields that may differ inside one compiled group (vmapped arrays)
 PPO_HYPER = ("learning_rate", "entropy_cost", "discounting", "gae_lambda", "clipping_epsilon",
-             "reward_scaling", "max_grad_norm")
+             "reward_scaling", "max_grad_norm", "critic_warmup_steps")
 #: PPOConfig fields that set shapes, loop counts or the initial policy: one compile per
 #: distinct combination
 PPO_STATIC = ("num_timesteps", "num_envs", "episode_length", "unroll_length", "batch_size",
@@ -193,6 +193,10 @@ class Program:
         data = jax.tree_util.tree_map(lambda x: jnp.reshape(x, (-1,) + x.shape[2:]), data)
         normalizer = running_statistics.update(ts.normalizer, data.observation)
 
+        # critic warm-up: the policy is held (the training step's updates dropped) for the
+        # first env steps
+        hold = ts.env_steps.astype(jnp.float32) < hp["critic_warmup_steps"]
+
         def minibatch(carry, batch):
             opt_state, params, k = carry
             k, k_loss = jax.random.split(k)
@@ -212,6 +216,10 @@ class Program:
 
         (opt_state, params, _), metrics = jax.lax.scan(
             sgd, (ts.opt_state, ts.params, key_sgd), (), length=c.num_updates_per_batch)
+        # (the hold acts on the SGD loop's result, so the loop's program is the same with and
+        # without it: a select inside it changed the round-off of every run)
+        params = params.replace(policy=jax.tree_util.tree_map(
+            lambda new, old: jnp.where(hold, old, new), params.policy, ts.params.policy))
         metrics = jax.tree_util.tree_map(jnp.mean, metrics)
         learned = (params, opt_state, normalizer)
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in

@@ -47,6 +47,13 @@ class PPOConfig:
     #: at zero mean action and std s, so a residual policy first plays its base controller
     #: exactly (residual policy learning, Silver et al. 2018; Johannink et al. 2019)
     init_action_std: float | None = None
+    #: Env steps at the start of training during which only the value network learns; the
+    #: policy's updates are dropped (Adam's moments still follow its gradients, so its first
+    #: real step is a normal one). A residual policy then plays its base controller while the
+    #: critic learns that controller's returns, instead of following the advantages of an
+    #: untrained critic away from it (the critic burn-in of residual policy learning, Silver
+    #: et al. 2018). 0: none (Brax's PPO).
+    critic_warmup_steps: int = 0
 
     def __post_init__(self):
         if (self.batch_size * self.num_minibatches) % self.num_envs:
@@ -59,6 +66,10 @@ class PPOConfig:
                 raise ValueError(f"PPOConfig.{k} must be >= 1, got {getattr(self, k)}")
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate must be positive, got {self.learning_rate}")
+        w = self.critic_warmup_steps
+        if isinstance(w, bool) or not isinstance(w, int) or not 0 <= w < self.num_timesteps:
+            raise ValueError(f"critic_warmup_steps must be an integer in [0, num_timesteps = "
+                             f"{self.num_timesteps}), got {w!r}")
         s = self.init_action_std
         if s is not None and (not isinstance(s, (int, float)) or isinstance(s, bool)
                               or not s > MIN_STD):
