@@ -278,6 +278,26 @@ def test_the_raw_policy_is_the_raw_preset_and_is_evaluated_on_the_studys_goals()
     assert ev.protocol_env_config("TripodLeg", {"n_targets": 16}) == {"n_targets": 16}
 
 
+def test_the_residual_smooth_preset_is_the_recorded_smooth_run():
+    """``--preset residual-smooth`` resolves, field by field, to the env and PPO settings of the
+    run recorded in experiments/ (100 % of the 50 goals on the smooth contact), and differs from
+    the default preset only in what that run changed."""
+    rec = json.loads((Path(__file__).resolve().parents[2] / "experiments" / "train"
+                      / "residual-smooth" / "residual-smooth-zi-warm100k-lr1e-4-config.json")
+                     .read_text())
+    _, env_cfg, ppo_cfg = config.resolve("residual-smooth", ppo_overrides={"seed": 0})
+    assert rec["env_config"] == json.loads(json.dumps(dataclasses.asdict(env_cfg)))
+    assert rec["ppo"] == json.loads(json.dumps(dataclasses.asdict(ppo_cfg)))
+    assert env_cfg.friction_model == "smooth" and env_cfg.action_mode == "residual"
+    _, env_d, ppo_d = config.resolve("residual", ppo_overrides={"seed": 0})
+    env_diff = {k for k, v in dataclasses.asdict(env_cfg).items()
+                if dataclasses.asdict(env_d)[k] != v}
+    ppo_diff = {k for k, v in dataclasses.asdict(ppo_cfg).items()
+                if dataclasses.asdict(ppo_d)[k] != v}
+    assert env_diff == {"friction_model"}
+    assert ppo_diff == {"init_action_std", "critic_warmup_steps", "learning_rate"}
+
+
 def test_eval_cli_runs_the_gait_controller(tmp_path):
     """The scripted steering baseline goes through the same protocol and files; it moves the
     robot toward its goals (closest distance below the start distance)."""

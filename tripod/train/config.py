@@ -93,6 +93,13 @@ RAW_PPO = dict(num_timesteps=600_000, num_envs=128, episode_length=200, unroll_l
                discounting=0.97, num_evals=7, num_eval_envs=16, policy_hidden=(128, 128),
                value_hidden=(256, 256))
 
+#: Residual PPO on the smooth contact: its gaits break under Brax's random initial mean
+#: residual and under the first updates of an untrained critic, so the policy starts as the
+#: base controller (zero mean, std 0.3), is held while the value network learns, then moves
+#: with a third of the default learning rate (experiments/README.md).
+RESIDUAL_SMOOTH_PPO = dict(num_timesteps=400_000, init_action_std=0.3,
+                           critic_warmup_steps=100_000, learning_rate=1e-4)
+
 #: name → (env name, env overrides, PPO overrides, what it is for)
 PRESETS = {
     "cpu": ("TripodWalk", {}, {},
@@ -116,6 +123,11 @@ PRESETS = {
     "residual": ("TripodWalk", {"action_mode": "residual"}, dict(num_timesteps=400_000),
                  "default: residual policy on the scripted steering gait, 400k env steps "
                  "(≈ 13 min on a 2-core CPU, then ≈ 3 min of evaluation)"),
+    "residual-smooth": ("TripodWalk", {"action_mode": "residual", "friction_model": "smooth"},
+                        RESIDUAL_SMOOTH_PPO,
+                        "residual on the smooth floor contact and its gaits: the policy starts "
+                        "as the steering baseline, the critic learns alone for the first 100k "
+                        "env steps, a third of the learning rate (≈ 18 min on a 2-core CPU)"),
     "smoke": ("TripodLeg", {}, dict(num_timesteps=20_000, num_envs=32, episode_length=50,
                                     unroll_length=10, batch_size=32, num_minibatches=4,
                                     num_evals=9, num_eval_envs=16, learning_rate=1e-3),
