@@ -1,5 +1,6 @@
 """System identification data: files, lab data on their own clock, bad input."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -18,6 +19,12 @@ def test_data_round_trip_npz_and_csv(static_exp, tmp_path):
         np.testing.assert_allclose(back.tensions, static_exp.tensions, atol=1e-5)
         assert back.cable_names == static_exp.cable_names and back.kind == "static"
         assert back.truth["E"] == pytest.approx(9000.0)
+        assert back.friction_model == "projected"  # the scene default, also for old files
+    # the tripod floor's friction model travels with the data
+    smooth = dataclasses.replace(static_exp, friction_model="smooth")
+    for name in ("s.npz", "s.csv"):
+        assert sysid.load_experiment(sysid.save_experiment(smooth, tmp_path / name)
+                                     ).friction_model == "smooth"
 
 
 def test_bad_input_is_rejected_with_clear_errors(static_exp, tmp_path):
@@ -30,6 +37,8 @@ def test_bad_input_is_rejected_with_clear_errors(static_exp, tmp_path):
         sysid.Experiment(**{**_fields(e), "markers": bad})
     with pytest.raises(sysid.DataError, match="tensions must"):
         sysid.Experiment(**{**_fields(e), "tensions": e.tensions[:, :2]})
+    with pytest.raises(sysid.DataError, match="friction_model must be one of"):
+        sysid.Experiment(**{**_fields(e), "friction_model": "sticky"})
     # a CSV without a marker column
     path = sysid.save_experiment(e, tmp_path / "x.csv")
     lines = path.read_text().splitlines()
@@ -63,8 +72,6 @@ def test_bad_input_is_rejected_with_clear_errors(static_exp, tmp_path):
 
 
 def _fields(e):
-    import dataclasses
-
     return {f.name: getattr(e, f.name) for f in dataclasses.fields(e)}
 
 
@@ -80,6 +87,11 @@ def test_lab_files_round_trip_on_their_own_clock_frame_and_dropouts(tmp_path):
                                translation=frame["frame_translation"], time_offset=0.015,
                                dropout=0.1, command_rate=50.0, seed=2)
     e = sysid.read_data(setup.parent)
+    assert e.friction_model == "projected"
+    other = json.loads(setup.read_text())
+    other["friction_model"] = "smooth"
+    (setup.parent / "setup-smooth.json").write_text(json.dumps(other))
+    assert sysid.read_data(setup.parent / "setup-smooth.json").friction_model == "smooth"
     assert e.marker_times is not None and np.all(np.diff(e.marker_times) > 0)
     assert np.median(np.diff(e.marker_times)) == pytest.approx(1 / 120, rel=1e-3)
     assert 0.85 < e.n_valid / e.marker_valid.size < 0.95

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from tripod import sysid
+from tripod.robot import scenes as sysid_scenes
 
 
 def test_loss_gradient_matches_central_differences(jit_once):
@@ -95,6 +96,35 @@ def test_dynamic_leg_fit_without_tensions_recovers_E():
     assert abs(res.values["E"] - 12000.0) < 3 * res.sigma["E"]
     assert abs(res.values["nu"] - 0.25) < 0.02
     assert 0.8 < res.reduced_chi2 < 1.2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("friction_model", ["projected", "smooth"])
+def test_tripod_friction_from_a_pushed_tilt_table_slide(friction_model):
+    """μ from the tripod pushed at 100 mm/s down a 25° tilt (markers on the platform and feet)
+    on either floor contact, data and fit on the same model: from half the true μ the fit
+    lands within 2 % of it and within 3σ. The smooth contact's friction is regularised
+    Coulomb, −μ fₙ v / √(|v|² + ε_v²), which at slips ≫ ε_v = 2 mm/s is μ fₙ: the same μ is
+    identified. (The two models' slides differ in how the robot's feet take the load, so the
+    data of one is not fitted with the other.)"""
+    th = np.deg2rad(25.0)
+    exp = sysid.generate("tripod", "dynamic", dict(friction=0.3), rows=40, seed=2,
+                         commands=np.zeros((40, 9)),
+                         gravity=(9810 * np.sin(th), 0.0, -9810 * np.cos(th)),
+                         initial_velocity=(100.0, 0.0, 0.0), friction_model=friction_model)
+    model = sysid.build_model(exp, dtype=jnp.float32)
+    floor = model.scene.body.config.floor
+    assert floor.friction_model == friction_model
+    # the scene is that model's robot (its cable force limit)
+    assert model.scene.body.config.max_cable_tension == sysid_scenes.robot_config(
+        friction_model).max_cable_tension
+    # the robot slides (μ is identifiable only while it does): ≥ 20 mm in 0.4 s
+    slid = exp.markers[-1, :, 0].mean() - exp.markers[0, :, 0].mean()
+    assert slid > 20.0
+    res = sysid.fit(model, sysid.FitConfig(fit=("friction",), init=dict(friction=0.15),
+                                           starts=1, max_iters=30), progress=False)
+    assert res.values["friction"] == pytest.approx(0.3, rel=0.02)
+    assert abs(res.values["friction"] - 0.3) < 3 * res.sigma["friction"] + 1e-4
 
 
 @pytest.mark.parametrize("optimizer", ["adam", pytest.param("lbfgs", marks=pytest.mark.slow)])

@@ -45,6 +45,7 @@ from tripod.cli.common import (
     key_values,
     read_json,
 )
+from tripod.fem.contact import FRICTION_MODELS
 from tripod.fem.types import PARAM_NAMES, Params
 
 PROG = "python -m tripod.sysid"
@@ -254,6 +255,8 @@ def parser() -> ArgumentParser:
     g.add_argument("--noise", type=float, default=0.5, help="marker noise (mm)")
     g.add_argument("--tension-noise", type=float, default=2000.0, help="tension noise (mN)")
     g.add_argument("--no-tensions", action="store_true", help="do not record tensions")
+    g.add_argument("--friction-model", default="projected", choices=list(FRICTION_MODELS),
+                   help="the tripod floor's friction model (default projected)")
     g.add_argument("--tilt", type=float, default=0.0,
                    help="tilt of gravity toward +x (deg) of random commands")
     _design_args(g)
@@ -304,7 +307,7 @@ def _generate(p, a):
         p.error("generate needs --out FILE (.npz, or .csv with a .json beside it) or a folder")
     truth = {k: getattr(a, k) for k in PARAM_NAMES if getattr(a, k) is not None}
     Params.create(**truth)  # names a bad value before anything is simulated
-    kw = dict(noise=a.noise, seed=a.seed, mesh=a.mesh)
+    kw = dict(noise=a.noise, seed=a.seed, mesh=a.mesh, friction_model=a.friction_model)
     if a.design or a.kind == "designed":
         plan = sysid.load_design(a.design) if a.design else _run_design(a, a.scene, a.mesh,
                                                                          a.noise)

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from tripod.fem.contact import FRICTION_MODELS
+
 KINDS = ("static", "dynamic")
 SCENES = ("leg", "tripod")
 CABLE_MODES = {"displacement": "two_sided", "force": "force"}
@@ -53,6 +55,10 @@ class Experiment:
         None, feet nodes that lift and land again re-stick, and a tripod on a 25° tilt at
         μ = 0.1 slid 8 mm in 1 s instead of 1,600; with 20 mm/s it slid at
         g (sin θ − μ cos θ) to 0.1 %. The default projected model needs no such setting.)
+      friction_model: the tripod floor's friction model (``Floor.friction_model``) the data is
+        simulated with: ``"projected"`` (the scene default) or ``"smooth"`` (one solve per
+        step, regularised Coulomb friction); the cables' force limit follows it
+        (:func:`tripod.robot.scenes.robot_config`). The leg scene has no floor and ignores it.
       marker_times: (S,) times (s, on the command clock, 0 = the start) at which the marker
         samples were taken, for data whose frame rate differs from the simulator's step
         (motion capture); the simulated markers are interpolated linearly to these times
@@ -84,6 +90,7 @@ class Experiment:
     tension_noise: float = 2000.0
     truth: dict | None = None
     touchdown_slip_speed: float | None = 20.0
+    friction_model: str = "projected"
     initial_velocity: tuple | None = None
     marker_times: np.ndarray | None = None
     marker_valid: np.ndarray | None = None
@@ -109,7 +116,7 @@ class Experiment:
 
     def meta(self) -> dict:
         keys = ("scene", "mesh", "kind", "dt", "ramp_steps", "hold_steps", "cable_mode",
-                "marker_noise", "tension_noise", "touchdown_slip_speed")
+                "marker_noise", "tension_noise", "touchdown_slip_speed", "friction_model")
         out = {k: getattr(self, k) for k in keys}
         out.update(version=DATA_VERSION, cable_names=list(self.cable_names),
                    initial_velocity=None if self.initial_velocity is None
@@ -127,6 +134,9 @@ def validate_experiment(e: Experiment) -> None:
         raise DataError(f"kind must be one of {KINDS}, got {e.kind!r}")
     if e.cable_mode not in CABLE_MODES:
         raise DataError(f"cable_mode must be one of {tuple(CABLE_MODES)}, got {e.cable_mode!r}")
+    if e.friction_model not in FRICTION_MODELS:
+        raise DataError(f"friction_model must be one of {FRICTION_MODELS}, got "
+                        f"{e.friction_model!r}")
     c = np.asarray(e.commands)
     m = np.asarray(e.markers)
     r = np.asarray(e.marker_rest)
@@ -267,7 +277,8 @@ def load_experiment(path: str | Path) -> Experiment:
         if k not in meta:
             raise DataError(f"{path.name}: metadata lacks {k!r}")
     kw = {k: meta[k] for k in ("dt", "ramp_steps", "hold_steps", "cable_mode", "marker_noise",
-                                "tension_noise", "truth", "touchdown_slip_speed") if k in meta}
+                                "tension_noise", "truth", "touchdown_slip_speed",
+                                "friction_model") if k in meta}
     for k in ("gravity", "initial_velocity"):
         if meta.get(k) is not None:
             kw[k] = tuple(float(g) for g in meta[k])

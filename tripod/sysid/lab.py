@@ -9,8 +9,9 @@ A lab experiment is a folder (or any paths) with three files:
   straight down), ``marker_noise`` (mm), ``markers``: ``{name: [x, y, z]}`` — each tracked
   marker's position on the undeformed robot (mm, robot frame), ``tracks`` and ``commands``:
   the two CSV files (paths relative to the setup file); optional ``cables`` (the command
-  columns to use, default all) and ``duration`` (s; default: to the last marker sample or one
-  step past the last logged command, whichever is later).
+  columns to use, default all), ``duration`` (s; default: to the last marker sample or one
+  step past the last logged command, whichever is later) and ``friction_model`` (the tripod
+  floor's, default ``projected``).
 * the tracks, long format as motion-capture software exports it: header ``time, marker, x,
   y, z`` (s, name, mm in the camera's frame); one row per marker and frame; an occluded
   sample is a missing row or empty / ``nan`` coordinates. Any frame rate, need not be
@@ -176,6 +177,7 @@ def load_lab(setup: str | Path) -> Experiment:
                       markers=markers, marker_rest=rest, dt=dt, cable_mode=s["cable_mode"],
                       gravity=tuple(float(g) for g in s.get("gravity", (0.0, 0.0, -9810.0))),
                       marker_noise=float(s.get("marker_noise", 0.5)), truth=s.get("truth"),
+                      friction_model=s.get("friction_model", "projected"),
                       marker_times=times, marker_valid=valid)
 
 
@@ -257,6 +259,7 @@ def generate_lab(folder: str | Path, scene: str = "leg", truth: dict | None = No
         truth_out["marker_offsets"] = err.tolist()
     setup = dict(scene=exp.scene, mesh=exp.mesh, cable_mode=exp.cable_mode, dt=exp.dt,
                  gravity=list(exp.gravity), marker_noise=noise,
+                 friction_model=exp.friction_model,
                  markers={n: stated[m].tolist() for m, n in enumerate(names)},
                  cables=list(exp.cable_names), duration=end, tracks="tracks.csv",
                  commands="commands.csv", truth=truth_out)

@@ -108,9 +108,10 @@ def build_model(e: Experiment, cg_iters: int = 16, max_marker_outside: float = 2
                                                        element_layout="stacked"),
                               dtype=dtype)
     else:
-        cfg = scenes.ROBOT_CONFIG.replace(dt=e.dt, cg_iters=cg_iters, cable_mode=mode,
-                                          material=material, element_layout="stacked")
-        floor = dataclasses.replace(scenes.STUDY_FLOOR,
+        cfg = scenes.robot_config(e.friction_model).replace(
+            dt=e.dt, cg_iters=cg_iters, cable_mode=mode, material=material,
+            element_layout="stacked")
+        floor = dataclasses.replace(scenes.study_floor(model=e.friction_model),
                                     touchdown_slip_speed=e.touchdown_slip_speed)
         sc = scenes.tripod_scene(e.mesh, config=cfg, floor=floor, dtype=dtype)
     names = sc.body.cable_names
@@ -401,13 +402,15 @@ def generate(scene: str = "leg", kind: str = "static", truth: dict | None = None
              gravity=(0.0, 0.0, -9810.0), commands: np.ndarray | None = None,
              with_tensions: bool = True, cg_iters: int = 32, markers=None,
              initial_velocity=None, material: str = "corotational",
-             add_noise: bool = True, dtype=None) -> Experiment:
+             friction_model: str = "projected", add_noise: bool = True,
+             dtype=None) -> Experiment:
     """Simulate an experiment with known parameters ``truth`` and add Gaussian noise.
 
     The generating simulator uses ``cg_iters`` (default 32, twice the fit's) so the fit does not
     see its own discretisation of the solver; ``material`` and ``mesh`` may differ from the
     fit's to measure model mismatch. ``noise`` is the stated marker noise; ``add_noise=False``
-    returns the exact simulation (for resampling into lab files). Returns the
+    returns the exact simulation (for resampling into lab files). ``friction_model``: the
+    tripod floor's (:attr:`Experiment.friction_model`). Returns the
     :class:`Experiment` (noisy data, the truth kept in ``truth``).
     """
     truth = dict(truth or {})
@@ -421,7 +424,7 @@ def generate(scene: str = "leg", kind: str = "static", truth: dict | None = None
                              commands=cmds, markers=np.zeros((len(cmds), len(mr), 3)),
                              marker_rest=mr, dt=dt, cable_mode=cable_mode,
                              gravity=tuple(gravity), marker_noise=noise,
-                             tension_noise=tension_noise,
+                             tension_noise=tension_noise, friction_model=friction_model,
                              initial_velocity=None if initial_velocity is None
                              else tuple(float(v) for v in initial_velocity))
     model = build_model(placeholder, cg_iters=cg_iters, material=material, dtype=dtype)
