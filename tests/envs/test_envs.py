@@ -298,7 +298,7 @@ def test_nested_vmap_of_the_physics_step_merges_the_copy_axes(leg):
     assert float(jnp.max(jnp.abs(out.x - st.x))) > 1.0  # it moved
 
 
-def test_residual_mode_plays_the_gait_controller_plus_the_correction(walk):
+def test_residual_mode_plays_the_gait_controller_plus_the_correction(walk, smooth_robot):
     """action_mode='residual': zero action = the scripted GaitController's commands, step by
     step (same gait choice, same phase); an action adds ±residual_mm, clipped to 0..25 mm."""
     from tripod.envs.walk import TripodWalk, WalkConfig
@@ -327,9 +327,9 @@ def test_residual_mode_plays_the_gait_controller_plus_the_correction(walk):
     np.testing.assert_allclose(r.info["command"], np.minimum(base + 3.0, 25.0), atol=1e-5)
     with pytest.raises(ValueError, match="control_steps"):
         WalkConfig(action_mode="residual", control_steps=2)
-    # the gaits are those searched on the config's friction model (the scene is the test's)
+    # the gaits are those searched on the config's friction model
     env_s = TripodWalk(WalkConfig(action_mode="residual", friction_model="smooth"),
-                       scene=walk.scene)
+                       scene=smooth_robot)
     smooth = GaitController(env.scene.body.cable_names, gait_dir=model_gait_dir("smooth"))
     np.testing.assert_array_equal(env_s._gait.table, smooth.table)
     assert not np.array_equal(env._gait.table, smooth.table)

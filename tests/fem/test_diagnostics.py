@@ -53,7 +53,7 @@ def test_robot_on_the_smooth_floor_reports_its_residual_to_the_env_metrics(smoot
     _, traj = jax.jit(fem.rollout)(sc.body, sc.params, sc.settled, u)
     res = np.asarray(traj.diag.residual)
     assert np.isfinite(res).all() and 0 < res.max() < BOUNDS["tripod_floor"]
-    env = TripodWalk(WalkConfig(), scene=sc)
+    env = TripodWalk(WalkConfig(friction_model="smooth"), scene=sc)
     st = jax.jit(env.step)(jax.jit(env.reset)(jax.random.PRNGKey(0)),
                            jnp.zeros(env.action_size))
     assert "solver_residual" in st.metrics
