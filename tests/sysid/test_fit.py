@@ -127,9 +127,13 @@ def test_tripod_friction_from_a_pushed_tilt_table_slide(friction_model):
     assert abs(res.values["friction"] - 0.3) < 3 * res.sigma["friction"] + 1e-4
 
 
-@pytest.mark.parametrize("optimizer", ["adam", pytest.param("lbfgs", marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("optimizer", ["adam", "lbfgs"])
 def test_optax_optimizers_reduce_the_loss(optimizer):
-    """The optax alternatives to the default LM (reverse-mode gradients through the rollout)."""
+    """The optax alternatives to the default LM (reverse-mode gradients through the rollout).
+    Slow tier: each compiles its own optimizer chunk (Adam 85 s of the default run's 936 s);
+    the reverse-mode gradient they follow is checked against central differences in the
+    default run (``test_loss_gradient_matches_central_differences``)."""
     exp = sysid.generate("leg", "static", dict(E=9000.0), rows=3, seed=0)
     model = sysid.build_model(exp, cg_iters=8)
     cfg = sysid.FitConfig(fit=("E",), init=dict(E=12000.0), starts=2, max_iters=4,
