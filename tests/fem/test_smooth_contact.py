@@ -118,6 +118,42 @@ def test_momentum_balance_at_rest(rollout_fn):
     np.testing.assert_allclose(mom, 0.0, atol=1e-3 * MASS * G)
 
 
+def test_step_is_continuous_as_the_last_contact_leaves_the_floor():
+    """Off the floor the step removes the unconverged CG residual's net force and torque by
+    a rigid correction (``solver.rigid_balance``); on it the contacts take the balance. The
+    hand-over is continuous: a spinning, deformed block (one CG iteration, so the residual
+    is large) whose lowest node sits δ above or below the contact surface steps to states
+    that differ by O(δ). An on/off gate there made the robot's walk jump (0.041 mm in 200
+    steps of a gait, ``experiments/walk_jump.py``)."""
+    b, p, n, _ = _block(0.0, 0.5, drop=0.0, cg=1)
+    s0 = fem.init_state(b)
+    rng = np.random.default_rng(0)
+    x = np.asarray(s0.x) + rng.normal(0.0, 0.5, s0.x.shape)
+    x[:, 2] += 5.0 - x[:, 2].min()  # the lowest node at the contact surface
+    spin = np.cross([0.0, 0.0, 3.0], x - x.mean(0))  # rad/s about the normal: vₙ = 0
+    step = jax.jit(fem.step)
+    u = jnp.zeros(0)
+
+    def at(dz):
+        s = s0.replace(x=jnp.asarray(x + dz * np.asarray(n)), v=jnp.asarray(spin))
+        out = step(b, p, s, u)
+        return np.asarray(out.x), np.asarray(out.contact)
+
+    off, c_off = at(1e-6)
+    on, c_on = at(-1e-6)
+    assert np.abs(c_off).max() == 0.0 and np.abs(c_on).max() > 0.0  # it straddles the edge
+    far, _ = at(0.5)  # off the floor the correction is on, and large
+    bal = fem.step(b.replace(config=b.config.replace(rigid_balance=False)), p,
+                   s0.replace(x=jnp.asarray(x + 0.5 * np.asarray(n)), v=jnp.asarray(spin)), u)
+    assert np.abs(far - np.asarray(bal.x)).max() > 1.0
+    # across the edge the states differ by O(δ): 2.6e-4 mm at δ = 1e-6 mm, 100× less than at
+    # δ = 1e-4 mm (the gate made them differ by the correction)
+    near = np.abs(on - off).max()
+    assert near < 1e-3
+    wide = np.abs(at(-1e-4)[0] - at(1e-4)[0]).max()
+    assert near == pytest.approx(0.01 * wide, rel=0.05)
+
+
 def test_sliding_block_decelerates_at_mu_g_and_never_reverses(rollout_fn):
     mu = 0.5
     b, p, _, _ = _block(0.0, mu, drop=0.0)

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from tripod.fem import cables as cab
+from tripod.fem import contact as con
 from tripod.fem import elements as el
 from tripod.fem.operators import TINY, Ops, dot
 
@@ -212,6 +213,12 @@ def force_limit_pass(ops: Ops, grad, rhs, c, active, first, delta_c):
                         lambda: (delta, dmu, r))
 
 
+#: Floor load (a fraction of the copy's weight) below which :func:`rigid_balance` fades in on
+#: the smooth contact: 1 % (196 mN for the 2 kg robot, one node 0.2 mm deep in the penalty);
+#: standing and walking with a foot down carry far more, and keep the correction off.
+BALANCE_FADE = 0.01
+
+
 @jax.named_scope("rigid_balance")
 def rigid_balance(ops: Ops, delta, r):
     """Remove the net force and torque of the unconverged CG residual ``r`` (3, N, B) on the
@@ -221,8 +228,13 @@ def rigid_balance(ops: Ops, delta, r):
     cable commands 4 iterations made a free-falling robot rise instead of fall. Rigid motions
     change neither cable lengths nor (to first order) elastic forces, so the correction keeps
     the cable constraint and restores momentum balance (exactly for translation). Applied to
-    bodies without fixed nodes, and only to copies with no active floor contact (on the floor
-    the contact impulses close the balance). Returns the corrected δ."""
+    bodies without fixed nodes, and only to copies off the floor (on the floor the contact
+    impulses close the balance): with the constraint contacts, copies with no active contact;
+    with the smooth contact, faded by ``(1 − L / L₀)³`` for a floor load ``L = Σ fₙ`` below
+    ``L₀`` = :data:`BALANCE_FADE` × the copy's weight (0 above it), which is C² in the contact
+    forces, so the step stays smooth as the last foot leaves or the first one lands (an
+    on/off gate there made the distance walked jump: 0.041 mm in 200 steps of a gait whose
+    hop left one node in contact, ``experiments/walk_jump.py``). Returns the corrected δ."""
     m = ops.m  # (N, B)
     rk = ops.keep(r)
     x = ops.x
@@ -237,6 +249,11 @@ def rigid_balance(ops: Ops, delta, r):
     dv = -force / mt
     dw = -jnp.linalg.solve(jnp.moveaxis(inertia, -1, 0), torque.T[..., None])[..., 0].T
     corr = dv[:, None, :] + jnp.cross(dw[:, None, :], d, axis=0)
-    if ops.contact is not None:  # copies touching the floor: the contacts take the balance
-        corr = corr * (jnp.sum(ops.contact.act, 0) == 0)[None, None, :]
+    cs = ops.contact
+    if isinstance(cs, con.SmoothContact):  # faded out as the floor takes the weight
+        load = jnp.sum(con.ndot(cs.normal, cs.force0), 0)  # (B,) Σ fₙ ≥ 0
+        full = BALANCE_FADE * mt * jnp.linalg.norm(ops.pb["g"], axis=0) + TINY
+        corr = corr * (jnp.clip(1.0 - load / full, 0.0, 1.0) ** 3)[None, None, :]
+    elif cs is not None:  # copies touching the floor: the contacts take the balance
+        corr = corr * (jnp.sum(cs.act, 0) == 0)[None, None, :]
     return delta + corr
