@@ -2,6 +2,7 @@
 several jax.distributed processes, bad sweep files."""
 
 import csv
+import dataclasses
 import json
 import os
 import subprocess
@@ -250,8 +251,6 @@ def test_critic_warmup_holds_the_policy_while_the_value_learns(tiny_run):
     """``critic_warmup_steps`` (a vmapped hyperparameter: the sweep's program serves it) over
     the whole run: the policy stays as initialised whatever the learning rate, the value
     network learns (and with another learning rate learns otherwise)."""
-    import dataclasses
-
     spec, _ = tiny_run
     cfg = sweep.expand(spec)[0]
     hold = spec.ppo["num_timesteps"] - 1

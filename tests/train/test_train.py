@@ -280,8 +280,9 @@ def test_the_raw_policy_is_the_raw_preset_and_is_evaluated_on_the_studys_goals()
 
 def test_the_residual_smooth_preset_is_the_recorded_smooth_run():
     """``--preset residual-smooth`` resolves, field by field, to the env and PPO settings of the
-    run recorded in experiments/ (100 % of the 50 goals on the smooth contact), and differs from
-    the default preset only in what that run changed."""
+    run recorded in experiments/ (100 % of the 50 goals on the smooth contact; 96 % when re-run
+    after the momentum correction's fade, experiments/README.md), and differs from the default
+    preset only in what that run changed."""
     rec = json.loads((Path(__file__).resolve().parents[2] / "experiments" / "train"
                       / "residual-smooth" / "residual-smooth-zi-warm100k-lr1e-4-config.json")
                      .read_text())

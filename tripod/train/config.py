@@ -127,7 +127,8 @@ PRESETS = {
                         RESIDUAL_SMOOTH_PPO,
                         "residual on the smooth floor contact and its gaits: the policy starts "
                         "as the steering baseline, the critic learns alone for the first 100k "
-                        "env steps, a third of the learning rate (≈ 18 min on a 2-core CPU)"),
+                        "env steps, a third of the learning rate (≈ 6 min on a 2-core CPU, then "
+                        "≈ 1.5 min of evaluation)"),
     "smoke": ("TripodLeg", {}, dict(num_timesteps=20_000, num_envs=32, episode_length=50,
                                     unroll_length=10, batch_size=32, num_minibatches=4,
                                     num_evals=9, num_eval_envs=16, learning_rate=1e-3),
