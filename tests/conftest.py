@@ -10,6 +10,18 @@ import os
 import shutil
 from pathlib import Path
 
+#: XLA CPU's code generator for the suite: the legacy elemental emitters instead of the fusion
+#: emitters. Compiling is ~75 % of the suite's time, and on the robot's 10-step rollout (float32,
+#: one core, AMD EPYC VM) this cuts the forward / gradient / forward-mode compiles from 12.5 /
+#: 75 / 31 s to 9.4 / 57 / 21 s and runs them in 64 / 337 / 142 against 46 / 328 / 192 ms (the
+#: same operations, other machine code; ``experiments/README.md``). The library keeps XLA's
+#: default. An
+#: ``XLA_FLAGS`` that names the option itself wins (``--xla_cpu_use_fusion_emitters=true``
+#: runs the suite on the default code generator).
+_EMITTERS = "--xla_cpu_use_fusion_emitters"
+if _EMITTERS not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_EMITTERS}=false".strip()
+
 _worker = os.environ.get("PYTEST_XDIST_WORKER", "")
 if _worker.startswith("gw") and hasattr(os, "sched_setaffinity"):
     _cores = sorted(os.sched_getaffinity(0))
@@ -38,6 +50,9 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 #: clamped beam's 0.6 s of CG iterations ran 8× longer and the sysid tests 1.8×.
 ONCE = {"xla_backend_optimization_level": 0}
 
+#: The per-program override back to XLA's default code generator (see ``_EMITTERS``).
+DEFAULT_CODEGEN = {"xla_cpu_use_fusion_emitters": True}
+
 REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "sofa_tripod"
 
 
@@ -53,6 +68,36 @@ def reference_dir():
 def jit_once():
     """``jax.jit`` for a program a test runs once or a few times (see ``ONCE``)."""
     return functools.partial(jax.jit, compiler_options=ONCE)
+
+
+class DefaultCodegen:
+    """A stand-in for the ``jax`` module inside one library module (``monkeypatch.setattr(mod,
+    "jax", DefaultCodegen())``) whose ``jax.jit`` programs then compile on XLA's default code
+    generator (``DEFAULT_CODEGEN``): for a check whose numbers depend on it beyond rounding.
+    The module's jits must be top-level ones (JAX takes compiler options only there)."""
+
+    options = DEFAULT_CODEGEN
+
+    def __getattr__(self, name):
+        return getattr(jax, name)
+
+    @staticmethod
+    def jit(fun, *args, compiler_options=None, **kwargs):
+        return jax.jit(fun, *args, compiler_options={**DEFAULT_CODEGEN, **(compiler_options or {})},
+                       **kwargs)
+
+
+@pytest.fixture(scope="session")
+def jit_running():
+    """``jax.jit`` on XLA's default code generator (``DEFAULT_CODEGEN``), for a program whose
+    running, not compiling, is its test's time (thousands of CG iterations on a large mesh)."""
+    return functools.partial(jax.jit, compiler_options=DEFAULT_CODEGEN)
+
+
+@pytest.fixture(scope="session")
+def default_codegen():
+    """:class:`DefaultCodegen`, to put in place of a library module's ``jax``."""
+    return DefaultCodegen()
 
 
 @pytest.fixture(scope="session")

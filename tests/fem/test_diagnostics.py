@@ -60,7 +60,8 @@ def test_robot_on_the_smooth_floor_reports_its_residual_to_the_env_metrics(smoot
     assert 0 < float(st.metrics["solver_residual"]) < BOUNDS["tripod_floor"]
 
 
-def test_clamped_beam_above_the_dense_limit_settles_to_its_sag_with_default_settings():
+def test_clamped_beam_above_the_dense_limit_settles_to_its_sag_with_default_settings(
+        jit_running):
     """A slender cantilever of 8,640 tetrahedra (6,027 dofs: block-Jacobi, above the dense
     preconditioner's limit) under gravity with the default SimConfig (dt 0.01, implicit Euler):
     the tolerance mode ("auto" for block-Jacobi) converges every solve, so the beam settles
@@ -75,7 +76,7 @@ def test_clamped_beam_above_the_dense_limit_settles_to_its_sag_with_default_sett
                          dtype=jnp.float32)
     assert not body.dense_precond and 3 * body.n_nodes > body.config.dense_max_dofs
     p = fem.Params.create(mass=mass, E=E, dtype=jnp.float32)
-    fin, traj = jax.jit(fem.rollout, static_argnames="save_every")(
+    fin, traj = jit_running(fem.rollout, static_argnames="save_every")(
         body, p, fem.init_state(body), jnp.zeros((60, 0)), save_every=10)
     tip_idx = mesh.node_set("x1")
     tip = np.asarray(traj.x)[:, tip_idx, 2].mean(1) - h / 2

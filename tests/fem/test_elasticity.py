@@ -135,11 +135,11 @@ def test_warped_tangent_equals_element_tangent_when_the_body_turns_rigidly(cube)
                                        atol=1e-10 * float(jnp.abs(te).max()))
 
 
-def _static(body, params, x0, steps=40):
+def _static(body, params, x0, steps=40, jit=jax.jit):
     """Quasi-static solve: a large implicit step with Newton iterations, repeated."""
     s = fem.init_state(body, x=x0)
     u = jnp.zeros((max(body.n_cables, 0),))
-    run = jax.jit(lambda s: fem.rollout(body, params, s, jnp.zeros((steps,) + u.shape))[0])
+    run = jit(lambda s: fem.rollout(body, params, s, jnp.zeros((steps,) + u.shape))[0])
     return run(s)
 
 
@@ -168,7 +168,7 @@ def test_uniaxial_stretch_recovers_E_and_nu(material):
     assert abs(nu_fit / NU - 1) < 0.01, nu_fit
 
 
-def test_cantilever_under_gravity_matches_euler_bernoulli():
+def test_cantilever_under_gravity_matches_euler_bernoulli(jit_running):
     """Clamped bar under its own weight: tip deflection q L⁴ / (8 E I) within 10%.
 
     Linear tetrahedra lock in bending; with this Kuhn-split box the ratio to Euler–Bernoulli is
@@ -181,7 +181,7 @@ def test_cantilever_under_gravity_matches_euler_bernoulli():
     mass = 0.08  # kg
     body = fem.make_body(mesh, fixed="x0", config=cfg)
     p = fem.Params.create(mass=mass)
-    s = _static(body, p, jnp.asarray(mesh.nodes), steps=3)
+    s = _static(body, p, jnp.asarray(mesh.nodes), steps=3, jit=jit_running)
     tip = np.asarray(s.x)[mesh.node_set("x1"), 2].mean() - h / 2
     q = mass * 9810.0 / length
     inertia = h**4 / 12

@@ -35,6 +35,18 @@ def float32_jax():
     jax.config.update("jax_enable_x64", True)
 
 
+@pytest.fixture(autouse=True, scope="module")
+def default_code_generator(default_codegen):
+    """The batched trainer's programs (the sweep's and the single run's it is compared with)
+    compile on XLA's default code generator, not the suite's cheaper one (tests/conftest.py):
+    the two PPO programs of different batch shapes agree to rounding on both, but on the legacy
+    emitters configuration 3's last evaluation lands 0.45 % apart (an evaluation episode that
+    ends on another step), 3.6e-6 on the default."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(batched, "jax", default_codegen)
+        yield default_codegen.options
+
+
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     spec = sweep.parse_spec(TINY)
@@ -126,7 +138,7 @@ def test_shape_settings_form_groups():
 
 
 @pytest.mark.slow
-def test_two_jax_distributed_processes_share_a_sweep(tiny_run, tmp_path):
+def test_two_jax_distributed_processes_share_a_sweep(tiny_run, tmp_path, default_code_generator):
     """``--local-processes 2``: each process runs half the configurations, process 0 merges;
     the results equal the single-process sweep's."""
     spec, run = tiny_run
@@ -141,7 +153,8 @@ def test_two_jax_distributed_processes_share_a_sweep(tiny_run, tmp_path):
     res = subprocess.run([sys.executable, "-m", "tripod.sweep", str(path), "--run-dir",
                           str(out), "--local-processes", "2", "--no-progress"],
                          capture_output=True, text=True, timeout=600,
-                         env=dict(os.environ, **cache))
+                         env=dict(os.environ, **cache, XLA_FLAGS=" ".join(
+                             f"--{k}={str(v).lower()}" for k, v in default_code_generator.items())))
     assert res.returncode == 0, res.stderr[-3000:]
     rows = _rows(out)
     assert [r["process"] for r in rows] == [0, 1, 0, 1]
