@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from tripod.cli.sweep import run as sweep_cli
+from tripod.envs import leg
 from tripod.train import batched, sweep
 
 #: a tiny TripodLeg sweep: 2 learning rates × 2 randomisation spreads of E, one seed
@@ -37,13 +38,15 @@ def float32_jax():
 
 @pytest.fixture(autouse=True, scope="module")
 def default_code_generator(default_codegen):
-    """The batched trainer's programs (the sweep's and the single run's it is compared with)
-    compile on XLA's default code generator, not the suite's cheaper one (tests/conftest.py):
-    the two PPO programs of different batch shapes agree to rounding on both, but on the legacy
-    emitters configuration 3's last evaluation lands 0.45 % apart (an evaluation episode that
-    ends on another step), 3.6e-6 on the default."""
+    """The programs of a sweep (the batched trainer's and the leg env's target table) compile on
+    XLA's default code generator, as in the processes of the two-process test, not on the
+    suite's cheaper one (tests/conftest.py): the sweep and a single run, PPO programs of
+    different batch shapes, agree to rounding on both, but on the legacy emitters
+    configuration 3's last evaluation lands 0.45 % apart (an evaluation episode that ends on
+    another step), 3.6e-6 on the default."""
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(batched, "jax", default_codegen)
+        for module in (batched, leg):
+            mp.setattr(module, "jax", default_codegen)
         yield default_codegen.options
 
 
