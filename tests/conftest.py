@@ -56,6 +56,25 @@ DEFAULT_CODEGEN = {"xla_cpu_use_fusion_emitters": True}
 REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "sofa_tripod"
 
 
+#: The test files that take the longest (minutes each, the round's `--durations` in
+#: experiments/README.md), longest first: collected first, so that xdist (``--dist loadfile
+#: --no-loadscope-reorder``, pyproject.toml) hands them out first and the small files fill the
+#: two workers' ends, instead of ordering files by their number of tests, which left one
+#: worker idle for the last 60 s. Scheduling only: a stale entry costs time, never a result.
+LONGEST_FIRST = ("fem/test_contact.py", "train/test_train.py", "envs/test_envs.py",
+                 "sysid/test_design.py", "train/test_sweep.py", "fem/test_smooth_contact.py",
+                 "fem/test_diagnostics.py", "fem/test_pipeline.py", "fem/test_elasticity.py",
+                 "sysid/test_fit.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Collect the :data:`LONGEST_FIRST` files first, in that order (the rest after them, as
+    collected; a file's tests stay together and in order)."""
+    tests = Path(__file__).resolve().parent
+    rank = {str(tests / f): i for i, f in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(str(item.path), len(rank)))
+
+
 @pytest.fixture(scope="session")
 def reference_dir():
     """The study's SOFA assets; tests using them skip cleanly when ../shared is absent."""
