@@ -56,15 +56,24 @@ DEFAULT_CODEGEN = {"xla_cpu_use_fusion_emitters": True}
 REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "sofa_tripod"
 
 
-#: The test files that take the longest (minutes each, the round's `--durations` in
-#: experiments/README.md), longest first: collected first, so that xdist (``--dist loadfile
-#: --no-loadscope-reorder``, pyproject.toml) hands them out first and the small files fill the
-#: two workers' ends, instead of ordering files by their number of tests, which left one
-#: worker idle for the last 60 s. Scheduling only: a stale entry costs time, never a result.
+#: The default run's longest test files (minutes each, the round's `--durations` in
+#: experiments/README.md), longest first: collected first, and in the default run xdist
+#: (``--dist loadfile``) hands them out in that order (:func:`pytest_configure`), so the small
+#: files fill the two workers' ends; by their number of tests, xdist's own order, one worker
+#: sat idle for the last 60 s. Scheduling only: a stale entry costs time, never a result.
 LONGEST_FIRST = ("fem/test_contact.py", "train/test_train.py", "envs/test_envs.py",
                  "sysid/test_design.py", "train/test_sweep.py", "fem/test_smooth_contact.py",
                  "fem/test_diagnostics.py", "fem/test_pipeline.py", "fem/test_elasticity.py",
                  "sysid/test_fit.py")
+
+
+def pytest_configure(config):
+    """In the default run (``-m 'not slow'``) xdist keeps the collection order of the files.
+    The slow tier keeps xdist's order by number of tests: there one file (sysid's fits, 6
+    tests, 11 minutes) is most of the time, and handed out last it ran alone (986 s against
+    691 s)."""
+    if config.option.markexpr == "not slow" and hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
 
 
 def pytest_collection_modifyitems(config, items):
