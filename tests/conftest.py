@@ -15,9 +15,8 @@ from pathlib import Path
 #: one core, AMD EPYC VM) this cuts the forward / gradient / forward-mode compiles from 12.5 /
 #: 75 / 31 s to 9.4 / 57 / 21 s and runs them in 64 / 337 / 142 against 46 / 328 / 192 ms (the
 #: same operations, other machine code; ``experiments/README.md``). The library keeps XLA's
-#: default. An
-#: ``XLA_FLAGS`` that names the option itself wins (``--xla_cpu_use_fusion_emitters=true``
-#: runs the suite on the default code generator).
+#: default. An ``XLA_FLAGS`` that names the option itself wins
+#: (``--xla_cpu_use_fusion_emitters=true`` runs the suite on the default code generator).
 _EMITTERS = "--xla_cpu_use_fusion_emitters"
 if _EMITTERS not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_EMITTERS}=false".strip()
@@ -111,8 +110,8 @@ class DefaultCodegen:
 
     @staticmethod
     def jit(fun, *args, compiler_options=None, **kwargs):
-        return jax.jit(fun, *args, compiler_options={**DEFAULT_CODEGEN, **(compiler_options or {})},
-                       **kwargs)
+        options = {**DEFAULT_CODEGEN, **(compiler_options or {})}
+        return jax.jit(fun, *args, compiler_options=options, **kwargs)
 
 
 @pytest.fixture(scope="session")
