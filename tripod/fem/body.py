@@ -67,9 +67,9 @@ class Body:
       slot_nodes: (S,) int32 sorted nodes among which the contact slots are chosen (see
         ``make_body(contact_slot_nodes=...)``); precond_slot_cols: (3N, 3S) the columns of the
         dense preconditioner at their dofs (component-major: column c·S + j is component c of
-        node ``slot_nodes[j]``); precond_slot_blocks: (S, S, 3, 3) its 3×3 blocks between
-        candidate pairs, ``[k, l, c, d]`` = P0 entry (component c of node k, component d of
-        node l), gathered per copy for the slot matrix. All empty without slots.
+        node ``slot_nodes[j]``); precond_slot_block: (3S, 3S) its rows at the same dofs,
+        the block between the candidates in the same component-major order, from which the
+        slot matrix is built. All empty without slots.
       roam_nodes: (E,) int32 the contact nodes off ``slot_nodes``, among which the
         ``contact_roaming_slots`` are chosen (empty without them).
       config: static :class:`SimConfig`.
@@ -100,7 +100,7 @@ class Body:
     contact_patch: jnp.ndarray
     slot_nodes: jnp.ndarray
     precond_slot_cols: jnp.ndarray
-    precond_slot_blocks: jnp.ndarray
+    precond_slot_block: jnp.ndarray
     roam_nodes: jnp.ndarray
     config: SimConfig = struct.field(pytree_node=False)
     cable_names: tuple = struct.field(pytree_node=False, default=())
@@ -269,7 +269,7 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
 
     block_nodes, block_local, cable_blocks = _cable_blocks(
         packed["nodes"], packed["weights"], precond if use_dense else None)
-    contact_slots, slot_nodes, slot_cols, slot_blocks = _slot_data(
+    contact_slots, slot_nodes, slot_cols, slot_block = _slot_data(
         mesh, contact, contact_slots, contact_slot_nodes, precond if use_dense else None)
     if contact_roaming_slots < 0:
         raise ValueError(f"contact_roaming_slots must be >= 0, got {contact_roaming_slots}")
@@ -302,7 +302,7 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         precond_cable_blocks=arr(cable_blocks),
         contact_mask=arr(contact), contact_patch=arr(patch), contact_slots=contact_slots,
         slot_nodes=jnp.asarray(slot_nodes, jnp.int32), precond_slot_cols=arr(slot_cols),
-        precond_slot_blocks=arr(slot_blocks), roam_nodes=jnp.asarray(roam_nodes, jnp.int32),
+        precond_slot_block=arr(slot_block), roam_nodes=jnp.asarray(roam_nodes, jnp.int32),
         contact_roaming_slots=contact_roaming_slots,
         has_fixed=bool((free3 < 1).any()),
         config=config, cable_names=names, node_sets=node_sets, dense_precond=use_dense,
@@ -342,7 +342,7 @@ def _slot_data(mesh: Mesh, contact, contact_slots: int, contact_slot_nodes, prec
                              "or contact_nodes member)")
     contact_slots = int(min(contact_slots, len(slot_nodes)))
     if not contact_slots:
-        return 0, np.zeros(0, np.int64), np.zeros((3 * n, 0)), np.zeros((0, 0, 3, 3))
+        return 0, np.zeros(0, np.int64), np.zeros((3 * n, 0)), np.zeros((0, 0))
     return (contact_slots, slot_nodes) + slot_columns(precond, slot_nodes)
 
 

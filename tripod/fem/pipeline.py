@@ -81,6 +81,10 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
     v_k = it["v_k"]
     new_tension = u if mode == "force" else -it["mu"] / h
     if smooth:
+        # v_k into memory first: XLA CPU fused the whole velocity update (the cable
+        # combination's 9 columns, the momentum correction) into the contact force's output
+        # transpose (234 µs per copy-step at 1,024 copies, against 5 µs)
+        v_k = materialise(v_k)
         contact_force = cs.force(v_k - v, h)
     elif cs is not None:
         contact_force = con.new_forces(cs, it["p"], v_k, pb["friction"], h)

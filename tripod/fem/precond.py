@@ -16,6 +16,7 @@ import numpy as np
 
 from tripod.fem import contact as con
 from tripod.fem import elements as el
+from tripod.fem.xla import materialise
 
 
 def nominal_inverse(k0, mass_node, free3, h: float, alpha: float, beta: float, dense: bool):
@@ -50,12 +51,12 @@ def nominal_inverse(k0, mass_node, free3, h: float, alpha: float, beta: float, d
 
 def slot_columns(precond, slot_nodes):
     """The dense preconditioner's columns at the slot nodes' dofs (3N, 3S), component-major
-    (column c·S + j is component c of node ``slot_nodes[j]``), and its 3×3 blocks between
-    slot nodes (S, S, 3, 3)."""
+    (column c·S + j is component c of node ``slot_nodes[j]``), and its block between those
+    dofs (3S, 3S), in the same order."""
     n = precond.shape[0] // 3
-    cols = precond[:, (slot_nodes[None, :] + n * np.arange(3)[:, None]).reshape(-1)]
-    blocks = cols.reshape(3, n, 3, len(slot_nodes))[:, slot_nodes].transpose(1, 3, 0, 2)
-    return cols, blocks
+    dofs = (slot_nodes[None, :] + n * np.arange(3)[:, None]).reshape(-1)
+    cols = precond[:, dofs]
+    return cols, cols[dofs]
 
 
 class SlotCorrection:
@@ -120,25 +121,26 @@ class SlotCorrection:
         self.rs = rs
         t = el.mm(self.proj, rs)  # T = Π R  (3, 3, F, B)
         self.p0s = body.precond_slot_cols  # (3N, 3S)
-        # W = T P0_ss Tᵀ + (I − Π), built batch-first (B, 3, F, 3, F) from (B, F, F) planes:
-        # P0 blocks at the slot pairs are gathered as contiguous 3×3 blocks
+        # P0 between the slots, component-major (B or 1, 3F, 3F): shared for the static set,
+        # gathered per copy for a per-copy choice of slots and for the roaming ones
         if self.static:
-            g = body.precond_slot_blocks  # (F, F, 3, 3), shared
+            g = body.precond_slot_block[None]
         else:
-            loc_t = loc.T  # (B, F)
-            g = body.precond_slot_blocks[loc_t[:, :, None], loc_t[:, None, :]]  # (B, F, F, 3, 3)
+            dof = (jnp.arange(3)[None, :, None] * nodes.shape[0] + loc.T[:, None, :]).reshape(
+                batch, -1)
+            g = body.precond_slot_block[dof[:, :, None], dof[:, None, :]]  # (B, 3F, 3F)
         if k:
             g, self.cols_r = _with_roaming_blocks(body, g, idx, k)
         f = idx.shape[0]
-        tk = [[t[a, c].T[:, :, None] for c in range(3)] for a in range(3)]  # (B, F, 1)
-        tl = [[t[a, c].T[:, None, :] for c in range(3)] for a in range(3)]  # (B, 1, F)
-        left = [[sum(tk[a][c] * g[..., c, d] for c in range(3)) for d in range(3)]
-                for a in range(3)]  # (T P0)[a, d]: (B, F, F)
-        eye_f = jnp.eye(f, dtype=dt)
+        # W = T P0_ss Tᵀ + (I − Π), batch-first (B, 3, F, 3, F), as sums of products of arrays
+        # whose last axis is a slot (contiguous rows: the 3×3 blocks' strided planes ran this
+        # as scalar code, 160 µs per copy-step at 1,024 copies)
+        gb = g.reshape(g.shape[0], 3, f, 3, f)
+        tb = jnp.transpose(t, (3, 0, 1, 2))  # (B, 3, 3, F)
+        tg = sum(tb[:, :, c, :, None, None] * gb[:, None, c] for c in range(3))  # T P0
+        w = sum(tg[:, :, :, d, None, :] * tb[:, None, None, :, d, :] for d in range(3))
         diag = jnp.transpose(rest, (3, 0, 1, 2))  # (B, 3, 3, F)
-        w = jnp.stack([jnp.stack([sum(left[a][d] * tl[e][d] for d in range(3))
-                                  + eye_f * diag[:, a, e, :, None] for e in range(3)], axis=2)
-                       for a in range(3)], axis=1)  # (B, 3, F, 3, F)
+        w = w + diag[:, :, None, :, :] * jnp.eye(f, dtype=dt)[None, None, :, None, :]
         w = w.reshape(-1, 3 * f, 3 * f)
         # W = L Lᵀ; keep L⁻¹ (batch-leading (B, 3F, 3F)) and apply W⁻¹ = L⁻ᵀ L⁻¹ as two
         # batched mat-vecs (see ``correction``): one triangular inverse per linearisation
@@ -152,14 +154,20 @@ class SlotCorrection:
         if a.ndim == 4:
             z, q_r = jax.vmap(self._static_part, in_axes=2, out_axes=2)(a)
             if k:  # all M columns in one product: the roaming columns are read once
-                zr = jnp.einsum("bkn,bkm->nmb", self.cols_r,
-                                jnp.moveaxis(q_r.reshape(3 * k, a.shape[2], -1), -1, 0))
+                # into memory copies-minor by a transpose of its own: fused into the sum
+                # below, the batched product's (B, M, 3N) output was read transposed, element
+                # by element (150 µs per copy-step at 1,024 copies)
+                zr = materialise(jnp.einsum("bkn,bkm->nmb", self.cols_r, jnp.moveaxis(
+                    q_r.reshape(3 * k, a.shape[2], -1), -1, 0)))
                 z = z + zr.reshape(a.shape)
             return el.matvec(R[:, :, :, None, :], z)
         z, q_r = self._static_part(a)
-        if k:  # the roaming slots' own columns, per copy (B, 3K, 3N): a batched mat-vec
-            zr = jnp.einsum("bkn,bk->nb", self.cols_r, q_r.reshape(3 * k, -1).T)
-            z = z + zr.reshape(a.shape)
+        if k:  # the roaming slots' own columns, per copy (B, 3K, 3N): a batched mat-vec,
+            # as a sum along the contiguous rows (XLA CPU's batched dot ran it at < 1 GFLOP/s,
+            # 45 µs per copy-step and application at 1,024 copies), transposed on its own
+            q = q_r.reshape(3 * k, -1)
+            zr = sum(self.cols_r[:, j] * q[j][:, None] for j in range(3 * k))  # (B, 3N)
+            z = z + materialise(zr.T).reshape(a.shape)
         return el.matvec(R, z)
 
     def _static_part(self, a):
@@ -189,32 +197,33 @@ class SlotCorrection:
 
 
 def _with_roaming_blocks(body, g, idx, k: int):
-    """The slot matrix's P0 blocks with the K roaming slots appended, and the roaming slots'
+    """The slot matrix's P0 block with the K roaming slots appended, and the roaming slots'
     P0 columns.
 
     Args:
-      g: (F0, F0, 3, 3) shared or (B, F0, F0, 3, 3) blocks between the first F0 slots.
+      g: (1 or B, 3F0, 3F0) P0 between the first F0 slots, component-major.
       idx: (F0 + K, B) slot node ids, the roaming ones last.
     Returns:
-      ``(blocks (B, F, F, 3, 3), columns (B, 3K, 3N))``: P0 blocks between all slot pairs
-      (``[b, i, j, c, d]`` = P0 entry (component c of node i, component d of node j)) and the
-      roaming slots' P0 columns, component-major (column c·K + j: component c of the j-th).
+      ``(block (B, 3F, 3F), columns (B, 3K, 3N))``: P0 between all slots, component-major
+      over all F = F0 + K (row c·F + i: component c of slot i), and the roaming slots' P0
+      columns, component-major (column c·K + j: component c of the j-th).
     """
     n = body.n_nodes
-    p4 = body.precond.reshape(3, n, 3, n)
-    idx_s, idx_r = idx[:-k].T, idx[-k:].T  # (B, F0), (B, K)
     batch = idx.shape[1]
-    if g.ndim == 4:
-        g = jnp.broadcast_to(g, (batch,) + g.shape)
-    g_sr = p4[:, idx_s[:, :, None], :, idx_r[:, None, :]]  # (B, F0, K, 3, 3)
-    g_rr = p4[:, idx_r[:, :, None], :, idx_r[:, None, :]]  # (B, K, K, 3, 3)
-    g_rs = jnp.swapaxes(jnp.swapaxes(g_sr, 1, 2), 3, 4)  # P0 is symmetric
-    g = jnp.concatenate([jnp.concatenate([g, g_sr], 2), jnp.concatenate([g_rs, g_rr], 2)], 1)
-    dofs = (jnp.arange(3)[:, None, None] * n + idx[-k:][None]).reshape(3 * k, batch)
+    f0 = idx.shape[0] - k
+    dof = jnp.transpose(jnp.arange(3)[:, None, None] * n + idx[None], (2, 0, 1))  # (B, 3, F)
+    dof_s, dof_r = dof[:, :, :f0].reshape(batch, -1), dof[:, :, f0:].reshape(batch, -1)
+    p0 = body.precond
+    g_sr = p0[dof_s[:, :, None], dof_r[:, None, :]].reshape(batch, 3, f0, 3, k)
+    g_rr = p0[dof_r[:, :, None], dof_r[:, None, :]].reshape(batch, 3, k, 3, k)
+    g_rs = jnp.transpose(g_sr, (0, 3, 4, 1, 2))  # P0 is symmetric
+    g_ss = jnp.broadcast_to(g.reshape(-1, 3, f0, 3, f0), (batch, 3, f0, 3, f0))
+    g = jnp.concatenate([jnp.concatenate([g_ss, g_sr], 4), jnp.concatenate([g_rs, g_rr], 4)],
+                        2)
     # batch-leading, whole rows of the symmetric P0: gathered with the copies minor, (3N, 3K,
     # B), XLA CPU transposed them again in every application
-    cols = jnp.take(body.precond, dofs.T, axis=0)  # (B, 3K, 3N)
-    return g, cols
+    cols = jnp.take(p0, dof_r, axis=0)  # (B, 3K, 3N)
+    return g.reshape(batch, 3 * (f0 + k), 3 * (f0 + k)), cols
 
 
 def _diagonal_blocks(m, s: int):
