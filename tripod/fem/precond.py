@@ -136,7 +136,10 @@ class SlotCorrection:
         # whose last axis is a slot (contiguous rows: the 3×3 blocks' strided planes ran this
         # as scalar code, 160 µs per copy-step at 1,024 copies)
         gb = g.reshape(g.shape[0], 3, f, 3, f)
-        tb = jnp.transpose(t, (3, 0, 1, 2))  # (B, 3, 3, F)
+        # T into memory: fused into W's build, each of W's entries recomputed its six T
+        # entries from Π and R (the projected contact's two builds: 165 µs per copy-step each
+        # at 1,024 copies, < 55 µs with this)
+        tb = materialise(jnp.transpose(t, (3, 0, 1, 2)))  # (B, 3, 3, F)
         tg = sum(tb[:, :, c, :, None, None] * gb[:, None, c] for c in range(3))  # T P0
         w = sum(tg[:, :, :, d, None, :] * tb[:, None, None, :, d, :] for d in range(3))
         diag = jnp.transpose(rest, (3, 0, 1, 2))  # (B, 3, 3, F)
