@@ -40,6 +40,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tripod.fem.xla import materialise
+
 
 def lame(E, nu):
     """Lamé parameters (λ, μ) from Young's modulus ``E`` (kPa ≡ kg/(mm·s²)) and Poisson ``nu``."""
@@ -230,6 +232,12 @@ def corotational_stress_product(G, Q, lam, mu, vol, grad_n, subtract_identity: b
     tr = L[0][0] + L[1][1] + L[2][2]
     sig = [[mu * (L[a][j] + L[j][a]) + (lam * tr if a == j else 0.0) for j in range(3)]
            for a in range(3)]
+    # the stress's 6 entries into memory: fused into the (3, 4, E, B) output, XLA CPU's loop
+    # recomputed the whole chain from the gradient planes for each of the 12 nodal entries
+    # of an element (the free robot at 1,024 copies: 605–636 → 511–558 µs per copy-step)
+    upper = iter(materialise(tuple(sig[a][j] for a in range(3) for j in range(a, 3))))
+    sym = {(a, j): next(upper) for a in range(3) for j in range(a, 3)}
+    sig = [[sym[min(a, j), max(a, j)] for j in range(3)] for a in range(3)]
     v = vol[:, None]
     S = [[(_entry(Q, c, 0) * sig[0][j] + _entry(Q, c, 1) * sig[1][j]
            + _entry(Q, c, 2) * sig[2][j]) * v
