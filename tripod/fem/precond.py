@@ -154,49 +154,66 @@ class SlotCorrection:
     def correction(self, a, R):
         """``P Cᵀ (C P Cᵀ)⁻¹ C a`` for a = P r' (3, N, B) or (3, N, M, B)."""
         k = self.n_roam
+        f = self.idx.shape[0]
         if a.ndim == 4:
-            z, q_r = jax.vmap(self._static_part, in_axes=2, out_axes=2)(a)
+            m = a.shape[2]
+            ca = el.matvec(self.proj[:, :, :, None], self._at_slots(a))  # (3, F, M, B)
+            # the two triangular products batch-leading, (B, 3F, M), between one transpose in
+            # and one out: under vmap over the M columns the gather, the transpose and the
+            # product fused into one loop that read the columns element by element (90 µs
+            # per copy-step at 1,024 copies, against 30 µs)
+            ct = materialise(jnp.transpose(materialise(ca).reshape(3 * f, m, -1), (2, 0, 1)))
+            y = jnp.einsum("bkl,blm->bkm", self.l_inv, ct)
+            y = jnp.einsum("blk,blm->bkm", self.l_inv, y)  # W⁻¹ C a
+            y = materialise(jnp.transpose(y, (1, 2, 0))).reshape(ca.shape)
+            q = el.tmatvec(self.rs[:, :, :, None], el.matvec(self.proj[:, :, :, None], y))
+            q, q_r = q[:, :f - k], q[:, f - k:]
+            field = q if self.static else jax.vmap(self._to_candidates, 2, 2)(q)
+            s = self.p0s.shape[1] // 3
+            z = (self.p0s @ field.reshape(3 * s, -1)).reshape(a.shape)
             if k:  # all M columns in one product: the roaming columns are read once
                 # into memory copies-minor by a transpose of its own: fused into the sum
                 # below, the batched product's (B, M, 3N) output was read transposed, element
                 # by element (150 µs per copy-step at 1,024 copies)
                 zr = materialise(jnp.einsum("bkn,bkm->nmb", self.cols_r, jnp.moveaxis(
-                    q_r.reshape(3 * k, a.shape[2], -1), -1, 0)))
+                    q_r.reshape(3 * k, m, -1), -1, 0)))
                 z = z + zr.reshape(a.shape)
             return el.matvec(R[:, :, :, None, :], z)
-        z, q_r = self._static_part(a)
-        if k:  # the roaming slots' own columns, per copy (B, 3K, 3N): a batched mat-vec,
-            # as a sum along the contiguous rows (XLA CPU's batched dot ran it at < 1 GFLOP/s,
-            # 45 µs per copy-step and application at 1,024 copies), transposed on its own
-            q = q_r.reshape(3 * k, -1)
-            zr = sum(self.cols_r[:, j] * q[j][:, None] for j in range(3 * k))  # (B, 3N)
-            z = z + materialise(zr.T).reshape(a.shape)
-        return el.matvec(R, z)
-
-    def _static_part(self, a):
-        """For a (3, N, B): ``P0 Cᵀ W⁻¹ C a`` through the shared columns (3, N, B), before
-        the node rotations, and the roaming slots' coefficients (3, K, B), whose columns are
-        per copy (:meth:`correction` applies them)."""
-        f = self.idx.shape[0]
-        at = (a[:, self.body_nodes] if self.static and not self.n_roam
-              else jnp.take_along_axis(a, self.idx[None], 1))
-        ca = el.matvec(self.proj, at)  # (3, F, B)
-        # A batched matmul, not a broadcast multiply-and-sum: under vmap (the 4-D case) XLA CPU
-        # in jaxlib 0.10.2 miscompiles that sum for batches of a few hundred copies and more
-        # (jax-ml/jax#39103; copies stopped being independent at B >= 400; tested in
-        # tests/test_contact.py). It was also 3x faster.
+        ca = el.matvec(self.proj, self._at_slots(a))  # (3, F, B)
+        # A batched matmul, not a broadcast multiply-and-sum: under a vmap over columns (how
+        # the M-column case once ran) XLA CPU in jaxlib 0.10.2 miscompiles that sum for
+        # batches of a few hundred copies and more (jax-ml/jax#39103; copies stopped being
+        # independent at B >= 400; tested in tests/test_contact.py). It was also 3x faster.
         y = jnp.einsum("bkl,lb->kb", self.l_inv, ca.reshape(3 * f, -1))
         y = jnp.einsum("blk,lb->kb", self.l_inv, y).reshape(ca.shape)  # W⁻¹ C a
         q = el.tmatvec(self.rs, el.matvec(self.proj, y))  # Rᵀ Π y at the slot nodes
-        bidx = jnp.arange(a.shape[-1])[None, :]
+        q, q_r = q[:, :f - k], q[:, f - k:]
+        field = q if self.static else self._to_candidates(q)
         s = self.p0s.shape[1] // 3
-        q, q_r = q[:, :f - self.n_roam], q[:, f - self.n_roam:]
-        if self.static:
-            field = q
-        else:
-            field = jnp.zeros((3, s, a.shape[-1]), a.dtype).at[:, self.loc, bidx].add(q)
         # only the candidates' columns of P0: (3N × 3S), not (3N)²
-        return (self.p0s @ field.reshape(3 * s, -1)).reshape(a.shape), q_r
+        z = (self.p0s @ field.reshape(3 * s, -1)).reshape(a.shape)
+        if k:  # the roaming slots' own columns, per copy (B, 3K, 3N): a batched mat-vec,
+            # as a sum along the contiguous rows (XLA CPU's batched dot ran it at < 1 GFLOP/s,
+            # 45 µs per copy-step and application at 1,024 copies), transposed on its own
+            qr = q_r.reshape(3 * k, -1)
+            zr = sum(self.cols_r[:, j] * qr[j][:, None] for j in range(3 * k))  # (B, 3N)
+            z = z + materialise(zr.T).reshape(a.shape)
+        return el.matvec(R, z)
+
+    def _at_slots(self, a):
+        """A node field (3, N, B) or (3, N, M, B) at the slot nodes, (3, F, ...)."""
+        if self.static and not self.n_roam:
+            return a[:, self.body_nodes]
+        idx = self.idx[None] if a.ndim == 3 else self.idx[None, :, None]
+        return jnp.take_along_axis(a, jnp.broadcast_to(idx, (3, idx.shape[1]) + a.shape[2:]),
+                                   1)
+
+    def _to_candidates(self, q):
+        """Slot values (3, F0, B) of a per-copy slot choice onto the static candidates
+        (3, S, B) (zero where no slot is)."""
+        s = self.p0s.shape[1] // 3
+        bidx = jnp.arange(q.shape[-1])[None, :]
+        return jnp.zeros((3, s, q.shape[-1]), q.dtype).at[:, self.loc, bidx].add(q)
 
 
 def _with_roaming_blocks(body, g, idx, k: int):
