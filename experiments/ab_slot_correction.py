@@ -1,0 +1,72 @@
+"""In-process A/B of the step with an older ``SlotCorrection`` against the tree's.
+
+Both programs are compiled in one process and timed alternately (less noisy on a shared VM
+than two bench processes): ``--rounds`` rounds of ``--steps`` steps from the settled state of
+the robot scene with new random 0..25 mm commands every step; prints the median µs per
+copy-step of each and the largest position difference after the steps::
+
+    git show c18043d:tripod/fem/precond.py > /tmp/precond_old.py
+    python experiments/ab_slot_correction.py --old /tmp/precond_old.py --copies 1024
+    python experiments/ab_slot_correction.py --old /tmp/precond_old.py --friction-model projected
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tripod import fem
+from tripod.cli.bench import _scene
+from tripod.fem import operators, precond
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--old", required=True, help="path of an older tripod/fem/precond.py")
+    p.add_argument("--copies", type=int, default=1024)
+    p.add_argument("--friction-model", default="smooth")
+    p.add_argument("--steps", type=int, default=8)
+    p.add_argument("--rounds", type=int, default=6)
+    a = p.parse_args(argv)
+    spec = importlib.util.spec_from_file_location("precond_old", a.old)
+    old = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(old)
+    cfg = fem.SimConfig(tangent="element", cg_iters=4, max_cable_speed=500.0)
+    body, params, s0 = _scene("tripod_coarse", cfg, True, 2, "scene", a.friction_model)
+    b = a.copies
+    state = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (b,) + v.shape), s0)
+    rng = np.random.default_rng(0)
+    controls = jnp.asarray(rng.uniform(0, 25, (a.steps, b, body.n_cables)), jnp.float32)
+
+    def run(st, c):
+        return jax.lax.scan(lambda s, u: (fem.step_batch(body, params, s, u), None), st, c)[0]
+
+    def compiled(cls):
+        operators.SlotCorrection = cls  # Ops builds its corrections from this name
+        try:
+            return jax.jit(run).lower(state, controls).compile()
+        finally:
+            operators.SlotCorrection = precond.SlotCorrection
+
+    fs = {"old": compiled(old.SlotCorrection), "new": compiled(precond.SlotCorrection)}
+    outs = {k: f(state, controls) for k, f in fs.items()}
+    print("largest |x_new − x_old| (mm):", float(jnp.max(jnp.abs(outs["new"].x - outs["old"].x))))
+    times = {k: [] for k in fs}
+    for _ in range(a.rounds):
+        for k, f in fs.items():
+            t0 = time.perf_counter()
+            f(state, controls).x.block_until_ready()
+            times[k].append(1e6 * (time.perf_counter() - t0) / a.steps / b)
+    for k in fs:
+        print(f"{a.friction_model} floor, {b} copies, {k}: median {np.median(times[k]):.1f} µs "
+              f"per copy-step (rounds {np.round(times[k]).astype(int).tolist()})")
+
+
+if __name__ == "__main__":
+    main()
