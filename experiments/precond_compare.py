@@ -17,6 +17,10 @@ Candidates:
                  (L_ij = tr K0_ij / 3, one n × n matrix shared by x, y and z), inverted
                  once: I₃ ⊗ ((1 + hα) M + h (h + β) L)⁻¹, no rotation.
   pd-axis-rotated  the same, rotated per node.
+  pd-axis-rotated+coarseK  two-level: the K lowest eigenvectors Z of the rest matrix exactly,
+                 pd-axis-rotated on the rest (balanced).
+  dense-rotated-one-element  P0 rotated by one incident element's rotation per node (its
+                 largest), a gather instead of today's volume-weighted mean.
   block-jacobi-rotated  the rotated inverses of the rest matrix's 3 × 3 node blocks (the
                  fallback above the dense limit).
 
@@ -121,8 +125,11 @@ def main(argv=None):
     def pd(r):
         return jnp.einsum("ij,cjb->cib", p_pd, r) * fr
 
+    def rotated_by(frames, inner):
+        return lambda r: el.matvec(frames, inner(el.tmatvec(frames, r * fr))) * fr
+
     def rotated(inner):
-        return lambda r: el.matvec(R, inner(el.tmatvec(R, r * fr))) * fr
+        return rotated_by(R, inner)
 
     def block_jacobi(r):
         return el.matvec(bj[..., None], r * fr) * fr
@@ -145,11 +152,20 @@ def main(argv=None):
             return (q + z @ (inv_l[:, None] * c)).reshape(r.shape) * fr
         return apply
 
+    # node frames from one element per node (its largest incident one): a gather, not the
+    # volume-weighted scatter of every incident element's rotation
+    tets, vol = np.asarray(body.tets), np.asarray(body.vol)
+    best = np.full(n, -1)
+    for e in np.argsort(vol):  # ascending: the largest incident element is written last
+        best[tets[e]] = e
+    r_one = ops.Q[:, :, jnp.asarray(best)]
+
     cands = {"dense-rotated": (ops.precond, 3 * n * 3 * n),
              "dense": (dense, 3 * n * 3 * n),
              "pd-axis": (pd, 3 * n * n),
              "pd-axis-rotated": (rotated(pd), 3 * n * n),
              "block-jacobi-rotated": (rotated(block_jacobi), 9 * n)}
+    cands["dense-rotated-one-element"] = (rotated_by(r_one, dense), 3 * n * 3 * n)
     for kz in (6, 30, 100):
         cands[f"pd-axis-rotated+coarse{kz}"] = (rotated(two_level(kz)), 3 * n * n + 4 * kz * 3 * n)
     apply_a = ops.system
