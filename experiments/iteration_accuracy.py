@@ -1,0 +1,96 @@
+"""The robot's dynamics at the default CG iteration count against a converged solve (issue #17).
+
+For the free robot (1 s, falling: its points relative to the node centroid) and the robot on
+the floor (the projected contact, the scene default, and
+the smooth contact), one copy runs the committed 0° gait of its friction model (the free robot:
+the projected model's) from its settled state for ``--steps`` steps, float32, once per CG
+iteration count (``--iters``; the last is the reference). Reported per count, against the
+reference: the largest deviation over the first second (100 steps) and over the whole run of
+the platform's centre and of each leg tip's centre (mm), also as a share of the reference's
+largest travel of that point in the same window, and the distance walked at the end::
+
+    python experiments/iteration_accuracy.py --out experiments/iteration_accuracy.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tripod import fem
+from tripod.robot.gait import gait_commands, model_gait_dir, tuned_gait
+from tripod.robot.scenes import robot_config, study_floor, tripod_scene
+
+POINTS = ("platform", "leg0_tip", "leg1_tip", "leg2_tip")
+
+
+def trajectory(model: str | None, cg: int, steps: int):
+    """(T + 1, 4, 3) centres of ``POINTS`` (mm), start first, for one scene and CG count."""
+    friction = model or "projected"
+    cfg = robot_config(friction).replace(cg_iters=cg)
+    floor = study_floor(model=model) if model else None
+    sc = tripod_scene("tripod_coarse", config=cfg, floor=floor, dtype=jnp.float32)
+    body = sc.body
+    u = gait_commands(body.cable_names, steps, tuned_gait(0.0, model_gait_dir(friction)))
+    s0 = sc.settled
+    _, traj = jax.jit(lambda s, c: fem.rollout(body, sc.params, s, c))(
+        s0, jnp.asarray(u, jnp.float32))
+    xs = np.concatenate([np.asarray(s0.x)[None], np.asarray(traj.x)])  # (T + 1, N, 3)
+    if model is None:  # falling: positions relative to the node centroid
+        xs = xs - xs.mean(1, keepdims=True)
+    return np.stack([xs[:, np.asarray(body.node_set(p))].mean(1) for p in POINTS], 1)
+
+
+def compare(traj, ref, window: int):
+    dev = np.linalg.norm(traj[:window + 1] - ref[:window + 1], axis=-1).max(0)  # (4,)
+    travel = np.linalg.norm(ref[:window + 1] - ref[0], axis=-1).max(0)
+    return {p: {"deviation_mm": round(float(d), 4), "travel_mm": round(float(t), 2),
+                "share_pct": round(float(100 * d / t), 3)}
+            for p, d, t in zip(POINTS, dev, travel, strict=True)}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--iters", type=int, nargs="+", default=[4, 8, 40])
+    p.add_argument("--out", default="runs/iteration_accuracy.json")
+    a = p.parse_args(argv)
+    if a.steps < 100 or min(a.iters) < 1:
+        p.error("--steps must be >= 100 and --iters >= 1")
+    rows = []
+    for model in (None, "projected", "smooth"):
+        t0 = time.perf_counter()
+        steps = a.steps if model else 100  # the free robot falls: 1 s (4.9 m)
+        trajs = {cg: trajectory(model, cg, steps) for cg in a.iters}
+        ref = trajs[a.iters[-1]]
+        for cg in a.iters[:-1]:
+            walked = np.linalg.norm(trajs[cg][-1, 0, :2] - trajs[cg][0, 0, :2])
+            row = {"scene": "free robot" if model is None else f"floor, {model} contact",
+                   "cg_iters": cg, "reference_cg_iters": a.iters[-1],
+                   "first_second": compare(trajs[cg], ref, 100),
+                   "whole_run": compare(trajs[cg], ref, steps), "steps": steps,
+                   "platform_moved_mm": round(float(walked), 2),
+                   "reference_platform_moved_mm": round(float(np.linalg.norm(
+                       ref[-1, 0, :2] - ref[0, 0, :2])), 2)}
+            rows.append(row)
+            worst = max(v["share_pct"] for v in row["first_second"].values())
+            print(f"{row['scene']:26s} {cg:3d} it: first second worst {worst:.3f} % of travel; "
+                  f"moved {row['platform_moved_mm']} mm (reference "
+                  f"{row['reference_platform_moved_mm']} mm)", flush=True)
+        print(f"  ({time.perf_counter() - t0:.0f} s)", flush=True)
+    out = {"mesh": "tripod_coarse", "dtype": "float32", "steps": a.steps, "gait": "0°",
+           "results": rows}
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps(out, indent=1))
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()
