@@ -375,7 +375,8 @@ def test_slot_corrected_preconditioner_is_the_exact_constrained_inverse():
     correction inverts the contact-constrained system exactly when every contact sits in a
     slot: P_c A p = p for p in the unconstrained space, sticking and sliding contacts alike.
     Slots are chosen among a static candidate set (the bottom face here, like the robot's
-    feet); a contact outside the set is still constrained, but then P_c is no inverse."""
+    feet); a contact outside the set is still constrained, but then P_c is no inverse. Many
+    columns at once equal the columns one by one."""
 
     m = box_mesh((40.0, 40.0, 20.0), (3, 3, 2))
     bottom = np.flatnonzero(m.nodes[:, 2] < 1e-9)  # 16 nodes
@@ -401,6 +402,11 @@ def test_slot_corrected_preconditioner_is_the_exact_constrained_inverse():
     back = ops.precond(ops.keep(ops.system(v)))
     np.testing.assert_allclose(np.asarray(back), np.asarray(v), atol=1e-9 * float(
         jnp.abs(v).max()))
+    # many columns at once (the cables' P Jᵀ: its own code path) equal the columns one by one
+    cols = jax.random.normal(jax.random.PRNGKey(1), (3, n, 4, b), jnp.float64)
+    one_by_one = jnp.stack([ops.precond(cols[:, :, j]) for j in range(4)], 2)
+    np.testing.assert_allclose(np.asarray(ops.precond(cols)), np.asarray(one_by_one),
+                               atol=1e-12 * float(jnp.abs(one_by_one).max()))
     # without the correction it is no inverse on the constrained space
     plain = dataclasses.replace(body, contact_slots=0)
     ops0 = operators.Ops(plain, operators.batched_params(p, b, jnp.float64), x, None, cs)
