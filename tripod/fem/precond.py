@@ -167,10 +167,8 @@ class SlotCorrection:
             y = jnp.einsum("blk,blm->bkm", self.l_inv, y)  # W⁻¹ C a
             y = materialise(jnp.transpose(y, (1, 2, 0))).reshape(ca.shape)
             q = el.tmatvec(self.rs[:, :, :, None], el.matvec(self.proj[:, :, :, None], y))
-            q, q_r = q[:, :f - k], q[:, f - k:]
-            field = q if self.static else jax.vmap(self._to_candidates, 2, 2)(q)
-            s = self.p0s.shape[1] // 3
-            z = (self.p0s @ field.reshape(3 * s, -1)).reshape(a.shape)
+            z = self._through_candidates(q[:, :f - k], a.shape)
+            q_r = q[:, f - k:]
             if k:  # all M columns in one product: the roaming columns are read once
                 # into memory copies-minor by a transpose of its own: fused into the sum
                 # below, the batched product's (B, M, 3N) output was read transposed, element
@@ -183,15 +181,12 @@ class SlotCorrection:
         # A batched matmul, not a broadcast multiply-and-sum: under a vmap over columns (how
         # the M-column case once ran) XLA CPU in jaxlib 0.10.2 miscompiles that sum for
         # batches of a few hundred copies and more (jax-ml/jax#39103; copies stopped being
-        # independent at B >= 400; tested in tests/test_contact.py). It was also 3x faster.
+        # independent at B >= 400; tested in tests/fem/test_contact.py). It was also 3x faster.
         y = jnp.einsum("bkl,lb->kb", self.l_inv, ca.reshape(3 * f, -1))
         y = jnp.einsum("blk,lb->kb", self.l_inv, y).reshape(ca.shape)  # W⁻¹ C a
         q = el.tmatvec(self.rs, el.matvec(self.proj, y))  # Rᵀ Π y at the slot nodes
-        q, q_r = q[:, :f - k], q[:, f - k:]
-        field = q if self.static else self._to_candidates(q)
-        s = self.p0s.shape[1] // 3
-        # only the candidates' columns of P0: (3N × 3S), not (3N)²
-        z = (self.p0s @ field.reshape(3 * s, -1)).reshape(a.shape)
+        z = self._through_candidates(q[:, :f - k], a.shape)
+        q_r = q[:, f - k:]
         if k:  # the roaming slots' own columns, per copy (B, 3K, 3N): a batched mat-vec,
             # as a sum along the contiguous rows (XLA CPU's batched dot ran it at < 1 GFLOP/s,
             # 45 µs per copy-step and application at 1,024 copies), transposed on its own
@@ -207,6 +202,15 @@ class SlotCorrection:
         idx = self.idx[None] if a.ndim == 3 else self.idx[None, :, None]
         return jnp.take_along_axis(a, jnp.broadcast_to(idx, (3, idx.shape[1]) + a.shape[2:]),
                                    1)
+
+    def _through_candidates(self, q, shape):
+        """``P0 Cᵀ q`` for the candidate slots' values q (3, F0, B) or (3, F0, M, B) (the roaming
+        ones apart), before the node rotations: only the candidates' columns of P0, (3N ×
+        3S), not (3N)². → an array of ``shape``."""
+        if not self.static:  # a per-copy choice of slots onto the candidates (zero elsewhere)
+            q = (self._to_candidates(q) if q.ndim == 3
+                 else jax.vmap(self._to_candidates, 2, 2)(q))
+        return (self.p0s @ q.reshape(self.p0s.shape[1], -1)).reshape(shape)
 
     def _to_candidates(self, q):
         """Slot values (3, F0, B) of a per-copy slot choice onto the static candidates
