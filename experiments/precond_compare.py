@@ -136,8 +136,10 @@ def main(argv=None):
 
     # two-level: the k lowest eigenvectors Z of the rest matrix A0 (eigenvalues Λ) handled
     # exactly, pd-axis on their A0-complement: R [(I − Z Zᵀ) P_pd (I − Z Zᵀ) + Z Λ⁻¹ Zᵀ] Rᵀ
-    a0 = np.linalg.inv(np.asarray(p0))
-    lam_a0, vec_a0 = np.linalg.eigh(0.5 * (a0 + a0.T))
+    free_dof = free3.reshape(-1)
+    a0 = h * (h + beta) * k0 + (1 + h * alpha) * np.diag(np.tile(mass, 3))
+    a0 = a0 * free_dof[:, None] * free_dof[None] + np.diag(1.0 - free_dof)
+    lam_a0, vec_a0 = np.linalg.eigh(a0)
 
     def two_level(kz):
         z = jnp.asarray(vec_a0[:, :kz])
