@@ -7,7 +7,10 @@ the projected model's) from its settled state for ``--steps`` steps, float32, on
 iteration count (``--iters``; the last is the reference). Reported per count, against the
 reference: the largest deviation over the first second (100 steps) and over the whole run of
 the platform's centre and of each leg tip's centre (mm), also as a share of the reference's
-largest travel of that point in the same window, and the distance walked at the end::
+largest travel of that point in the same window, the steps' relative residuals, and the
+distance walked at the end. The reference run again from a start nudged by ``--nudge`` mm gives
+the comparison's floor: a scene whose walk departs that far from a start moved by 1e-4 mm is
+chaotic, and no CG count can follow the reference closer than that::
 
     python experiments/iteration_accuracy.py --out experiments/iteration_accuracy.json
 """
@@ -28,10 +31,14 @@ from tripod.robot.gait import gait_commands, model_gait_dir, tuned_gait
 from tripod.robot.scenes import robot_config, study_floor, tripod_scene
 
 POINTS = ("platform", "leg0_tip", "leg1_tip", "leg2_tip")
+#: scene name → friction model (None: the free robot)
+SCENES = {"free": None, "projected": "projected", "smooth": "smooth"}
 
 
-def trajectory(model: str | None, cg: int, steps: int):
-    """(T + 1, 4, 3) centres of ``POINTS`` (mm), start first, for one scene and CG count."""
+def trajectory(model: str | None, cg: int, steps: int, nudge: float = 0.0):
+    """(T + 1, 4, 3) centres of ``POINTS`` (mm), start first, for one scene and CG count, and
+    the steps' relative residuals (T,); ``nudge`` (mm) moves every start node by that much
+    along a fixed random direction (the round-off floor of the comparison)."""
     friction = model or "projected"
     cfg = robot_config(friction).replace(cg_iters=cg)
     floor = study_floor(model=model) if model else None
@@ -39,12 +46,18 @@ def trajectory(model: str | None, cg: int, steps: int):
     body = sc.body
     u = gait_commands(body.cable_names, steps, tuned_gait(0.0, model_gait_dir(friction)))
     s0 = sc.settled
+    if nudge:
+        d = np.random.default_rng(0).normal(size=s0.x.shape)
+        s0 = s0.replace(x=s0.x + jnp.asarray(nudge * d / np.linalg.norm(d, axis=-1,
+                                                                        keepdims=True),
+                                             s0.x.dtype))
     _, traj = jax.jit(lambda s, c: fem.rollout(body, sc.params, s, c))(
         s0, jnp.asarray(u, jnp.float32))
     xs = np.concatenate([np.asarray(s0.x)[None], np.asarray(traj.x)])  # (T + 1, N, 3)
     if model is None:  # falling: positions relative to the node centroid
         xs = xs - xs.mean(1, keepdims=True)
-    return np.stack([xs[:, np.asarray(body.node_set(p))].mean(1) for p in POINTS], 1)
+    return (np.stack([xs[:, np.asarray(body.node_set(p))].mean(1) for p in POINTS], 1),
+            np.asarray(traj.diag.residual))
 
 
 def compare(traj, ref, window: int):
@@ -60,29 +73,39 @@ def main(argv=None):
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--iters", type=int, nargs="+", default=[4, 8, 40])
+    p.add_argument("--nudge", type=float, default=1e-4,
+                   help="also run the reference from a start nudged by this much (mm; 0: not)")
+    p.add_argument("--scenes", nargs="+", default=list(SCENES), choices=list(SCENES))
     p.add_argument("--out", default="runs/iteration_accuracy.json")
     a = p.parse_args(argv)
     if a.steps < 100 or min(a.iters) < 1:
         p.error("--steps must be >= 100 and --iters >= 1")
     rows = []
-    for model in (None, "projected", "smooth"):
+    for model in (SCENES[k] for k in a.scenes):
         t0 = time.perf_counter()
         steps = a.steps if model else 100  # the free robot falls: 1 s (4.9 m)
-        trajs = {cg: trajectory(model, cg, steps) for cg in a.iters}
-        ref = trajs[a.iters[-1]]
-        for cg in a.iters[:-1]:
-            walked = np.linalg.norm(trajs[cg][-1, 0, :2] - trajs[cg][0, 0, :2])
+        last = a.iters[-1]
+        runs = {cg: trajectory(model, cg, steps) for cg in a.iters}
+        ref = runs[last][0]
+        cases = [(cg, 0.0, runs[cg]) for cg in a.iters[:-1]]
+        if a.nudge:  # the reference from a nudged start: what no CG count can do better than
+            cases.append((last, a.nudge, trajectory(model, last, steps, a.nudge)))
+        for cg, nudge, (traj, res) in cases:
+            walked = np.linalg.norm(traj[-1, 0, :2] - traj[0, 0, :2])
             row = {"scene": "free robot" if model is None else f"floor, {model} contact",
-                   "cg_iters": cg, "reference_cg_iters": a.iters[-1],
-                   "first_second": compare(trajs[cg], ref, 100),
-                   "whole_run": compare(trajs[cg], ref, steps), "steps": steps,
+                   "cg_iters": cg, "start_nudge_mm": nudge, "reference_cg_iters": last,
+                   "first_second": compare(traj, ref, 100),
+                   "whole_run": compare(traj, ref, steps), "steps": steps,
+                   "residual_median": float(np.median(res)), "residual_max": float(res.max()),
                    "platform_moved_mm": round(float(walked), 2),
                    "reference_platform_moved_mm": round(float(np.linalg.norm(
                        ref[-1, 0, :2] - ref[0, 0, :2])), 2)}
             rows.append(row)
             worst = max(v["share_pct"] for v in row["first_second"].values())
-            print(f"{row['scene']:26s} {cg:3d} it: first second worst {worst:.3f} % of travel; "
-                  f"moved {row['platform_moved_mm']} mm (reference "
+            label = f"{cg:3d} it" + (f", start nudged {nudge:g} mm" if nudge else "")
+            print(f"{row['scene']:26s} {label}: first second worst {worst:.3f} % of travel; "
+                  f"residual median {row['residual_median']:.1e} max {row['residual_max']:.1e}"
+                  f"; moved {row['platform_moved_mm']} mm (reference "
                   f"{row['reference_platform_moved_mm']} mm)", flush=True)
         print(f"  ({time.perf_counter() - t0:.0f} s)", flush=True)
     out = {"mesh": "tripod_coarse", "dtype": "float32", "steps": a.steps, "gait": "0°",
