@@ -28,13 +28,16 @@ def test_masses_volumes_and_fixed_dofs():
     np.testing.assert_allclose(np.asarray(uniform.mass_w), 1.0 / BOX.n_nodes)
 
 
-@pytest.mark.parametrize("kind", ["dense", "block_jacobi"])
+@pytest.mark.parametrize("kind", ["dense", "block_jacobi", "two_level"])
 def test_preconditioner_inverts_the_nominal_rest_matrix(kind):
     """Dense: P A0 = I exactly at the nominal parameters. Block-Jacobi: P inverts A0's 3×3
-    node blocks (P A0 has identity diagonal blocks)."""
+    node blocks (P A0 has identity diagonal blocks). Two-level: P is symmetric positive
+    definite and exact on the coarse space (P A0 u = u for its modes u), which holds A0's
+    lowest eigenvectors."""
     params = fem.Params.create(E=5000.0, nu=0.3, mass=0.1)
     body = fem.make_body(BOX, fixed="x0", params=params, dtype=jnp.float64,
-                         config=fem.SimConfig(preconditioner=kind, tangent="warped"))
+                         config=fem.SimConfig(preconditioner=kind, tangent="warped",
+                                              coarse_modes=8))
     n = body.n_nodes
     pb = operators.batched_params(params, 3 * n, jnp.float64)
     x = jnp.broadcast_to(body.rest_x.T[:, :, None], (3, n, 3 * n))
@@ -45,6 +48,22 @@ def test_preconditioner_inverts_the_nominal_rest_matrix(kind):
     free = np.asarray(body.free).reshape(-1) > 0
     if kind == "dense":
         np.testing.assert_allclose(pa[np.ix_(free, free)], np.eye(free.sum()), atol=1e-9)
+    elif kind == "two_level":
+        u = np.asarray(body.precond_coarse)
+        assert u.shape == (3 * n, 8) and np.all(u[~free] == 0)
+        np.testing.assert_allclose(u.T @ u, np.eye(8), atol=1e-9)
+        # the lowest 8 eigenvalues of A0 on the free dofs, and their eigenvectors
+        lam = np.linalg.eigvalsh(a0[np.ix_(free, free)])
+        np.testing.assert_allclose(1.0 / np.asarray(body.precond_coarse_inv), lam[:8],
+                                   rtol=1e-9)
+        np.testing.assert_allclose(a0 @ u, u * lam[:8], atol=1e-9 * lam[-1])
+        np.testing.assert_allclose(pa @ u, u, atol=1e-9)  # exact on span(U)
+        pm = np.asarray(ops.precond(jnp.asarray(np.eye(3 * n).reshape(3, n, 3 * n)))).reshape(
+            3 * n, 3 * n)[np.ix_(free, free)]
+        np.testing.assert_allclose(pm, pm.T, atol=1e-12 * np.abs(pm).max())
+        assert np.linalg.eigvalsh(pm).min() > 0
+        # and not exact elsewhere: the complement gets only node blocks
+        assert np.abs(pa[np.ix_(free, free)] - np.eye(free.sum())).max() > 1e-2
     else:
         blocks = pa.reshape(3, n, 3, n)[:, np.arange(n), :, np.arange(n)]  # (n, 3, 3)
         ok = free.reshape(3, n).all(0)

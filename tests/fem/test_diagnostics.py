@@ -62,12 +62,14 @@ def test_robot_on_the_smooth_floor_reports_its_residual_to_the_env_metrics(smoot
 
 def test_clamped_beam_above_the_dense_limit_settles_to_its_sag_with_default_settings(
         jit_running):
-    """A slender cantilever of 8,640 tetrahedra (6,027 dofs: block-Jacobi, above the dense
-    preconditioner's limit) under gravity with the default SimConfig (dt 0.01, implicit Euler):
-    the tolerance mode ("auto" for block-Jacobi) converges every solve, so the beam settles
+    """A slender cantilever of 8,640 tetrahedra (6,027 dofs: above the dense preconditioner's
+    limit, so the two-level one) under gravity with the default SimConfig (dt 0.01, implicit
+    Euler): the tolerance mode ("auto" there) converges every solve, so the beam settles
     within 0.6 s, its residuals at the tolerance, and its tip sits at the Euler–Bernoulli sag
     times the linear tetrahedron's bending locking on this mesh (0.88 for 6×6 cells through
-    the section, see test_elasticity). With a fixed 4 iterations it would still be moving."""
+    the section, see test_elasticity). The coarse space is what makes that cheap: a fixed 16
+    iterations follow the converged run, where block-Jacobi's left the tip at half its sag
+    (experiments/precond/two-level-beam.json)."""
     from tripod.fem.mesh import box_mesh
 
     length, h, mass, E = 200.0, 20.0, 0.08, 15997.6155
@@ -75,12 +77,18 @@ def test_clamped_beam_above_the_dense_limit_settles_to_its_sag_with_default_sett
     body = fem.make_body(mesh, fixed="x0", config=fem.SimConfig(mass_mode="lumped"),
                          dtype=jnp.float32)
     assert not body.dense_precond and 3 * body.n_nodes > body.config.dense_max_dofs
+    assert body.precond_coarse.shape == (3 * body.n_nodes, body.config.coarse_modes)
     p = fem.Params.create(mass=mass, E=E, dtype=jnp.float32)
-    fin, traj = jit_running(fem.rollout, static_argnames="save_every")(
-        body, p, fem.init_state(body), jnp.zeros((60, 0)), save_every=10)
+    run = jit_running(fem.rollout, static_argnames="save_every")
+    fin, traj = run(body, p, fem.init_state(body), jnp.zeros((60, 0)), save_every=10)
     tip_idx = mesh.node_set("x1")
     tip = np.asarray(traj.x)[:, tip_idx, 2].mean(1) - h / 2
     expected = -(mass * 9810.0 / length) * length**4 / (8 * E * h**4 / 12)
     assert tip[-1] / expected == pytest.approx(0.88, abs=0.04)
     assert abs(tip[-1] - tip[-2]) < 1e-3 * abs(expected)  # at rest: no slow swing
     assert float(jnp.max(traj.diag.residual)) <= 1.01e-4  # (float32)
+    fixed = fem.make_body(mesh, fixed="x0", dtype=jnp.float32, config=fem.SimConfig(
+        mass_mode="lumped", cg_tol=None, cg_iters=16))
+    _, traj16 = run(fixed, p, fem.init_state(fixed), jnp.zeros((60, 0)), save_every=10)
+    tip16 = np.asarray(traj16.x)[:, tip_idx, 2].mean(1) - h / 2
+    np.testing.assert_allclose(tip16, tip, rtol=0.01)

@@ -140,7 +140,8 @@ def bench_one(mesh_name: str, copies: int, tangent: str, cg_iters: int, steps: i
         "copies": copies, "tangent": tangent,
         "cg_iters": cg_iters,
         "max_cable_speed_mm_s": max_cable_speed,
-        "preconditioner": "dense" if body.dense_precond else "block_jacobi",
+        "preconditioner": ("dense" if body.dense_precond else "two_level"
+                           if body.precond_coarse.shape[1] else "block_jacobi"),
         "steps_timed": steps, "compile_plus_first_run_s": round(compile_s, 3),
         "s_per_batch_step": per_step, "env_steps_per_s": copies / per_step,
         "element_iterations_per_s": elem_it, "us_per_copy_step": 1e6 * per_step / copies,

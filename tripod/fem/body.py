@@ -28,7 +28,7 @@ from jax.experimental import sparse as jsparse
 from tripod.fem import cables as cab
 from tripod.fem import elements as el
 from tripod.fem.mesh import Mesh, surface_nodes
-from tripod.fem.precond import nominal_inverse, slot_columns
+from tripod.fem.precond import coarse_space, nominal_inverse, slot_columns
 from tripod.fem.types import Params, SimConfig
 
 
@@ -49,6 +49,10 @@ class Body:
       k_lam, k_mu: (3N, 3N) sparse BCSR rest-stiffness parts (mm), component-major dofs.
       precond: (3N, 3N) dense inverse of the nominal rest matrix (1/kg), or (3, 3, N) block
         inverses.
+      precond_coarse: (3N, k) the two-level preconditioner's coarse modes (orthonormal
+        eigenvectors of the nominal rest matrix, component-major dofs; see
+        :func:`tripod.fem.precond.coarse_space`) and precond_coarse_inv: (k,) their inverse
+        eigenvalues (1/kg); k = 0 without a coarse space.
       cable_nodes: (C, P, K) int32; cable_w: (C, P, K) embedding weights; cable_seg: (C, P−1);
         cable_rest: (C,) rest lengths (mm).
       contact_mask: (N,) 1.0 for free nodes that can touch the floor (by default the surface
@@ -89,6 +93,8 @@ class Body:
     k_lam: jsparse.BCSR
     k_mu: jsparse.BCSR
     precond: jnp.ndarray
+    precond_coarse: jnp.ndarray
+    precond_coarse_inv: jnp.ndarray
     cable_nodes: jnp.ndarray
     cable_w: jnp.ndarray
     cable_seg: jnp.ndarray
@@ -264,8 +270,15 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
     # Nominal rest system matrix and its (dense or block) inverse.
     lam, mu = el.lame(float(params.E), float(params.nu))
     use_dense = config.dense_for(3 * n)
-    precond = nominal_inverse((lam * kl + mu * km).tocsr(), mass_w * float(params.mass), free3,
-                              config.dt, float(params.alpha), float(params.beta), use_dense)
+    k0 = (lam * kl + mu * km).tocsr()
+    precond = nominal_inverse(k0, mass_w * float(params.mass), free3, config.dt,
+                              float(params.alpha), float(params.beta), use_dense)
+    if config.coarse_for(3 * n):
+        coarse, coarse_inv = coarse_space(k0, mass_w * float(params.mass), free3, config.dt,
+                                          float(params.alpha), float(params.beta),
+                                          config.coarse_modes)
+    else:
+        coarse, coarse_inv = np.zeros((3 * n, 0)), np.zeros(0)
 
     block_nodes, block_local, cable_blocks = _cable_blocks(
         packed["nodes"], packed["weights"], precond if use_dense else None)
@@ -295,6 +308,7 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         node_vol_inv=arr(1.0 / node_vol),
         free=arr(free3),
         k_lam=bcsr(kl), k_mu=bcsr(km), precond=arr(precond),
+        precond_coarse=arr(coarse), precond_coarse_inv=arr(coarse_inv),
         cable_nodes=jnp.asarray(packed["nodes"], jnp.int32), cable_w=arr(packed["weights"]),
         cable_seg=arr(packed["seg_mask"]), cable_rest=arr(packed["rest_length"]),
         cable_block_nodes=jnp.asarray(block_nodes, jnp.int32),
@@ -326,7 +340,7 @@ def _free_dofs(mesh: Mesh, fixed, fixed_axes) -> np.ndarray:
 def _slot_data(mesh: Mesh, contact, contact_slots: int, contact_slot_nodes, precond):
     """The Woodbury slot layout of :func:`make_body`: ``(F, slot nodes (S,), the dense
     preconditioner's columns at them (3N, 3S), its blocks between them (S, S, 3, 3))``;
-    ``precond`` is None for block-Jacobi (no slots possible)."""
+    ``precond`` is None without the dense inverse (no slots possible)."""
     n = mesh.n_nodes
     if contact_slots and precond is None:
         raise ValueError("contact_slots needs the dense preconditioner")

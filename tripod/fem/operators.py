@@ -170,14 +170,22 @@ class Ops:
     def precond(self, r):
         """Approximate A⁻¹ r on the unconstrained subspace for r (3, N, B), or (3, N, M, B)
         for M columns per copy: the shared nominal inverse rotated by node rotations, with
-        the constrained components filtered out before and after (``S P S``)."""
+        the constrained components filtered out before and after (``S P S``). Without the
+        dense inverse: node blocks, with the coarse space if the body has one."""
         b = self.body
         R = self.Rp if r.ndim == 3 else self.R[:, :, :, None, :]
         q = el.tmatvec(R, self.keep(r))
         if b.dense_precond:
-            z = (b.precond @ q.reshape(3 * self.n, -1)).reshape(q.shape)
+            return self.finish_precond(el.matvec(
+                R, (b.precond @ q.reshape(3 * self.n, -1)).reshape(q.shape)))
+        pc = b.precond[..., None] if r.ndim == 3 else b.precond[..., None, None]
+        if b.precond_coarse.shape[1]:  # two-level: U Λ⁻¹ Uᵀ q + (I − UUᵀ) D⁻¹ (I − UUᵀ) q
+            u = b.precond_coarse
+            q2 = q.reshape(3 * self.n, -1)
+            c = u.T @ q2  # (k, ·)
+            w = el.matvec(pc, (q2 - u @ c).reshape(q.shape)).reshape(q2.shape)
+            z = (w - u @ (u.T @ w) + u @ (c * b.precond_coarse_inv[:, None])).reshape(q.shape)
         else:
-            pc = b.precond[..., None] if r.ndim == 3 else b.precond[..., None, None]
             z = el.matvec(pc, q)
         return self.finish_precond(el.matvec(R, z))
 

@@ -3,6 +3,8 @@
 The nominal preconditioner is built once per body (host numpy, :func:`nominal_inverse`): the
 exact dense inverse of the rest system matrix ``A0 = (1 + hα) M + h (h + β) K0`` at nominal
 parameters, or its 3×3 node blocks' inverses (block-Jacobi) above ``SimConfig.dense_max_dofs``.
+Above the limit the node blocks get a coarse space of the rest matrix's lowest eigenmodes
+(:func:`coarse_space`, the two-level preconditioner).
 Per step it is rotated by per-node frames (:func:`node_rotations`), and corrected exactly for
 contacts on a small static node set by a Woodbury update (:class:`SlotCorrection`), whose
 factor needs a triangular inverse (:func:`lower_inverse`).
@@ -13,6 +15,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
 
 from tripod.fem import contact as con
 from tripod.fem import elements as el
@@ -47,6 +51,45 @@ def nominal_inverse(k0, mass_node, free3, h: float, alpha: float, beta: float, d
     fr = free3.T  # (N, 3)
     a0 = a0 * fr[:, :, None] * fr[:, None, :] + np.eye(3) * (1.0 - fr)[:, :, None]
     return np.linalg.inv(a0).transpose(1, 2, 0)  # (3, 3, N)
+
+
+def coarse_space(k0, mass_node, free3, h: float, alpha: float, beta: float, modes: int):
+    """The two-level preconditioner's coarse space: the ``modes`` lowest eigenpairs of the
+    nominal rest system matrix ``A0 = (1 + hα) M + h (h + β) K0`` on the free dofs.
+
+    With U (3N, k) those eigenvectors (orthonormal, zero on fixed dofs), A0 U = U Λ, and D⁻¹
+    the 3×3 node-block inverses, the preconditioner (applied in rotated node frames like the
+    dense one) is the balanced form ``U Λ⁻¹ Uᵀ + (I − U Uᵀ) D⁻¹ (I − U Uᵀ)``: symmetric
+    positive definite, exact on span(U), node blocks on its complement. Node blocks alone
+    smooth the stiff local errors but barely touch the slow global ones (a slender body's
+    bending), which the coarse modes solve exactly.
+
+    Args:
+      k0: scipy sparse (3N, 3N) rest stiffness (component-major dofs).
+      mass_node: (N,) node masses (kg). free3: (3, N) 1 on free dofs.
+      modes: k, capped at the free dofs less one.
+
+    Returns:
+      ``(U (3N, k), 1/λ (k,))`` in 1/kg.
+    """
+    free_dof = free3.reshape(-1) > 0
+    idx = np.flatnonzero(free_dof)
+    n_dofs = free3.size
+    a0 = h * (h + beta) * k0 + scipy.sparse.diags(np.tile((1 + h * alpha) * mass_node, 3))
+    a0 = a0.tocsr()[idx][:, idx]
+    k = int(min(modes, len(idx) - 1))
+    if k < 1:
+        raise ValueError(f"the two-level preconditioner needs at least 2 free dofs, got "
+                         f"{len(idx)}")
+    if len(idx) <= 2000:  # small: all eigenpairs (eigsh needs k < n and is slower here)
+        lam, vec = np.linalg.eigh(a0.toarray())
+        lam, vec = lam[:k], vec[:, :k]
+    else:  # shift-invert about 0 (one sparse LU); a fixed start vector: deterministic
+        lam, vec = scipy.sparse.linalg.eigsh(a0.tocsc(), k=k, sigma=0.0, which="LM",
+                                             v0=np.ones(len(idx)))
+    u = np.zeros((n_dofs, k))
+    u[idx] = vec
+    return u, 1.0 / lam
 
 
 def slot_columns(precond, slot_nodes):

@@ -25,7 +25,7 @@ GRAVITY = (0.0, 0.0, -9810.0)
 
 INTEGRATORS = ("implicit", "explicit")
 TANGENTS = ("element", "warped")
-PRECONDITIONERS = ("auto", "dense", "block_jacobi")
+PRECONDITIONERS = ("auto", "dense", "two_level", "block_jacobi")
 ROTATIONS = ("large", "polar")
 MATERIALS = ("corotational", "neo_hookean")
 CABLE_MODES = ("two_sided", "pull_only", "force")
@@ -183,9 +183,9 @@ class SimConfig:
         (:class:`Diagnostics`, of every copy of the batch) is at most this, or
         ``cg_max_iters``. A while loop: forward-mode derivatives only, no ``jax.grad``.
         ``None``: fixed count. ``"auto"`` (default): None with the dense preconditioner,
-        1e-4 with block-Jacobi (meshes above ``dense_max_dofs``), whose few fixed
-        iterations leave a large part of each solve undone: a clamped beam of ~10k
-        tetrahedra swung at a fraction of its bending frequency instead of settling.
+        1e-4 with the others (meshes above ``dense_max_dofs``), whose few fixed
+        iterations can leave part of a solve undone: with block-Jacobi a clamped beam of
+        ~10k tetrahedra swung at a fraction of its bending frequency instead of settling.
       cg_max_iters: iteration cap of the tolerance mode (at least ``cg_iters`` run).
       tangent: stiffness used in the implicit matrix: ``"element"`` (default) is SOFA's
         per-element corotational tangent ``Σ Q K0 Qᵀ``; ``"warped"`` rotates one shared sparse
@@ -195,8 +195,15 @@ class SimConfig:
         once node rotations differ, so a linearised step does not conserve momentum (3 % lost
         over 30 steps of a fast-spinning block in ``tests``; Newton iterations remove it).
       preconditioner: ``"dense"`` (shared exact inverse of the rest matrix, rotated per node),
-        ``"block_jacobi"`` (3×3 node blocks), ``"auto"`` (dense up to ``dense_max_dofs``).
+        ``"two_level"`` (3×3 node blocks plus the rest matrix's ``coarse_modes`` lowest
+        eigenmodes solved exactly, rotated per node; see
+        :func:`tripod.fem.precond.coarse_space`), ``"block_jacobi"`` (3×3 node blocks
+        alone), ``"auto"`` (dense up to ``dense_max_dofs``, two-level above).
       dense_max_dofs: size limit of the dense preconditioner.
+      coarse_modes: size of the two-level preconditioner's coarse space (at most the free
+        dofs less one). The slow bending modes are what node blocks cannot reach: on a
+        clamped beam of 8,640 tetrahedra CG needed 591 iterations to a relative residual of
+        1e-4 with block-Jacobi, 45 with 32 modes, 27 with 64, 22 with 128.
       rotation: element rotation extraction, ``"large"`` (SOFA) or ``"polar"``.
       material: ``"corotational"`` or ``"neo_hookean"``.
       cable_mode: ``"two_sided"`` length constraint (SOFA default), ``"pull_only"`` (slack
@@ -242,6 +249,7 @@ class SimConfig:
     tangent: str = "element"
     preconditioner: str = "auto"
     dense_max_dofs: int = 6000
+    coarse_modes: int = 64
     rotation: str = "large"
     material: str = "corotational"
     cable_mode: str = "two_sided"
@@ -277,7 +285,7 @@ class SimConfig:
                 isinstance(self.cg_tol, (int, float)) and 0 < self.cg_tol < 1)):
             raise ValueError(f"SimConfig.cg_tol must be None, 'auto' or a number in (0, 1), "
                              f"got {self.cg_tol!r}")
-        for k in ("newton_iters", "cg_iters", "substeps"):
+        for k in ("newton_iters", "cg_iters", "substeps", "coarse_modes"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"SimConfig.{k} must be >= 1, got {getattr(self, k)}")
 
@@ -285,6 +293,11 @@ class SimConfig:
         """Whether a body with ``n_dofs`` degrees of freedom gets the dense preconditioner."""
         return self.preconditioner == "dense" or (
             self.preconditioner == "auto" and n_dofs <= self.dense_max_dofs)
+
+    def coarse_for(self, n_dofs: int) -> bool:
+        """Whether a body with ``n_dofs`` degrees of freedom gets the two-level
+        preconditioner's coarse space (node blocks otherwise, or the dense inverse)."""
+        return not self.dense_for(n_dofs) and self.preconditioner in ("auto", "two_level")
 
     def replace(self, **kw) -> SimConfig:
         return dataclasses.replace(self, **kw)

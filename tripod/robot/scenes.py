@@ -242,8 +242,8 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
         :func:`tripod.fem.make_body`).
       contact_slots: preconditioner slots per copy of the constraint contacts (default
         :data:`CONTACT_SLOT_SHARE` of the foot nodes below :data:`SLOT_HEIGHT`; the smooth
-        contact always gives every such node its own slot; none with block-Jacobi, where the
-        tolerance mode converges the solve instead).
+        contact always gives every such node its own slot; none without the dense
+        preconditioner, where the tolerance mode converges the solve instead).
     """
     m = mesh if isinstance(mesh, Mesh) else load_mesh(mesh)
     if "platform" not in m.node_sets:
@@ -259,7 +259,7 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
     # and the stiffest contacts elsewhere get the roaming slots
     smooth = floor is not None and floor.smooth
     slot_nodes = feet_nodes(m, FEET_HEIGHT if smooth else SLOT_HEIGHT)
-    if floor is None or not config.dense_for(3 * m.n_nodes):  # block-Jacobi: no slots
+    if floor is None or not config.dense_for(3 * m.n_nodes):  # above the dense limit: no slots
         slots = 0
     elif smooth:
         slots = len(slot_nodes)
