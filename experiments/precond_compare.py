@@ -21,8 +21,10 @@ Candidates:
                  pd-axis-rotated on the rest (balanced).
   dense-rotated-one-element  P0 rotated by one incident element's rotation per node (its
                  largest), a gather instead of today's volume-weighted mean.
-  block-jacobi-rotated  the rotated inverses of the rest matrix's 3 × 3 node blocks (the
-                 fallback above the dense limit).
+  block-jacobi-rotated  the rotated inverses of the rest matrix's 3 × 3 node blocks.
+  two-levelK     the library's default above the dense limit (``preconditioner=
+                 "two_level"``, ``coarse_modes=K``): the K lowest eigenmodes of the rest
+                 matrix exactly, block-Jacobi on the rest (balanced), rotated per node.
 
 Cables, contacts and their Woodbury corrections are left out: this is the shared part only.
 
@@ -170,6 +172,11 @@ def main(argv=None):
     cands["dense-rotated-one-element"] = (rotated_by(r_one, dense), 3 * n * 3 * n)
     for kz in (6, 30, 100):
         cands[f"pd-axis-rotated+coarse{kz}"] = (rotated(two_level(kz)), 3 * n * n + 4 * kz * 3 * n)
+    for kz in (32, 64, 128):  # the library's two-level (the default above the dense limit)
+        tl = tripod_scene("tripod_coarse", floor=None, dtype=jnp.float64, config=cfg.replace(
+            preconditioner="two_level", coarse_modes=kz)).body
+        cands[f"two-level{kz} (block-Jacobi rotated + coarse)"] = (
+            Ops(tl, pb, x).precond, 9 * n + 4 * kz * 3 * n)
     apply_a = ops.system
     ref, _ = pcg(apply_a, ops.precond, b, 400)
     ref = ref[-1]
