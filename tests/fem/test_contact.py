@@ -414,6 +414,49 @@ def test_slot_corrected_preconditioner_is_the_exact_constrained_inverse():
         jnp.abs(v).max())
 
 
+def test_slot_correction_on_the_two_level_preconditioner_inverts_its_constrained_matrix():
+    """The two-level preconditioner (meshes above the dense limit) takes contact slots too:
+    P_tl is not A0⁻¹, so the Woodbury-corrected P_c is the exact inverse of P_tl⁻¹ restricted to
+    the unconstrained space, P_c S P_tl⁻¹ v = v for v there, sticking and sliding contacts
+    alike (its slot columns come from P_tl, not from a dense inverse)."""
+    m = box_mesh((40.0, 40.0, 20.0), (3, 3, 2))
+    bottom = np.flatnonzero(m.nodes[:, 2] < 1e-9)  # 16 nodes
+    floor = fem.Floor(height=-5.0, distance=5.0)
+    p = fem.Params.create(mass=0.1)
+    cfg = fem.SimConfig(floor=floor, preconditioner="two_level", coarse_modes=8)
+    body = fem.make_body(m, config=cfg, params=p, contact_slots=12, contact_slot_nodes=bottom)
+    assert not body.dense_precond and body.contact_slots == 12
+    n, b = body.n_nodes, 2
+    x = jnp.broadcast_to(body.rest_x.T[:, :, None], (3, n, b))
+    # P_tl as a matrix (no contacts), and its inverse
+    eye = jnp.eye(3 * n).reshape(3, n, 3 * n)
+    free = dataclasses.replace(body, contact_slots=0)
+    ops_free = operators.Ops(free, operators.batched_params(p, 3 * n, jnp.float64),
+                             jnp.broadcast_to(body.rest_x.T[:, :, None], (3, n, 3 * n)))
+    p_tl = np.asarray(ops_free.precond(eye)).reshape(3 * n, 3 * n)
+    np.testing.assert_allclose(p_tl, p_tl.T, atol=1e-12 * np.abs(p_tl).max())
+    b_tl = np.linalg.inv(p_tl)
+    act = np.zeros((n, b))
+    act[bottom[:10], 0] = 1.0  # copy 0: 10 contacts, 6 of them sliding
+    act[bottom[4:15], 1] = 1.0  # copy 1: 11 contacts, all sticking
+    stick = act.copy()
+    stick[bottom[:6], 0] = 0.0
+    zeros = jnp.zeros((3, n, b))
+    cs = fem.contact.ContactSet(normal=floor.normal, act=jnp.asarray(act),
+                                stick=jnp.asarray(stick), slide=jnp.asarray(act - stick),
+                                delta0=zeros, friction=zeros, fric_dir=zeros,
+                                fn_prev=jnp.zeros((n, b)))
+    ops = operators.Ops(body, operators.batched_params(p, b, jnp.float64), x, None, cs)
+    v = ops.keep(jax.random.normal(jax.random.PRNGKey(0), (3, n, b), jnp.float64))
+    bv = jnp.einsum("ij,jb->ib", b_tl, v.reshape(3 * n, b)).reshape(3, n, b)
+    back = ops.precond(ops.keep(bv))
+    np.testing.assert_allclose(np.asarray(back), np.asarray(v), atol=1e-9 * float(
+        jnp.abs(v).max()))
+    ops0 = operators.Ops(free, operators.batched_params(p, b, jnp.float64), x, None, cs)
+    assert float(jnp.abs(ops0.precond(ops0.keep(bv)) - v).max()) > 1e-3 * float(
+        jnp.abs(v).max())
+
+
 def test_cable_columns_from_per_cable_blocks_match_the_full_preconditioner(tripod32):
     """P Jᵀ of the nine cables, computed from each cable's own block of P0 columns, equals the
     preconditioner applied to the full Jᵀ columns (filter, rotation, shared P0, slot

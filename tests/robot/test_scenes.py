@@ -68,20 +68,26 @@ def test_robot_scene_rejects_meshes_without_its_sets():
 
 def test_contact_slots_follow_the_foot_mesh():
     """The constraint contacts' preconditioner slots are a share of the foot nodes, so a finer
-    foot gets more (the coarse robot's 32 stand); above the dense limit there are none."""
+    foot gets more (the coarse robot's 32 stand); node blocks alone take none."""
     coarse = scenes.tripod_scene("tripod_coarse")
     assert coarse.body.contact_slots == 32 and len(coarse.body.slot_nodes) == 48
     fine = scenes.tripod_scene("tripod_fine")
     n_cand = len(fine.body.slot_nodes)
     assert fine.body.contact_slots == int(np.ceil(scenes.CONTACT_SLOT_SHARE * n_cand)) == 95
     assert scenes.tripod_scene("tripod_coarse", contact_slots=40).body.contact_slots == 40
+    # above the dense limit the two-level preconditioner takes the same slots (its own
+    # columns), but no roaming ones (gathered per copy from a dense inverse); node blocks none
     big = scenes.tripod_scene("tripod_coarse",
                               config=scenes.robot_config().replace(dense_max_dofs=1000))
-    assert not big.body.dense_precond and big.body.contact_slots == 0
+    assert not big.body.dense_precond and big.body.contact_slots == 32
+    assert big.body.precond_slot_cols.shape == (3 * big.body.n_nodes, 3 * 48)
     smooth_big = scenes.tripod_scene(
         "tripod_coarse", floor=scenes.study_floor(model="smooth"),
         config=scenes.robot_config("smooth").replace(dense_max_dofs=1000))
-    assert smooth_big.body.contact_slots == 0 and smooth_big.body.contact_roaming_slots == 0
+    assert smooth_big.body.contact_slots == 24 and smooth_big.body.contact_roaming_slots == 0
+    blocks = scenes.tripod_scene("tripod_coarse", config=scenes.robot_config().replace(
+        preconditioner="block_jacobi"))
+    assert blocks.body.contact_slots == 0
 
 
 @pytest.mark.slow

@@ -17,6 +17,7 @@ tangent at nominal parameters, and a close preconditioner otherwise.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import jax.numpy as jnp
@@ -28,7 +29,7 @@ from jax.experimental import sparse as jsparse
 from tripod.fem import cables as cab
 from tripod.fem import elements as el
 from tripod.fem.mesh import Mesh, surface_nodes
-from tripod.fem.precond import coarse_space, nominal_inverse, slot_columns
+from tripod.fem.precond import coarse_space, nominal_inverse, slot_columns, two_level_columns
 from tripod.fem.types import Params, SimConfig
 
 
@@ -209,9 +210,10 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
       contact_nodes: nodes that can touch the floor (used when ``config.floor`` is set):
         ``"surface"`` (all boundary nodes, default) or any form ``fixed`` takes. Fixed nodes
         never take part.
-      contact_slots: how many contacting nodes per copy (at most) the dense preconditioner is
-        made exact for, by a Woodbury correction of size 3·F per copy (F = ``contact_slots``,
-        chosen every step among the active contacts on ``contact_slot_nodes``). Contacts beyond
+      contact_slots: how many contacting nodes per copy (at most) the shared preconditioner
+        (dense or two-level; not node blocks alone) is made exact for, by a Woodbury
+        correction of size 3·F per copy (F = ``contact_slots``, chosen every step among the
+        active contacts on ``contact_slot_nodes``). Contacts beyond
         F, or off those nodes, are still exact constraints but CG converges slowly on them, and
         with a few iterations the contact forces come out wrong: size F for the contacts you
         expect (the standing robot has 24; 24 slots changed the walking results, 32 did not).
@@ -227,7 +229,8 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         per copy once per step, (3K × 3N), so the robot's feet keep the cheap shared columns
         and a robot lying on its platform or a leg's side still gets exact contacts there
         (without them, 4 CG iterations left such contacts unresolved and a flipped robot
-        under random commands sank through the floor and inverted elements).
+        under random commands sank through the floor and inverted elements). Dense
+        preconditioner only.
       contact_patches: friction patches of the ``projected`` friction model (each patch sticks
         or slides as a whole, on the cone of its summed normal force, like a foot):
         ``"body"`` (default: one patch), ``"node"`` (every contact node on its own), or a list
@@ -279,15 +282,22 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
                                           config.coarse_modes)
     else:
         coarse, coarse_inv = np.zeros((3 * n, 0)), np.zeros(0)
+    # the shared preconditioner's columns, for the contact slots (none with node blocks alone)
+    columns = (functools.partial(_dense_columns, precond) if use_dense
+               else functools.partial(two_level_columns, precond, coarse, coarse_inv)
+               if coarse.shape[1] else None)
 
     block_nodes, block_local, cable_blocks = _cable_blocks(
         packed["nodes"], packed["weights"], precond if use_dense else None)
     contact_slots, slot_nodes, slot_cols, slot_block = _slot_data(
-        mesh, contact, contact_slots, contact_slot_nodes, precond if use_dense else None)
+        mesh, contact, contact_slots, contact_slot_nodes, columns)
     if contact_roaming_slots < 0:
         raise ValueError(f"contact_roaming_slots must be >= 0, got {contact_roaming_slots}")
     if contact_roaming_slots and not contact_slots:
         raise ValueError("contact_roaming_slots needs contact_slots (the static slot set)")
+    if contact_roaming_slots and not use_dense:
+        raise ValueError("contact_roaming_slots needs the dense preconditioner (their columns "
+                         "are gathered from it per copy)")
     roam_nodes = np.setdiff1d(np.flatnonzero(contact > 0), slot_nodes)
     contact_roaming_slots = int(min(contact_roaming_slots, len(roam_nodes)))
     if not contact_roaming_slots:
@@ -337,13 +347,18 @@ def _free_dofs(mesh: Mesh, fixed, fixed_axes) -> np.ndarray:
     return free3
 
 
-def _slot_data(mesh: Mesh, contact, contact_slots: int, contact_slot_nodes, precond):
-    """The Woodbury slot layout of :func:`make_body`: ``(F, slot nodes (S,), the dense
-    preconditioner's columns at them (3N, 3S), its blocks between them (S, S, 3, 3))``;
-    ``precond`` is None without the dense inverse (no slots possible)."""
+def _dense_columns(precond, dofs):
+    return precond[:, dofs]
+
+
+def _slot_data(mesh: Mesh, contact, contact_slots: int, contact_slot_nodes, columns):
+    """The Woodbury slot layout of :func:`make_body`: ``(F, slot nodes (S,), the shared
+    preconditioner's columns at them (3N, 3S), its block between them (3S, 3S))``;
+    ``columns(dofs)`` gives the preconditioner's columns, None for node blocks alone (no
+    slots possible)."""
     n = mesh.n_nodes
-    if contact_slots and precond is None:
-        raise ValueError("contact_slots needs the dense preconditioner")
+    if contact_slots and columns is None:
+        raise ValueError("contact_slots needs the dense or two-level preconditioner")
     if contact_slots < 0:
         raise ValueError(f"contact_slots must be >= 0, got {contact_slots}")
     if contact_slot_nodes is None:
@@ -357,7 +372,7 @@ def _slot_data(mesh: Mesh, contact, contact_slots: int, contact_slot_nodes, prec
     contact_slots = int(min(contact_slots, len(slot_nodes)))
     if not contact_slots:
         return 0, np.zeros(0, np.int64), np.zeros((3 * n, 0)), np.zeros((0, 0))
-    return (contact_slots, slot_nodes) + slot_columns(precond, slot_nodes)
+    return (contact_slots, slot_nodes) + slot_columns(columns, n, slot_nodes)
 
 
 def _cable_blocks(cnodes, weights, precond):

@@ -90,7 +90,7 @@ class Ops:
         self.Rp = el.planes(self.R) if big else self.R
         self.grad = el.grad_planes if big else el.grad_field
         self.slots = None
-        if contact is not None and body.contact_slots and body.dense_precond:
+        if contact is not None and body.contact_slots:  # (make_body: a shared P0 to slot)
             self.slots = SlotCorrection(body, contact, self.R)
 
     def with_contact(self, contact):

@@ -92,13 +92,27 @@ def coarse_space(k0, mass_node, free3, h: float, alpha: float, beta: float, mode
     return u, 1.0 / lam
 
 
-def slot_columns(precond, slot_nodes):
-    """The dense preconditioner's columns at the slot nodes' dofs (3N, 3S), component-major
+def two_level_columns(blocks, u, inv_lam, dofs):
+    """Columns of the two-level preconditioner (:func:`coarse_space`) at ``dofs`` (m,), as a
+    (3N, m) array (host numpy): ``P e_d`` for each listed dof d.
+
+    Args:
+      blocks: (3, 3, N) node-block inverses; u: (3N, k) coarse modes; inv_lam: (k,).
+    """
+    n3, m = u.shape[0], len(dofs)
+    e = np.zeros((n3, m))
+    e[dofs, np.arange(m)] = 1.0
+    c = u[dofs].T  # Uᵀ E (k, m)
+    w = np.einsum("abn,bnm->anm", blocks, (e - u @ c).reshape(3, n3 // 3, m)).reshape(n3, m)
+    return w - u @ (u.T @ w) + u @ (c * inv_lam[:, None])
+
+
+def slot_columns(columns, n: int, slot_nodes):
+    """The shared preconditioner's columns at the slot nodes' dofs (3N, 3S), component-major
     (column c·S + j is component c of node ``slot_nodes[j]``), and its block between those
-    dofs (3S, 3S), in the same order."""
-    n = precond.shape[0] // 3
+    dofs (3S, 3S), in the same order; ``columns(dofs) → (3N, m)`` gives its columns."""
     dofs = (slot_nodes[None, :] + n * np.arange(3)[:, None]).reshape(-1)
-    cols = precond[:, dofs]
+    cols = columns(dofs)
     return cols, cols[dofs]
 
 

@@ -238,12 +238,12 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
       contact_patches: friction patches of the ``projected`` friction model (default: each leg
         one patch, the platform another; see :func:`tripod.fem.make_body`).
       roaming_slots: preconditioner slots per copy for contacts off the feet (default
-        :data:`ROAMING_SLOTS` for the smooth contact, 0 for the others; see
-        :func:`tripod.fem.make_body`).
+        :data:`ROAMING_SLOTS` for the smooth contact with the dense preconditioner, 0
+        otherwise; see :func:`tripod.fem.make_body`).
       contact_slots: preconditioner slots per copy of the constraint contacts (default
         :data:`CONTACT_SLOT_SHARE` of the foot nodes below :data:`SLOT_HEIGHT`; the smooth
-        contact always gives every such node its own slot; none without the dense
-        preconditioner, where the tolerance mode converges the solve instead).
+        contact always gives every such node its own slot; the dense and the two-level
+        preconditioner take slots, node blocks alone none).
     """
     m = mesh if isinstance(mesh, Mesh) else load_mesh(mesh)
     if "platform" not in m.node_sets:
@@ -259,7 +259,8 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
     # and the stiffest contacts elsewhere get the roaming slots
     smooth = floor is not None and floor.smooth
     slot_nodes = feet_nodes(m, FEET_HEIGHT if smooth else SLOT_HEIGHT)
-    if floor is None or not config.dense_for(3 * m.n_nodes):  # above the dense limit: no slots
+    dense = config.dense_for(3 * m.n_nodes)
+    if floor is None or not (dense or config.coarse_for(3 * m.n_nodes)):  # node blocks: none
         slots = 0
     elif smooth:
         slots = len(slot_nodes)
@@ -268,7 +269,7 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
     else:
         slots = contact_slots
     if roaming_slots is None:
-        roaming_slots = ROAMING_SLOTS if smooth else 0
+        roaming_slots = ROAMING_SLOTS if smooth and dense else 0
     body = make_body(m, config=config, params=params, anchor_radius=anchor_radius,
                      contact_slots=slots, contact_slot_nodes=slot_nodes,
                      contact_roaming_slots=roaming_slots if slots else 0,
