@@ -370,6 +370,21 @@ def test_robot_copies_are_independent_of_the_batch_size(tripod32):
     assert float(jnp.min(fem.min_volume_ratio(sc.body, jnp.asarray(x512)))) > 0.5
 
 
+def _two_copy_contacts(floor, bottom, n: int):
+    """A constraint-contact set of two copies on the nodes ``bottom`` (16 of them): copy 0
+    with 10 contacts, 6 of them sliding; copy 1 with 11, all sticking."""
+    act = np.zeros((n, 2))
+    act[bottom[:10], 0] = 1.0
+    act[bottom[4:15], 1] = 1.0
+    stick = act.copy()
+    stick[bottom[:6], 0] = 0.0
+    zeros = jnp.zeros((3, n, 2))
+    return fem.contact.ContactSet(normal=floor.normal, act=jnp.asarray(act),
+                                  stick=jnp.asarray(stick), slide=jnp.asarray(act - stick),
+                                  delta0=zeros, friction=zeros, fric_dir=zeros,
+                                  fn_prev=jnp.zeros((n, 2)))
+
+
 def test_slot_corrected_preconditioner_is_the_exact_constrained_inverse():
     """At the nominal rest state (R = I, A = A0) the preconditioner with the Woodbury slot
     correction inverts the contact-constrained system exactly when every contact sits in a
@@ -387,16 +402,7 @@ def test_slot_corrected_preconditioner_is_the_exact_constrained_inverse():
     assert body.slot_nodes.shape == (16,) and body.contact_slots == 12
     n, b = body.n_nodes, 2
     x = jnp.broadcast_to(body.rest_x.T[:, :, None], (3, n, b))
-    act = np.zeros((n, b))
-    act[bottom[:10], 0] = 1.0  # copy 0: 10 contacts, 6 of them sliding
-    act[bottom[4:15], 1] = 1.0  # copy 1: 11 contacts, all sticking
-    stick = act.copy()
-    stick[bottom[:6], 0] = 0.0
-    zeros = jnp.zeros((3, n, b))
-    cs = fem.contact.ContactSet(normal=floor.normal, act=jnp.asarray(act),
-                                stick=jnp.asarray(stick), slide=jnp.asarray(act - stick),
-                                delta0=zeros, friction=zeros, fric_dir=zeros,
-                                fn_prev=jnp.zeros((n, b)))
+    cs = _two_copy_contacts(floor, bottom, n)
     ops = operators.Ops(body, operators.batched_params(p, b, jnp.float64), x, None, cs)
     v = ops.keep(jax.random.normal(jax.random.PRNGKey(0), (3, n, b), jnp.float64))
     back = ops.precond(ops.keep(ops.system(v)))
@@ -436,16 +442,7 @@ def test_slot_correction_on_the_two_level_preconditioner_inverts_its_constrained
     p_tl = np.asarray(ops_free.precond(eye)).reshape(3 * n, 3 * n)
     np.testing.assert_allclose(p_tl, p_tl.T, atol=1e-12 * np.abs(p_tl).max())
     b_tl = np.linalg.inv(p_tl)
-    act = np.zeros((n, b))
-    act[bottom[:10], 0] = 1.0  # copy 0: 10 contacts, 6 of them sliding
-    act[bottom[4:15], 1] = 1.0  # copy 1: 11 contacts, all sticking
-    stick = act.copy()
-    stick[bottom[:6], 0] = 0.0
-    zeros = jnp.zeros((3, n, b))
-    cs = fem.contact.ContactSet(normal=floor.normal, act=jnp.asarray(act),
-                                stick=jnp.asarray(stick), slide=jnp.asarray(act - stick),
-                                delta0=zeros, friction=zeros, fric_dir=zeros,
-                                fn_prev=jnp.zeros((n, b)))
+    cs = _two_copy_contacts(floor, bottom, n)
     ops = operators.Ops(body, operators.batched_params(p, b, jnp.float64), x, None, cs)
     v = ops.keep(jax.random.normal(jax.random.PRNGKey(0), (3, n, b), jnp.float64))
     bv = jnp.einsum("ij,jb->ib", b_tl, v.reshape(3 * n, b)).reshape(3, n, b)
