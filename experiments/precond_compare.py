@@ -176,7 +176,7 @@ def main(argv=None):
         tl = tripod_scene("tripod_coarse", floor=None, dtype=jnp.float64, config=cfg.replace(
             preconditioner="two_level", coarse_modes=kz)).body
         cands[f"two-level{kz} (block-Jacobi rotated + coarse)"] = (
-            Ops(tl, pb, x).precond, 9 * n + 4 * kz * 3 * n)
+            Ops(tl, pb, x).precond, 9 * n + 3 * kz * 3 * n)
     apply_a = ops.system
     ref, _ = pcg(apply_a, ops.precond, b, 400)
     ref = ref[-1]

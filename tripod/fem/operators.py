@@ -184,7 +184,8 @@ class Ops:
             q2 = q.reshape(3 * self.n, -1)
             c = u.T @ q2  # (k, ·)
             w = el.matvec(pc, (q2 - u @ c).reshape(q.shape)).reshape(q2.shape)
-            z = (w - u @ (u.T @ w) + u @ (c * b.precond_coarse_inv[:, None])).reshape(q.shape)
+            # w − U Uᵀ w + U Λ⁻¹ c in one product with U (three thin products per application)
+            z = (w + u @ (c * b.precond_coarse_inv[:, None] - u.T @ w)).reshape(q.shape)
         else:
             z = el.matvec(pc, q)
         return self.finish_precond(el.matvec(R, z))

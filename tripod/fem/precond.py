@@ -104,7 +104,7 @@ def two_level_columns(blocks, u, inv_lam, dofs):
     e[dofs, np.arange(m)] = 1.0
     c = u[dofs].T  # Uᵀ E (k, m)
     w = np.einsum("abn,bnm->anm", blocks, (e - u @ c).reshape(3, n3 // 3, m)).reshape(n3, m)
-    return w - u @ (u.T @ w) + u @ (c * inv_lam[:, None])
+    return w + u @ (c * inv_lam[:, None] - u.T @ w)
 
 
 def slot_columns(columns, n: int, slot_nodes):
