@@ -16,7 +16,7 @@ from tripod.fem import cables as cab
 from tripod.fem import contact as con
 from tripod.fem import elements as el
 from tripod.fem.body import Body
-from tripod.fem.precond import SlotCorrection, node_rotations
+from tripod.fem.precond import SlotCorrection, node_rotations, two_level_apply
 from tripod.fem.types import Params
 from tripod.fem.xla import PLANES_MIN_BATCH, sparse_matmul
 
@@ -179,13 +179,11 @@ class Ops:
             return self.finish_precond(el.matvec(
                 R, (b.precond @ q.reshape(3 * self.n, -1)).reshape(q.shape)))
         pc = b.precond[..., None] if r.ndim == 3 else b.precond[..., None, None]
-        if b.precond_coarse.shape[1]:  # two-level: U Λ⁻¹ Uᵀ q + (I − UUᵀ) D⁻¹ (I − UUᵀ) q
-            u = b.precond_coarse
-            q2 = q.reshape(3 * self.n, -1)
-            c = u.T @ q2  # (k, ·)
-            w = el.matvec(pc, (q2 - u @ c).reshape(q.shape)).reshape(q2.shape)
-            # w − U Uᵀ w + U Λ⁻¹ c in one product with U (three thin products per application)
-            z = (w + u @ (c * b.precond_coarse_inv[:, None] - u.T @ w)).reshape(q.shape)
+        if b.precond_coarse.shape[1]:  # two-level: node blocks plus the coarse space
+            z = two_level_apply(
+                lambda x: el.matvec(pc, x.reshape(q.shape)).reshape(x.shape),
+                b.precond_coarse, b.precond_coarse_inv,
+                q.reshape(3 * self.n, -1)).reshape(q.shape)
         else:
             z = el.matvec(pc, q)
         return self.finish_precond(el.matvec(R, z))

@@ -92,19 +92,26 @@ def coarse_space(k0, mass_node, free3, h: float, alpha: float, beta: float, mode
     return u, 1.0 / lam
 
 
-def two_level_columns(blocks, u, inv_lam, dofs):
-    """Columns of the two-level preconditioner (:func:`coarse_space`) at ``dofs`` (m,), as a
-    (3N, m) array (host numpy): ``P e_d`` for each listed dof d.
+def two_level_apply(node_blocks, u, inv_lam, q):
+    """The two-level preconditioner (:func:`coarse_space`) on q (3N, m), numpy or jax:
+    ``U Λ⁻¹ Uᵀ q + (I − UUᵀ) D⁻¹ (I − UUᵀ) q`` in three thin products with U.
 
     Args:
-      blocks: (3, 3, N) node-block inverses; u: (3N, k) coarse modes; inv_lam: (k,).
+      node_blocks: ``D⁻¹`` as a function of a (3N, m) array; u: (3N, k); inv_lam: (k,).
     """
+    c = u.T @ q  # (k, m)
+    w = node_blocks(q - u @ c)
+    return w + u @ (c * inv_lam[:, None] - u.T @ w)
+
+
+def two_level_columns(blocks, u, inv_lam, dofs):
+    """Columns of the two-level preconditioner at ``dofs`` (m,), as a (3N, m) array (host
+    numpy, float64): ``P e_d`` for each listed dof d. blocks: (3, 3, N) node-block inverses."""
     n3, m = u.shape[0], len(dofs)
     e = np.zeros((n3, m))
     e[dofs, np.arange(m)] = 1.0
-    c = u[dofs].T  # Uᵀ E (k, m)
-    w = np.einsum("abn,bnm->anm", blocks, (e - u @ c).reshape(3, n3 // 3, m)).reshape(n3, m)
-    return w + u @ (c * inv_lam[:, None] - u.T @ w)
+    return two_level_apply(lambda x: np.einsum("abn,bnm->anm", blocks, x.reshape(
+        3, n3 // 3, m)).reshape(n3, m), u, inv_lam, e)
 
 
 def slot_columns(columns, n: int, slot_nodes):
