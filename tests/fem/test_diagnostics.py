@@ -3,6 +3,8 @@ residual and the cables' remaining length error. Checked to shrink with the iter
 (so it measures something), to stay under a stated bound on committed meshes at the default
 4 iterations, and to reach the env metrics."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -92,3 +94,36 @@ def test_clamped_beam_above_the_dense_limit_settles_to_its_sag_with_default_sett
     _, traj16 = run(fixed, p, fem.init_state(fixed), jnp.zeros((60, 0)), save_every=10)
     tip16 = np.asarray(traj16.x)[:, tip_idx, 2].mean(1) - h / 2
     np.testing.assert_allclose(tip16, tip, rtol=0.01)
+
+
+def test_iteration_count_is_what_each_copy_needed():
+    """``diag.cg_iterations``: the fixed count per solve (times the solves of the step), and in
+    the tolerance mode, per copy, the first count at which that copy's relative residual met
+    the tolerance: a fixed count of n reaches it and n − 1 does not, even when the copy ran in
+    a batch whose other copy needed more."""
+    sc = leg_scene("leg_coarse", params=fem.Params.create(mass=LEG_MASS, dtype=jnp.float32),
+                   dtype=jnp.float32)
+    # from a swinging, deformed state (at rest P is nearly A⁻¹ and CG stops at round-off early)
+    ramp = jnp.zeros((10, 3), jnp.float32).at[:, 0].set(jnp.linspace(0.0, 8.0, 10,
+                                                                      dtype=jnp.float32))
+    s0, _ = jax.jit(fem.rollout)(sc.body, sc.params, fem.init_state(sc.body), ramp)
+    u = jnp.array([[20.0, 10.0, 0.0], [8.0, 0.0, 0.0]], jnp.float32)  # a jump, and a hold
+
+    def step(u, **cfg):
+        body = sc.body.replace(config=dataclasses.replace(sc.body.config, **cfg))
+        state = jax.tree_util.tree_map(lambda a: jnp.stack([a] * len(u)), s0)
+        return jax.jit(fem.step_batch)(body, sc.params, state, u).diag
+
+    d = step(u, cg_iters=4)
+    np.testing.assert_array_equal(np.asarray(d.cg_iterations), [4.0, 4.0])
+    d = step(u, cg_iters=4, newton_iters=2)  # a Newton correction is a second solve
+    np.testing.assert_array_equal(np.asarray(d.cg_iterations), [8.0, 8.0])
+    tol = 1e-4
+    both = step(u, cg_iters=1, cg_tol=tol, cg_max_iters=300)
+    n = np.asarray(both.cg_iterations).astype(int)
+    assert np.all(np.asarray(both.residual) <= tol) and n[0] > n[1] > 1
+    for i in range(2):
+        alone = step(u[i:i + 1], cg_iters=1, cg_tol=tol, cg_max_iters=300)
+        assert int(alone.cg_iterations[0]) == n[i]
+        assert float(step(u[i:i + 1], cg_iters=int(n[i])).residual[0]) <= tol
+        assert float(step(u[i:i + 1], cg_iters=int(n[i]) - 1).residual[0]) > tol

@@ -104,7 +104,7 @@ class TripodLeg(Env):
 
     def metric_names(self):
         return ("reward", "reward_distance", "reward_success", "distance", "success",
-                "solver_residual")
+                "solver_residual", "solver_iterations")
 
     def reset(self, rng, hyper: dict | None = None):
         """New episode: a random reachable target; the copy's physical parameters (drawn when
@@ -146,6 +146,7 @@ class TripodLeg(Env):
         metrics = {k: v.astype(jnp.float32) for k, v in terms.items()}
         metrics.update(distance=d.astype(jnp.float32), success=success.astype(jnp.float32),
                        reward=reward, solver_residual=jnp.where(
-                           finite, ps.diag.residual, 0.0).astype(jnp.float32))
+                           finite, ps.diag.residual, 0.0).astype(jnp.float32),
+                       solver_iterations=ps.diag.cg_iterations.astype(jnp.float32))
         return state.replace(pipeline_state=ps, obs=self._observe(ps, info), reward=reward,
                              done=(~finite).astype(jnp.float32), metrics=metrics, info=info)

@@ -65,7 +65,8 @@ class SimulationError(RuntimeError):
 def _step_core(body: Body, pb, x, v, tension, u, contact_force):
     """One step for a batch in internal layout: x, v, contact_force (3, N, B); tension, u (C, B).
 
-    Returns ``(x, v, tension, contact_force, residual (B,), cable_error (B,))`` of the next step.
+    Returns ``(x, v, tension, contact_force, residual (B,), cable_error (B,), cg_iterations
+    (B,))`` of the next step.
     """
     cfg = body.config
     if cfg.integrator == "explicit":
@@ -75,7 +76,8 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
     smooth = cs is not None and cfg.floor.smooth
     it = dict(v_k=v, mu=jnp.zeros_like(u) if n_c else jnp.zeros((0, x.shape[-1]), x.dtype),
               p=jnp.zeros_like(x),
-              target=body.cable_rest[:, None] - u if mode != "force" else None, held=None)
+              target=body.cable_rest[:, None] - u if mode != "force" else None, held=None,
+              cg=jnp.zeros(x.shape[-1:], x.dtype))
     for k in range(cfg.newton_iters):
         it, cs, ops, r, active = _newton_solve(body, pb, k, x, v, tension, u, cs, it)
     v_k = it["v_k"]
@@ -93,7 +95,7 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
     residual = jnp.sqrt(dot(rk, rk) / ops.res_scale_sq)
     x_new = x + h * v_k
     return (x_new, v_k, new_tension, contact_force, residual,
-            _cable_error(body, x_new, it["target"], active, new_tension))
+            _cable_error(body, x_new, it["target"], active, new_tension), it["cg"])
 
 
 def _contact_terms(body: Body, pb, x, v, contact_force):
@@ -122,7 +124,8 @@ def _newton_solve(body: Body, pb, k: int, x, v, tension, u, cs, it):
 
     ``it`` carries the iterate: ``v_k`` (3, N, B), the accumulated cable impulses ``mu`` (C, B),
     contact reactions ``p`` (3, N, B) and the cable ``target`` lengths (clipped to the cable
-    speed limit at k = 0). Returns ``(it, cs, ops, r, active)``: the contact terms (refined by a
+    speed limit at k = 0), and ``cg`` (B,) the CG iterations so far. Returns
+    ``(it, cs, ops, r, active)``: the contact terms (refined by a
     second pass of the projected model), the last operators, the final residual and the cable
     rows solved for (None in force mode or without cables)."""
     cfg, h = body.config, body.config.dt
@@ -166,29 +169,29 @@ def _newton_solve(body: Body, pb, k: int, x, v, tension, u, cs, it):
     lagged_limit = bool(smooth and cfg.max_cable_tension is not None and n_c
                         and mode != "force")
     if mode == "force" or n_c == 0:
-        delta, r = solver.plain_solve(ops, rhs, delta_c, cable_force, cfg.cg_iters)
+        delta, r, n = solver.plain_solve(ops, rhs, delta_c, cable_force, cfg.cg_iters)
         dmu, c, active = jnp.zeros_like(mu_acc), None, None
     else:
         c = (target - length) / h - (cab.jac_apply(grad, body.cable_nodes, body.cable_w, v)
                                      if k == 0 else 0.0)
-        delta, dmu, r, active, held = _cable_solve(ops, k, grad, rhs, c, delta_c, length,
+        delta, dmu, r, n, active, held = _cable_solve(ops, k, grad, rhs, c, delta_c, length,
                                                    target, tension, v_k, mu_acc, lagged_limit,
                                                    held)
     contact_pass = cs is not None and not smooth and k == 0 and cfg.floor.passes == 2
     clamp_pass = (cfg.max_cable_tension is not None and k == 0 and n_c and mode != "force"
                   and not lagged_limit)
     if contact_pass:
-        cs, ops, delta, dmu, r = _second_pass(body, pb, ops, cs, grad, rhs0, c, active,
-                                              bool(clamp_pass), (delta, dmu, r), x, v,
-                                              cable_force)
+        cs, ops, delta, dmu, r, n = _second_pass(body, pb, ops, cs, grad, rhs0, c, active,
+                                                 bool(clamp_pass), (delta, dmu, r, n), x, v,
+                                                 cable_force)
     elif clamp_pass:
-        delta, dmu, r = solver.force_limit_pass(ops, grad, rhs, c, active, (delta, dmu, r),
-                                                delta_c)
+        delta, dmu, r, n = solver.force_limit_pass(ops, grad, rhs, c, active,
+                                                   (delta, dmu, r, n), delta_c)
     if cfg.rigid_balance and not body.has_fixed:
         delta = solver.rigid_balance(ops, delta, r)
     it = dict(v_k=(v_k + delta) * body.free[:, :, None], mu=mu_acc + dmu,
               p=p_acc + cs.constrained(r) if (cs is not None and not smooth) else p_acc,
-              target=target, held=held)
+              target=target, held=held, cg=it["cg"] + jax.lax.stop_gradient(n))
     return it, cs, ops, r, active
 
 
@@ -198,7 +201,7 @@ def _cable_solve(ops: Ops, k: int, grad, rhs, c, delta_c, length, target, tensio
     ``pull_only``'s two-pass active set on the sign of the tension). With ``lagged_limit``
     (the smooth contact's one-solve step) cables at the actuator's force limit in the last
     step are held at it, decided at k = 0 (``held`` (C, B) 0/1 is kept for later Newton
-    corrections). → ``(δ, Δμ, r, active rows (C, B), held)``."""
+    corrections). → ``(δ, Δμ, r, CG iterations (B,), active rows (C, B), held)``."""
     body, cfg, h = ops.body, ops.cfg, ops.h
     free_rows = jnp.ones_like(c)
     t_fixed = None
@@ -210,16 +213,17 @@ def _cable_solve(ops: Ops, k: int, grad, rhs, c, delta_c, length, target, tensio
         free_rows = 1.0 - held
     if cfg.cable_mode == "two_sided":
         active = free_rows
-        delta, dmu, r = solver.kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters, delta_c)
+        delta, dmu, r, n = solver.kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters, delta_c)
     else:  # pull_only: two-pass active set on the sign of the tension
         pred = length + h * cab.jac_apply(grad, body.cable_nodes, body.cable_w, v_k)
         active = ((pred > target) | (tension > 0)).astype(c.dtype) * free_rows
-        delta, dmu, r = solver.kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters, delta_c)
+        _, dmu, _, n1 = solver.kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters, delta_c)
         active = active * ((-(mu_acc + dmu)) > 0).astype(c.dtype)
-        delta, dmu, r = solver.kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters, delta_c)
+        delta, dmu, r, n = solver.kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters, delta_c)
+        n = n1 + n
     if t_fixed is not None:
         dmu = dmu - h * t_fixed  # held cables report their limited tension
-    return delta, dmu, r, active, held
+    return delta, dmu, r, n, active, held
 
 
 def _explicit_step(body: Body, pb, x, v, u, contact_force):
@@ -230,8 +234,9 @@ def _explicit_step(body: Body, pb, x, v, u, contact_force):
     held = (None if cfg.cable_mode == "force" else
             jnp.ones_like(u) if cfg.cable_mode == "two_sided" else (ten > 0).astype(u.dtype))
     target = body.cable_rest[:, None] - u
-    return (x_new, v_new, ten, contact_force, jnp.zeros((x.shape[-1],), x.dtype),
-            _cable_error(body, x_new, target, held, ten))
+    zero = jnp.zeros((x.shape[-1],), x.dtype)
+    return (x_new, v_new, ten, contact_force, zero,
+            _cable_error(body, x_new, target, held, ten), zero)
 
 
 def _cable_error(body: Body, x, target, held, tension):
@@ -252,9 +257,10 @@ def _second_pass(body: Body, pb, ops: Ops, cs, grad, rhs0, c, active, clamp: boo
     """Second solve of the projected / lagged contact models: add unpredicted floor hits,
     release adhesive contacts, clip the friction patches to their cones, and (``clamp``) hold
     cables of the first solve's ``active`` set beyond the actuator's force limit at it.
-    Returns ``(cs, ops, δ, μ, r)``."""
+    ``first`` is the first solve's ``(δ, μ, r, n)``. Returns ``(cs, ops, δ, μ, r, n)``, n the
+    CG iterations of both solves."""
     cfg, h = body.config, body.config.dt
-    delta, dmu, r = first
+    delta, dmu, r, n1 = first
     cs = materialise_contact(con.refine(
         cfg.floor, cs, body.contact_mask, x, v, v + delta, cs.constrained(r), h,
         pb["friction"], body.contact_patch))
@@ -262,13 +268,14 @@ def _second_pass(body: Body, pb, ops: Ops, cs, grad, rhs0, c, active, clamp: boo
     delta_c = cs.delta0 * body.free[:, :, None]
     rhs2 = (rhs0 + h * cs.friction) * ops.free
     if c is None:  # force mode or no cables
-        delta, r = solver.plain_solve(ops, rhs2, delta_c, cable_force, cfg.cg_iters)
-        return cs, ops, delta, dmu, r
+        delta, r, n = solver.plain_solve(ops, rhs2, delta_c, cable_force, cfg.cg_iters)
+        return cs, ops, delta, dmu, r, n1 + n
     if clamp:
-        delta, dmu, r = solver.resolve_limited(ops, grad, rhs2, c, active, dmu, delta_c)
+        delta, dmu, r, n = solver.resolve_limited(ops, grad, rhs2, c, active, dmu, delta_c)
     else:
-        delta, dmu, r = solver.kkt_solve(ops, grad, rhs2, c, active, cfg.cg_iters, delta_c)
-    return cs, ops, delta, dmu, r
+        delta, dmu, r, n = solver.kkt_solve(ops, grad, rhs2, c, active, cfg.cg_iters,
+                                            delta_c)
+    return cs, ops, delta, dmu, r, n1 + n
 
 
 def _explicit_core(body: Body, pb, x, v, u):
@@ -328,7 +335,7 @@ def init_state(body: Body, x=None, v=None) -> State:
             raise ValueError(f"{name} must have shape {body.rest_x.shape}, got {a.shape}")
     zero = jnp.zeros((), x.dtype)
     return State(x=x, v=v, t=zero, tension=jnp.zeros((body.n_cables,), x.dtype),
-                 contact=jnp.zeros_like(x), diag=Diagnostics(residual=zero, cable_error=zero))
+                 contact=jnp.zeros_like(x), diag=Diagnostics.zeros(zero))
 
 
 def _is_concrete(a) -> bool:
@@ -363,12 +370,12 @@ def step_batch(body: Body, params: Params, state: State, u) -> State:
     batch = state.x.shape[0]
     u = check_controls(body, u, batch)
     pb = batched_params(params, batch, body.rest_x.dtype)
-    x, v, ten, fc, res, err = _step_core(body, pb, to_internal(state.x),
+    x, v, ten, fc, res, err, n_cg = _step_core(body, pb, to_internal(state.x),
                                          to_internal(state.v), state.tension.T, u.T,
                                          to_internal(state.contact))
     return State(x=from_internal(x), v=from_internal(v), t=state.t + body.config.dt,
                  tension=ten.T, contact=from_internal(fc),
-                 diag=Diagnostics(residual=res, cable_error=err))
+                 diag=Diagnostics(residual=res, cable_error=err, cg_iterations=n_cg))
 
 
 def step(body: Body, params: Params, state: State, u) -> State:
@@ -407,7 +414,7 @@ def rollout(body: Body, params: Params, state: State, controls, *, batched: bool
                          f"{len(controls)}")
     if state.diag is None:  # a state built by hand: the scan carries the step's diagnostics
         zero = jnp.zeros(state.t.shape, state.x.dtype)
-        state = state.replace(diag=Diagnostics(residual=zero, cable_error=zero))
+        state = state.replace(diag=Diagnostics.zeros(zero))
     fn = step_batch if batched else step
     one = jax.checkpoint(fn) if remat else fn
 

@@ -25,7 +25,10 @@ def pcg(ops: Ops, rhs, x0, split, iters: int, y0):
 
     ``split(r) → (r̃, z, y)`` returns the residual to keep, the search-direction residual and
     the multipliers removed from r (plain CG: ``(r, P r, None)``; see :func:`kkt_solve`).
-    Returns ``(x, Σ y, r)`` with r the final (reduced) residual.
+    Returns ``(x, Σ y, r, n)`` with r the final (reduced) residual and n (B,) the iterations
+    each copy used: those that moved it (a copy whose preconditioned residual is at round-off
+    stops), and in the tolerance mode only those it needed, the batch running on to its
+    slowest copy.
     """
     r, z, y = split(ops.system(x0) - rhs)
     ysum = None if y0 is None else y0 + y
@@ -34,12 +37,19 @@ def pcg(ops: Ops, rhs, x0, split, iters: int, y0):
     # Stop (per copy) once the preconditioned residual has dropped by ~1/eps: past that, α is
     # a ratio of two round-off numbers.
     floor = (10.0 * jnp.finfo(rhs.dtype).eps) ** 2 * jnp.maximum(rz, TINY)
+    tol = ops.cg_tol
+    bound = None if tol is None else tol * tol * ops.res_scale_sq
 
-    def body_fn(_, carry):
-        x, r, d, rz, ys = carry
+    def unconverged(r):  # (B,) relative residual above the tolerance
+        rk = ops.keep(r) * ops.free
+        return dot(rk, rk) > bound
+
+    def body_fn(i, carry):
+        x, r, d, rz, ys, n = carry
         ad = ops.system(d)
         dad = dot(d, ad)
         ok = (dad > TINY) & (rz > floor)
+        used = ok if tol is None else ok & ((i < iters) | unconverged(r))
         alpha = jnp.where(ok, rz / jnp.where(ok, dad, 1.0), 0.0)
         x = x + alpha * d
         r, z, y = split(r + alpha * ad)
@@ -47,27 +57,23 @@ def pcg(ops: Ops, rhs, x0, split, iters: int, y0):
             ys = ys + y
         rz_new = dot(r, z)
         beta = jnp.where(ok, rz_new / jnp.where(ok, rz, 1.0), 0.0)
-        return x, r, jnp.where(ok, -z + beta * d, d), jnp.where(ok, rz_new, rz), ys
+        return (x, r, jnp.where(ok, -z + beta * d, d), jnp.where(ok, rz_new, rz), ys,
+                n + used.astype(rhs.dtype))
 
-    tol = ops.cg_tol
+    n0 = jnp.zeros_like(rz)
     if tol is None:
-        x, r, _, _, ysum = jax.lax.fori_loop(0, iters, body_fn, (x0, r, d, rz, ysum))
-        return x, ysum, r
+        x, r, _, _, ysum, n = jax.lax.fori_loop(0, iters, body_fn, (x0, r, d, rz, ysum, n0))
+        return x, ysum, r, n
     # tolerance mode: at least ``iters``, then until every copy's relative residual is ≤ tol
-    bound = tol * tol * ops.res_scale_sq
     cap = max(iters, ops.cfg.cg_max_iters)
-
-    def unconverged(r):
-        rk = ops.keep(r) * ops.free
-        return jnp.any(dot(rk, rk) > bound)
 
     def cond(c):
         i, carry = c
-        return (i < iters) | ((i < cap) & unconverged(carry[1]))
+        return (i < iters) | ((i < cap) & jnp.any(unconverged(carry[1])))
 
-    _, (x, r, _, _, ysum) = jax.lax.while_loop(
-        cond, lambda c: (c[0] + 1, body_fn(c[0], c[1])), (0, (x0, r, d, rz, ysum)))
-    return x, ysum, r
+    _, (x, r, _, _, ysum, n) = jax.lax.while_loop(
+        cond, lambda c: (c[0] + 1, body_fn(c[0], c[1])), (0, (x0, r, d, rz, ysum, n0)))
+    return x, ysum, r, n
 
 
 def _plain_split(ops: Ops):
@@ -80,8 +86,8 @@ def plain_solve(ops: Ops, rhs, delta_c, cable_force, iters: int):
     if cable_force is not None:
         rhs = rhs - cable_force * ops.free
     x0 = jnp.zeros_like(rhs) if delta_c is None else delta_c
-    delta, _, r = pcg(ops, rhs, x0, _plain_split(ops), iters, None)
-    return delta, r
+    delta, _, r, n = pcg(ops, rhs, x0, _plain_split(ops), iters, None)
+    return delta, r, n
 
 
 @jax.named_scope("cable_columns")
@@ -129,8 +135,9 @@ def kkt_solve(ops: Ops, grad, rhs, c, active, iters: int, delta_c=None):
       delta_c: (3, N, B) prescribed values of the constrained components (or None: 0).
 
     Returns:
-      ``(δ (3, N, B), μ (C, B), r (3, N, B))``; μ is zero on inactive rows; r is the final
-      residual ``A δ − rhs − Jᵀμ``, which on the constrained components is the reaction p.
+      ``(δ (3, N, B), μ (C, B), r (3, N, B), n (B,))``; μ is zero on inactive rows; r is the
+      final residual ``A δ − rhs − Jᵀμ``, which on the constrained components is the reaction
+      p; n the CG iterations (see :func:`pcg`).
     """
     body = ops.body
     n_c = body.n_cables
@@ -139,8 +146,8 @@ def kkt_solve(ops: Ops, grad, rhs, c, active, iters: int, delta_c=None):
                               n_nodes=body.n_nodes)
     x0 = jnp.zeros_like(rhs) if delta_c is None else delta_c
     if n_c == 0:
-        delta, _, r = pcg(ops, rhs, x0, _plain_split(ops), iters, None)
-        return delta, jnp.zeros_like(c), r
+        delta, _, r, n = pcg(ops, rhs, x0, _plain_split(ops), iters, None)
+        return delta, jnp.zeros_like(c), r, n
     pcols, W = cable_columns(ops, grad, active)
 
     def w_solve(y):  # y (C, B)
@@ -161,10 +168,10 @@ def kkt_solve(ops: Ops, grad, rhs, c, active, iters: int, delta_c=None):
         return r - jac_t(y) * ops.free, pr - combine(y), y
 
     delta0 = x0 + combine(w_solve((c - (jac(x0) if delta_c is not None else 0.0)) * active))
-    delta, mu, r = pcg(ops, rhs, delta0, split, iters, jnp.zeros_like(c))
+    delta, mu, r, n = pcg(ops, rhs, delta0, split, iters, jnp.zeros_like(c))
     # Remove round-off drift off the constraint manifold (exact for the linearised constraint).
     delta = delta + combine(w_solve((c - jac(delta)) * active))
-    return delta, mu * active, r
+    return delta, mu * active, r, n
 
 
 def held_cables(tmax, tension, length, target):
@@ -189,28 +196,32 @@ def _limit_tensions(ops: Ops, dmu, active):
 
 
 def resolve_limited(ops: Ops, grad, rhs, c, active, dmu, delta_c):
-    """Re-solve with the saturated cables force-controlled at the limit → (δ, μ, r); μ reports
-    the limited tensions as −μ/h. ``rhs`` is masked to the free dofs."""
+    """Re-solve with the saturated cables force-controlled at the limit → (δ, μ, r, n); μ
+    reports the limited tensions as −μ/h. ``rhs`` is masked to the free dofs."""
     body, h = ops.body, ops.h
     saturated, t_fixed = _limit_tensions(ops, dmu, active)
     jac_t = functools.partial(cab.jac_transpose_apply, grad, body.cable_nodes, body.cable_w,
                               n_nodes=body.n_nodes)
     rhs2 = (rhs - h * jac_t(t_fixed)) * ops.free
-    delta, dmu2, r = kkt_solve(ops, grad, rhs2, c, active * (1.0 - saturated),
-                                ops.cfg.cg_iters, delta_c)
-    return delta, dmu2 - h * t_fixed, r
+    delta, dmu2, r, n = kkt_solve(ops, grad, rhs2, c, active * (1.0 - saturated),
+                                   ops.cfg.cg_iters, delta_c)
+    return delta, dmu2 - h * t_fixed, r, n
 
 
 def force_limit_pass(ops: Ops, grad, rhs, c, active, first, delta_c):
     """The actuator force limit without a contact re-solve: the re-solve runs only when a cable
     of some copy exceeds the limit (``lax.cond`` on the whole batch; in walking none does, and
     the step stays one linear solve). Inside an outer ``vmap`` of :func:`step_batch` the
-    condition becomes a select and both branches run (same results)."""
-    delta, dmu, r = first
+    condition becomes a select and both branches run (same results). ``first`` and the
+    result are ``(δ, μ, r, n)``, n the iterations of both solves."""
+    delta, dmu, r, n = first
     saturated, _ = _limit_tensions(ops, dmu, active)
-    return jax.lax.cond(jnp.any(saturated > 0),
-                        lambda: resolve_limited(ops, grad, rhs, c, active, dmu, delta_c),
-                        lambda: (delta, dmu, r))
+
+    def resolve():
+        *out, n2 = resolve_limited(ops, grad, rhs, c, active, dmu, delta_c)
+        return (*out, n + n2)
+
+    return jax.lax.cond(jnp.any(saturated > 0), resolve, lambda: (delta, dmu, r, n))
 
 
 #: Floor load (a fraction of the copy's weight) below which :func:`rigid_balance` fades in on

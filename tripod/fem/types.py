@@ -139,10 +139,22 @@ class Diagnostics:
       cable_error: () largest |L − L_target| (mm) at the end of the step over the cables held
         to a length (not force-controlled, slack or held at the force limit): the linearised
         constraint is met exactly, this is its nonlinear remainder.
+      cg_iterations: () CG iterations the step's linear solves took for this copy, summed over
+        its solves (the projected floor makes two, a force-limit re-solve or a Newton
+        correction adds one each): ``cg_iters`` per solve in the fixed count (fewer once a
+        solve is exact to round-off), in the tolerance mode those this copy needed to reach
+        ``cg_tol`` (the batch runs on to its slowest copy). A float, like the other fields; 0
+        for the explicit integrator.
     """
 
     residual: jnp.ndarray
     cable_error: jnp.ndarray
+    cg_iterations: jnp.ndarray
+
+    @classmethod
+    def zeros(cls, zero):
+        """Every field ``zero`` (the diagnostics of a state before its first step)."""
+        return cls(residual=zero, cable_error=zero, cg_iterations=zero)
 
 
 @struct.dataclass
