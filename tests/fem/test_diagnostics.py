@@ -127,3 +127,8 @@ def test_iteration_count_is_what_each_copy_needed():
         assert int(alone.cg_iterations[0]) == n[i]
         assert float(step(u[i:i + 1], cg_iters=int(n[i])).residual[0]) <= tol
         assert float(step(u[i:i + 1], cg_iters=int(n[i]) - 1).residual[0]) > tol
+    # a tolerance below float32 round-off ends where CG stalls, not at the cap (10⁹ trips of
+    # the loop would hang the step)
+    tiny = step(u, cg_iters=1, cg_tol=1e-12, cg_max_iters=10**9)
+    assert np.all(np.asarray(tiny.residual) < 1e-5)
+    assert np.all(np.asarray(tiny.cg_iterations) < 50)

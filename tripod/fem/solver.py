@@ -65,11 +65,13 @@ def pcg(ops: Ops, rhs, x0, split, iters: int, y0):
         x, r, _, _, ysum, n = jax.lax.fori_loop(0, iters, body_fn, (x0, r, d, rz, ysum, n0))
         return x, ysum, r, n
     # tolerance mode: at least ``iters``, then until every copy's relative residual is ≤ tol
+    # or at round-off (a tolerance below float precision stops there, not at the cap)
     cap = max(iters, ops.cfg.cg_max_iters)
 
     def cond(c):
         i, carry = c
-        return (i < iters) | ((i < cap) & jnp.any(unconverged(carry[1])))
+        moving = carry[3] > floor
+        return (i < iters) | ((i < cap) & jnp.any(unconverged(carry[1]) & moving))
 
     _, (x, r, _, _, ysum, n) = jax.lax.while_loop(
         cond, lambda c: (c[0] + 1, body_fn(c[0], c[1])), (0, (x0, r, d, rz, ysum, n0)))

@@ -192,8 +192,8 @@ class SimConfig:
         iterations of nonlinear backward Euler (rotations and forces re-evaluated).
       cg_iters: preconditioned CG iterations per linear solve (fixed, so it jits and vmaps).
       cg_tol: tolerance mode: after ``cg_iters`` iterations, go on until the relative residual
-        (:class:`Diagnostics`, of every copy of the batch) is at most this, or
-        ``cg_max_iters``. A while loop: forward-mode derivatives only, no ``jax.grad``.
+        (:class:`Diagnostics`, of every copy of the batch) is at most this, or ``cg_max_iters``,
+        or the copies left have stalled at round-off (a tolerance below it costs nothing). A while loop: forward-mode derivatives only, no ``jax.grad``.
         ``None``: fixed count. ``"auto"`` (default): None with the dense preconditioner,
         1e-4 with the others (meshes above ``dense_max_dofs``), whose few fixed
         iterations can leave part of a solve undone: with block-Jacobi a clamped beam of
