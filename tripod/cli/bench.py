@@ -199,7 +199,8 @@ def run(argv=None) -> Path:
     jobs = [(m, c, t) for m in a.meshes for t in a.tangents for c in a.copies]
     print(f"device: {machine['device']} ({machine['platform']}), cpu: {machine.get('cpu')}")
     print(f"{'mesh':14s} {'tets':>6s} {'tangent':8s} {'copies':>6s} {'env-steps/s':>12s} "
-          f"{'Melem-it/s':>11s} {'us/copy-step':>12s} {'compile s':>9s} {'residual':>9s}")
+          f"{'Melem-it/s':>11s} {'us/copy-step':>12s} {'compile s':>9s} {'residual':>9s} "
+          f"{'CG its':>6s}")
     for mesh, copies, tangent in tqdm(jobs, desc="bench", leave=False, disable=a.no_progress):
         r = bench_one(mesh, copies, tangent, a.cg_iters, a.steps,
                       max_cable_speed=a.max_cable_speed or None, floor=a.floor,
@@ -211,7 +212,7 @@ def run(argv=None) -> Path:
         tqdm.write(f"{mesh:14s} {r['n_tets']:6d} {tangent:8s} {copies:6d} "
                    f"{r['env_steps_per_s']:12.0f} {r['element_iterations_per_s'] / 1e6:11.2f} "
                    f"{r['us_per_copy_step']:12.1f} {r['compile_plus_first_run_s']:9.1f} "
-                   f"{r['residual_max']:9.1e}"
+                   f"{r['residual_max']:9.1e} {r['cg_iterations_max']:6.0f}"
                    + ("" if r["finite"] else "  NON-FINITE STATE"))
     out = Path(a.out) if a.out else Path("runs/bench") / (
         f"bench-{machine['platform']}-{machine['device'].replace(' ', '_')}.json")

@@ -192,12 +192,13 @@ class SimConfig:
         iterations of nonlinear backward Euler (rotations and forces re-evaluated).
       cg_iters: preconditioned CG iterations per linear solve (fixed, so it jits and vmaps).
       cg_tol: tolerance mode: after ``cg_iters`` iterations, go on until the relative residual
-        (:class:`Diagnostics`, of every copy of the batch) is at most this, or ``cg_max_iters``,
-        or the copies left have stalled at round-off (a tolerance below it costs nothing). A while loop: forward-mode derivatives only, no ``jax.grad``.
-        ``None``: fixed count. ``"auto"`` (default): None with the dense preconditioner,
-        1e-4 with the others (meshes above ``dense_max_dofs``), whose few fixed
-        iterations can leave part of a solve undone: with block-Jacobi a clamped beam of
-        ~10k tetrahedra swung at a fraction of its bending frequency instead of settling.
+        (:class:`Diagnostics`, of every copy of the batch) is at most this, or ``cg_max_iters``, or
+        the copies left have stalled at round-off (a tolerance below it costs nothing). A while
+        loop: forward-mode derivatives only, no ``jax.grad``. ``None``: fixed count. ``"auto"``
+        (default): None with the dense preconditioner, 1e-4 with the others (meshes above
+        ``dense_max_dofs``), whose few fixed iterations can leave part of a solve undone: with
+        block-Jacobi a clamped beam of ~10k tetrahedra swung at a fraction of its bending frequency
+        instead of settling.
       cg_max_iters: iteration cap of the tolerance mode (at least ``cg_iters`` run).
       tangent: stiffness used in the implicit matrix: ``"element"`` (default) is SOFA's
         per-element corotational tangent ``Σ Q K0 Qᵀ``; ``"warped"`` rotates one shared sparse
