@@ -1,6 +1,7 @@
 """Training (smoke on TripodLeg), exact resume, checkpoints, the eval CLI on the shipped policy."""
 
 import dataclasses
+import hashlib
 import json
 import shutil
 from pathlib import Path
@@ -9,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import serialization
 from orbax import checkpoint as ocp
 
 from tripod.cli import eval as eval_cli
@@ -138,6 +140,16 @@ def test_killed_run_resumes_to_the_same_parameters_bit_for_bit(uninterrupted, tm
                   evaluate=False, _after_checkpoint=_stop_after(stop))
     run = tmp_path / "run"
     assert not (run / "final").exists()
+    if not corrupt:  # a trainer state of another version (a field it lacks): a clear error
+        old = shutil.copytree(run, tmp_path / "old")
+        ckpt = sorted((old / "checkpoints").iterdir())[-1]
+        state = serialization.msgpack_restore((ckpt / checkpoints.STATE_FILE).read_bytes())
+        del state["state"]["env_state"]["pipeline_state"]["diag"]["cg_iterations"]
+        data = serialization.msgpack_serialize(state)
+        (ckpt / checkpoints.STATE_FILE).write_bytes(data)
+        (ckpt / checkpoints.STATE_SUM).write_text(hashlib.sha256(data).hexdigest())
+        with pytest.raises(ValueError, match="another version of tripod.*cg_iterations"):
+            ppo.train(resume=old, progress=False, evaluate=False)
     if corrupt:
         newest = sorted((run / "checkpoints").iterdir())[-1] / "trainer_state.msgpack"
         newest.write_bytes(newest.read_bytes()[:1000])

@@ -310,7 +310,17 @@ def _restore(run: Path, prog):
     if ckpt is None:
         print(f"tripod.train: {run} has no intact checkpoint; starting it over")
         return 0, [], None
-    ts = serialization.from_state_dict(prog.state_shape(1), saved["state"])
+    target = prog.state_shape(1)
+    try:
+        ts = serialization.from_state_dict(target, saved["state"])
+    except (ValueError, KeyError, TypeError) as err:  # flax names the missing field
+        raise ValueError(f"cannot resume {run}: {ckpt.name} holds the trainer state of another "
+                         f"version of tripod ({err}); train it again") from None
+    shapes = [np.shape(a) for a in jax.tree_util.tree_leaves(ts)]
+    want = [tuple(a.shape) for a in jax.tree_util.tree_leaves(target)]
+    if shapes != want:
+        raise ValueError(f"cannot resume {run}: {ckpt.name} holds a trainer state of other "
+                         f"shapes than its config builds; train it again")
     ts = jax.tree_util.tree_map(jax.numpy.asarray, ts)
     curves = {k: list(np.asarray(v)) for k, v in saved["curves"].items()}
     rows = []
