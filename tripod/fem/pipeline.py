@@ -124,10 +124,10 @@ def _newton_solve(body: Body, pb, k: int, x, v, tension, u, cs, it):
 
     ``it`` carries the iterate: ``v_k`` (3, N, B), the accumulated cable impulses ``mu`` (C, B),
     contact reactions ``p`` (3, N, B) and the cable ``target`` lengths (clipped to the cable
-    speed limit at k = 0), and ``cg`` (B,) the CG iterations so far. Returns
-    ``(it, cs, ops, r, active)``: the contact terms (refined by a
-    second pass of the projected model), the last operators, the final residual and the cable
-    rows solved for (None in force mode or without cables)."""
+    speed limit at k = 0), and ``cg`` (B,) the CG iterations so far. Returns ``(it, cs, ops,
+    r, active)``: the contact terms (refined by a second pass of the projected model), the last
+    operators, the final residual and the cable rows solved for (None in force mode or without
+    cables)."""
     cfg, h = body.config, body.config.dt
     mode, n_c = cfg.cable_mode, body.n_cables
     smooth = cs is not None and cfg.floor.smooth
