@@ -40,16 +40,18 @@ def pcg(ops: Ops, rhs, x0, split, iters: int, y0):
     tol = ops.cg_tol
     bound = None if tol is None else tol * tol * ops.res_scale_sq
 
-    def unconverged(r):  # (B,) relative residual above the tolerance
+    def unconverged(r):  # (B,) relative residual above the tolerance (None: fixed count)
+        if tol is None:
+            return None
         rk = ops.keep(r) * ops.free
         return dot(rk, rk) > bound
 
     def body_fn(i, carry):
-        x, r, d, rz, ys, n = carry
+        x, r, d, rz, ys, n, open_ = carry  # open_: unconverged(r), once per iteration
         ad = ops.system(d)
         dad = dot(d, ad)
         ok = (dad > TINY) & (rz > floor)
-        used = ok if tol is None else ok & ((i < iters) | unconverged(r))
+        used = ok if tol is None else ok & ((i < iters) | open_)
         alpha = jnp.where(ok, rz / jnp.where(ok, dad, 1.0), 0.0)
         x = x + alpha * d
         r, z, y = split(r + alpha * ad)
@@ -58,23 +60,22 @@ def pcg(ops: Ops, rhs, x0, split, iters: int, y0):
         rz_new = dot(r, z)
         beta = jnp.where(ok, rz_new / jnp.where(ok, rz, 1.0), 0.0)
         return (x, r, jnp.where(ok, -z + beta * d, d), jnp.where(ok, rz_new, rz), ys,
-                n + used.astype(rhs.dtype))
+                n + used.astype(rhs.dtype), unconverged(r))
 
-    n0 = jnp.zeros_like(rz)
+    init = (x0, r, d, rz, ysum, jnp.zeros_like(rz), unconverged(r))
     if tol is None:
-        x, r, _, _, ysum, n = jax.lax.fori_loop(0, iters, body_fn, (x0, r, d, rz, ysum, n0))
+        x, r, _, _, ysum, n, _ = jax.lax.fori_loop(0, iters, body_fn, init)
         return x, ysum, r, n
     # tolerance mode: at least ``iters``, then until every copy's relative residual is ≤ tol
     # or at round-off (a tolerance below float precision stops there, not at the cap)
     cap = max(iters, ops.cfg.cg_max_iters)
 
     def cond(c):
-        i, carry = c
-        moving = carry[3] > floor
-        return (i < iters) | ((i < cap) & jnp.any(unconverged(carry[1]) & moving))
+        i, (_, _, _, rz, _, _, open_) = c
+        return (i < iters) | ((i < cap) & jnp.any(open_ & (rz > floor)))
 
-    _, (x, r, _, _, ysum, n) = jax.lax.while_loop(
-        cond, lambda c: (c[0] + 1, body_fn(c[0], c[1])), (0, (x0, r, d, rz, ysum, n0)))
+    _, (x, r, _, _, ysum, n, _) = jax.lax.while_loop(
+        cond, lambda c: (c[0] + 1, body_fn(c[0], c[1])), (0, init))
     return x, ysum, r, n
 
 
