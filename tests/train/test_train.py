@@ -150,6 +150,13 @@ def test_killed_run_resumes_to_the_same_parameters_bit_for_bit(uninterrupted, tm
         (ckpt / checkpoints.STATE_SUM).write_text(hashlib.sha256(data).hexdigest())
         with pytest.raises(ValueError, match="another version of tripod.*cg_iterations"):
             ppo.train(resume=old, progress=False, evaluate=False)
+        # every field there, one of other shape (a state of another env or network size)
+        state["state"]["env_state"]["pipeline_state"]["diag"]["cg_iterations"] = np.zeros(3)
+        data = serialization.msgpack_serialize(state)
+        (ckpt / checkpoints.STATE_FILE).write_bytes(data)
+        (ckpt / checkpoints.STATE_SUM).write_text(hashlib.sha256(data).hexdigest())
+        with pytest.raises(ValueError, match="other shapes than its config builds"):
+            ppo.train(resume=old, progress=False, evaluate=False)
     if corrupt:
         newest = sorted((run / "checkpoints").iterdir())[-1] / "trainer_state.msgpack"
         newest.write_bytes(newest.read_bytes()[:1000])
