@@ -178,6 +178,37 @@ def test_killed_run_resumes_to_the_same_parameters_bit_for_bit(uninterrupted, tm
         ppo.train(resume=run, ppo_overrides={"seed": 1})
 
 
+def test_a_run_trained_further_has_the_parameters_of_one_trained_that_long(uninterrupted,
+                                                                            tmp_path, capsys):
+    """``extend``: a finished two-epoch run trained further to three epochs, in a new folder,
+    ends with the parameters, bit for bit, of the three-epoch run trained from the start, and
+    its last evaluation is that run's (the same evaluation key); the source is untouched."""
+    short = ppo.train("smoke", ppo_overrides=dict(num_evals=3, num_timesteps=4000),
+                      out=tmp_path, run_name="short", progress=False, evaluate=False)
+    files = {p: p.read_bytes() for p in short.rglob("*") if p.is_file()}
+    with pytest.raises(ValueError, match="has trained 5,120"):  # two epochs of 2,560
+        ppo.extend(short, 5000, progress=False)
+    capsys.readouterr()
+    run = ppo.extend(short, 6000, progress=False, evaluate=False)
+    assert run == tmp_path / "short-7k"
+    assert "7,680 env steps, resumed at 5,120" in capsys.readouterr().out  # one epoch trained
+    for a, b in zip(_leaves(uninterrupted / "final"), _leaves(run / "final"), strict=True):
+        np.testing.assert_array_equal(a, b)
+    cfg = json.loads((run / "config.json").read_text())
+    assert (cfg["ppo"]["num_timesteps"], cfg["ppo"]["num_evals"]) == (7680, 4)
+    assert cfg["extended_from"] == str((short / "checkpoints" / f"{5120:012d}").absolute())
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    ref = [json.loads(x) for x in (uninterrupted / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [r["step"] for r in ref] == [0, 2560, 5120, 7680]
+    assert rows[:3] == [json.loads(x) for x in (short / "metrics.jsonl").read_text()
+                        .splitlines()]
+    assert rows[-1]["eval/episode_reward"] == ref[-1]["eval/episode_reward"]
+    assert cfg["train_seconds"] >= rows[-1]["wall_s"] > rows[2]["wall_s"]
+    assert {p: p.read_bytes() for p in short.rglob("*") if p.is_file()} == files
+    with pytest.raises(FileExistsError):
+        ppo.extend(short, 6000, progress=False)
+
+
 def test_the_progress_bar_moves_between_evaluations_and_only_with_a_bar(tmp_path, monkeypatch):
     """With a bar, the epoch program tells the host the env steps of every unroll (a
     ``jax.debug.callback``), so the bar moves between evaluations: in all, exactly the env

@@ -9,6 +9,7 @@ Examples::
     python -m tripod.train --preset gpu      # long GPU run (raw cable actions)
     python -m tripod.train --env-set success_bonus=1000 --ppo-set learning_rate=1e-4
     python -m tripod.train --resume runs/train-TripodWalk-…  # continue a killed run exactly
+    python -m tripod.train --extend runs/raw --steps 900000  # train a run further (new folder)
     python -m tripod.train --config runs/sweep-…/best_config.json   # a sweep's best config
 """
 
@@ -16,7 +17,7 @@ from __future__ import annotations
 
 from tripod.cli.common import ArgumentParser, UsageError, add_common, guard, key_values, read_json
 from tripod.train.config import PRESETS
-from tripod.train.ppo import train
+from tripod.train.ppo import extend, train
 
 PROG = "python -m tripod.train"
 
@@ -43,6 +44,11 @@ def parser() -> ArgumentParser:
     p.add_argument("--resume", default=None, metavar="RUN",
                    help="continue this run folder from its newest intact checkpoint, with its "
                         "own config (no other settings)")
+    p.add_argument("--extend", default=None, metavar="RUN",
+                   help="train this run (finished or not) further, from its newest intact "
+                        "checkpoint, in a new folder (--out/--name, default runs/<RUN>-<steps>k): "
+                        "whole epochs of its own size up to --steps env steps in all, with its "
+                        "own config (no other settings)")
     p.add_argument("--name", default=None, help="run folder name")
     p.add_argument("--no-eval", action="store_true", help="skip the final evaluation")
     p.add_argument("--config", default=None,
@@ -56,11 +62,24 @@ def run(argv=None):
     a = parser().parse_args(argv)
     if a.resume:
         extra = [f"--{k.replace('_', '-')}" for k in ("preset", "env", "env_set", "ppo_set",
-                                                      "steps", "seed", "name", "config")
+                                                      "steps", "seed", "name", "config",
+                                                      "extend")
                  if getattr(a, k) is not None]
         if extra:
             raise UsageError(f"--resume continues a run with its own config; drop {extra}")
         out = train(resume=a.resume, progress=not a.no_progress, evaluate=not a.no_eval)
+        print(f"run folder: {out}")
+        return out
+    if a.extend:
+        extra = [f"--{k.replace('_', '-')}" for k in ("preset", "env", "env_set", "ppo_set",
+                                                      "seed", "config")
+                 if getattr(a, k) is not None]
+        if extra:
+            raise UsageError(f"--extend trains a run further with its own config; drop {extra}")
+        if a.steps is None:
+            raise UsageError("--extend needs --steps: the env steps in all, counting the run's")
+        out = extend(a.extend, a.steps, out=a.out, run_name=a.name,
+                     progress=not a.no_progress, evaluate=not a.no_eval)
         print(f"run folder: {out}")
         return out
     env_name, env_set, ppo, preset = a.env, {}, {}, a.preset

@@ -114,10 +114,9 @@ class Program:
         c = ppo
         if (c.batch_size * c.num_minibatches) % c.num_envs:
             raise ValueError("batch_size × num_minibatches must be a multiple of num_envs")
-        self.steps_per_training_step = c.batch_size * c.unroll_length * c.num_minibatches
+        self.steps_per_training_step = self.training_step_size(c)
         self.evals_after_init = max(c.num_evals - 1, 1)
-        self.training_steps_per_epoch = int(math.ceil(
-            c.num_timesteps / (self.evals_after_init * self.steps_per_training_step)))
+        self.training_steps_per_epoch = self.epoch_steps(c)
         self.normalize = (running_statistics.normalize if c.normalize_observations
                           else (lambda x, y: x))
         self.net = network_factory(c)(env.observation_size, env.action_size,
@@ -275,6 +274,18 @@ class Program:
         return out
 
     # ------------------------------------------------------------------ many at once
+    @staticmethod
+    def training_step_size(c) -> int:
+        """Env steps per training step of PPO settings ``c`` (one batch of unrolls)."""
+        return c.batch_size * c.unroll_length * c.num_minibatches
+
+    @staticmethod
+    def epoch_steps(c) -> int:
+        """Training steps per epoch (between two evaluations) of PPO settings ``c``: Brax's
+        ``num_timesteps / (num_evals − 1)`` env steps, rounded up to whole training steps."""
+        return int(math.ceil(c.num_timesteps / (max(c.num_evals - 1, 1)
+                                                * Program.training_step_size(c))))
+
     def run(self, seeds, hypers: dict, on_eval=None, resume=None, on_checkpoint=None):
         """Train K configurations together.
 

@@ -18,12 +18,19 @@ with its own config, to the same total steps, appending to its metrics and Tenso
 run killed at any moment loses at most the work since its last evaluation, and on a CPU it
 ends with the same parameters, bit for bit, as the run never stopped (the same compiled
 program continues from the same saved arrays).
+
+``extend(RUN, steps)`` trains a run further, finished or not, in a new run folder: it starts
+from the run's newest intact trainer state and adds whole epochs of the run's own size until
+``steps`` env steps in all (one evaluation and checkpoint after each, as before). On a CPU its
+parameters are, bit for bit, those of one run trained to that length from the start.
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import math
+import shutil
 import threading
 import time
 from pathlib import Path
@@ -281,12 +288,64 @@ def _new_run(out, run_name, name, env_cfg, cfg, preset, **extra):
                      device=f"{device.platform}:{device.device_kind}", **extra)
 
 
-def _resumed(resume):
-    """(run, resolved config, env name, env config, PPOConfig) of a run folder to continue."""
-    run = Path(resume)
+def extend(source: str | Path, steps: int, out: str | Path | None = None,
+           run_name: str | None = None, progress: bool = True, evaluate: bool = True) -> Path:
+    """Train a run further, in a new run folder (the source is left as it is).
+
+    The new run starts from the source's newest intact trainer state and trains whole epochs
+    of the source's size (its ``num_timesteps / (num_evals − 1)``, rounded up to whole
+    training steps) until at least ``steps`` env steps in all; its config is the source's with
+    ``num_timesteps`` and ``num_evals`` grown to match and ``extended_from`` naming the
+    checkpoint. The epoch program, the training key and the optimiser state carry on, so the
+    parameters are those of one run trained that long from the start; only the evaluations'
+    goals differ (their keys are split from the seed over the new number of evaluations). It
+    is itself a run folder: ``train(resume=...)`` continues it if it is stopped.
+
+    Args:
+      source: a run folder trained by :func:`train` (finished or stopped).
+      steps: env steps in all, counting the source's; more than it has trained.
+      out, run_name: the new folder is ``out/run_name`` (default: beside the source, named
+        ``<source>-<steps/1000>k``).
+      progress, evaluate: as for :func:`train`.
+
+    Returns the new run folder.
+    """
+    src, resolved, name, env_cfg, cfg = _read_run(source, "extend")
+    epoch = batched.Program.epoch_steps(cfg) * batched.Program.training_step_size(cfg)
+    ckpt, saved = load_trainer_state(src, report=lambda m: print(f"tripod.train: {m}"))
+    if ckpt is None:
+        raise ValueError(f"cannot extend {src}: it has no intact checkpoint")
+    done = int(ckpt.name)
+    epochs = math.ceil(int(steps) / epoch)
+    if epochs * epoch <= done:
+        raise ValueError(f"cannot extend {src} to {int(steps):,} env steps: it has trained "
+                         f"{done:,} (epochs of {epoch:,}); give more")
+    run = Path(out if out is not None else src.parent) / (
+        run_name or f"{src.name}-{epochs * epoch // 1000}k")
+    if run.exists() and any(run.iterdir()):
+        raise FileExistsError(f"run folder {run} exists and is not empty")
+    resolved = dict(resolved, ppo=dict(resolved["ppo"], num_timesteps=epochs * epoch,
+                                       num_evals=epochs + 1),
+                    extended_from=str(ckpt.absolute()))
+    resolved.pop("train_seconds", None)
+    run.mkdir(parents=True, exist_ok=True)
+    (run / "config.json").write_text(json.dumps(resolved, indent=1))
+    shutil.copytree(ckpt, run / "checkpoints" / ckpt.name)
+    if (src / "tb").is_dir():  # the whole curve in one TensorBoard log
+        shutil.copytree(src / "tb", run / "tb")
+    if (src / "metrics.jsonl").exists():
+        rows = (src / "metrics.jsonl").read_text().splitlines()[:int(saved["rows"])]
+        (run / "metrics.jsonl").write_text("".join(r + "\n" for r in rows))
+    return train(resume=run, progress=progress, evaluate=evaluate)
+
+
+def _read_run(source, verb: str):
+    """(run, resolved config, env name, env config, PPOConfig) of a run folder of
+    :func:`train`, for ``verb`` ("resume", "extend") in its errors."""
+    run = Path(source)
     path = run / "config.json"
     if not path.is_file():
-        raise FileNotFoundError(f"cannot resume {run}: no config.json (not a run folder)")
+        raise FileNotFoundError(f"cannot {verb} {run}: no config.json (not a run folder)")
     try:
         resolved = json.loads(path.read_text())
         name = resolved["env"]
@@ -294,13 +353,20 @@ def _resumed(resume):
         cfg = PPOConfig(**{k: tuple(v) if isinstance(v, list) else v
                            for k, v in resolved["ppo"].items()})
     except (json.JSONDecodeError, KeyError, TypeError) as err:
-        raise ValueError(f"cannot resume {run}: config.json is not a run's config ({err})"
+        raise ValueError(f"cannot {verb} {run}: config.json is not a run's config ({err})"
                          ) from None
     if resolved.get("trainer") != "batched":
-        raise ValueError(f"cannot resume {run}: it was trained by Brax's ppo.train, which "
+        raise ValueError(f"cannot {verb} {run}: it was trained by Brax's ppo.train, which "
                          f"keeps no trainer state; train it again")
+    return run, resolved, name, env_cfg, cfg
+
+
+def _resumed(resume):
+    """(run, resolved config, env name, env config, PPOConfig) of a run folder to continue."""
+    run, resolved, name, env_cfg, cfg = _read_run(resume, "resume")
     if (run / "final").exists():
-        raise ValueError(f"{run} is finished (it has final/); nothing to resume")
+        raise ValueError(f"{run} is finished (it has final/); nothing to resume (extend "
+                         f"trains it further in a new folder)")
     return run, resolved, name, env_cfg, cfg
 
 
