@@ -134,29 +134,49 @@ def test_killed_run_resumes_to_the_same_parameters_bit_for_bit(uninterrupted, tm
     """Stopped right after its checkpoint at evaluation ``stop`` (as ``kill -9`` would leave
     it), resumed with the run folder alone: the same final parameters and metrics as the run
     never stopped. With ``corrupt``, the newest checkpoint is truncated first: detected,
-    reported, and the previous one used (at most one more evaluation interval lost)."""
+    reported, and the previous one used (at most one more evaluation interval lost). Without
+    it, the state is also tampered as another version would have saved it: a field the step
+    reads missing or of another shape is refused in one line; diagnostics it predates are
+    filled with zeros and the run still ends as the one never stopped."""
     with pytest.raises(_Killed):
         ppo.train("smoke", ppo_overrides=SHORT, out=tmp_path, run_name="run", progress=False,
                   evaluate=False, _after_checkpoint=_stop_after(stop))
     run = tmp_path / "run"
     assert not (run / "final").exists()
-    if not corrupt:  # a trainer state of another version (a field it lacks): a clear error
+    if not corrupt:  # trainer states saved by another version of tripod
         old = shutil.copytree(run, tmp_path / "old")
         ckpt = sorted((old / "checkpoints").iterdir())[-1]
         state = serialization.msgpack_restore((ckpt / checkpoints.STATE_FILE).read_bytes())
-        del state["state"]["env_state"]["pipeline_state"]["diag"]["cg_iterations"]
-        data = serialization.msgpack_serialize(state)
-        (ckpt / checkpoints.STATE_FILE).write_bytes(data)
-        (ckpt / checkpoints.STATE_SUM).write_text(hashlib.sha256(data).hexdigest())
-        with pytest.raises(ValueError, match="another version of tripod.*cg_iterations"):
+
+        def save(state):
+            data = serialization.msgpack_serialize(state)
+            (ckpt / checkpoints.STATE_FILE).write_bytes(data)
+            (ckpt / checkpoints.STATE_SUM).write_text(hashlib.sha256(data).hexdigest())
+
+        env_state = state["state"]["env_state"]
+        tension = env_state["pipeline_state"].pop("tension")  # a field the step reads
+        save(state)
+        with pytest.raises(ValueError, match="another version of tripod.*tension"):
             ppo.train(resume=old, progress=False, evaluate=False)
         # every field there, one of other shape (a state of another env or network size)
-        state["state"]["env_state"]["pipeline_state"]["diag"]["cg_iterations"] = np.zeros(3)
-        data = serialization.msgpack_serialize(state)
-        (ckpt / checkpoints.STATE_FILE).write_bytes(data)
-        (ckpt / checkpoints.STATE_SUM).write_text(hashlib.sha256(data).hexdigest())
+        env_state["pipeline_state"]["tension"] = np.zeros(3)
+        save(state)
         with pytest.raises(ValueError, match="other shapes than its config builds"):
             ppo.train(resume=old, progress=False, evaluate=False)
+        # only step outputs missing (diagnostics added since): they start at zero, and the
+        # run ends as the one never stopped
+        env_state["pipeline_state"]["tension"] = tension
+        del env_state["pipeline_state"]["diag"]["cg_iterations"]
+        del env_state["metrics"]["solver_iterations"]
+        del env_state["info"]["episode_metrics"]["solver_iterations"]
+        save(state)
+        capsys.readouterr()
+        ppo.train(resume=old, progress=False, evaluate=False)
+        said = capsys.readouterr().out
+        assert ("predates the step outputs pipeline_state/diag/cg_iterations, "
+                "metrics/solver_iterations, info/episode_metrics/solver_iterations") in said
+        for a, b in zip(_leaves(uninterrupted / "final"), _leaves(old / "final"), strict=True):
+            np.testing.assert_array_equal(a, b)
     if corrupt:
         newest = sorted((run / "checkpoints").iterdir())[-1] / "trainer_state.msgpack"
         newest.write_bytes(newest.read_bytes()[:1000])

@@ -17,7 +17,9 @@ policy for :func:`~tripod.train.checkpoints.load_policy` and the full trainer st
 with its own config, to the same total steps, appending to its metrics and TensorBoard log: a
 run killed at any moment loses at most the work since its last evaluation, and on a CPU it
 ends with the same parameters, bit for bit, as the run never stopped (the same compiled
-program continues from the same saved arrays).
+program continues from the same saved arrays). A state saved by an earlier version of tripod
+resumes if it lacks only step outputs (:data:`STEP_OUTPUTS`: diagnostics added since); any
+other difference is refused in one line.
 
 ``extend(RUN, steps)`` trains a run further, finished or not, in a new run folder: it starts
 from the run's newest intact trainer state and adds whole epochs of the run's own size until
@@ -370,6 +372,31 @@ def _resumed(resume):
     return run, resolved, name, env_cfg, cfg
 
 
+#: Fields of the env state that every step writes and nothing reads (the solver's diagnostics,
+#: the env's metrics and their episode sums): a saved state without one of them (saved by an
+#: earlier version) resumes with it at zero, exactly as a state that has it.
+STEP_OUTPUTS = ("diag", "metrics", "episode_metrics")
+
+
+def _fill_outputs(saved: dict, target: dict, path: str = "") -> list[str]:
+    """Add, in place, the leaves of ``target`` (a state dict of shapes) that ``saved`` lacks
+    under an ``env_state`` field named in :data:`STEP_OUTPUTS`, as zeros; returns their
+    paths. Other differences are left for the restore to refuse."""
+    filled = []
+    for k, want in target.items():
+        where = f"{path}/{k}"
+        if k not in saved:
+            leaves = jax.tree_util.tree_leaves(want)
+            parts = where.split("/")
+            if ("env_state" in parts and any(p in STEP_OUTPUTS for p in parts)
+                    and all(hasattr(a, "shape") for a in leaves)):
+                saved[k] = jax.tree_util.tree_map(lambda a: np.zeros(a.shape, a.dtype), want)
+                filled.append(where.removeprefix("/env_state/"))
+        elif isinstance(want, dict) and isinstance(saved[k], dict):
+            filled += _fill_outputs(saved[k], want, where)
+    return filled
+
+
 def _restore(run: Path, prog):
     """(start step, metric rows to keep, ``resume`` tuple for ``Program.run`` or None)."""
     ckpt, saved = load_trainer_state(run, report=lambda m: print(f"tripod.train: {m}"))
@@ -377,6 +404,10 @@ def _restore(run: Path, prog):
         print(f"tripod.train: {run} has no intact checkpoint; starting it over")
         return 0, [], None
     target = prog.state_shape(1)
+    filled = _fill_outputs(saved["state"], serialization.to_state_dict(target))
+    if filled:
+        print(f"tripod.train: {ckpt.name} predates the step outputs {', '.join(filled)}; they "
+              f"start at zero (every step writes them, nothing reads them)")
     try:
         ts = serialization.from_state_dict(target, saved["state"])
     except (ValueError, KeyError, TypeError) as err:  # flax names the missing field
