@@ -16,15 +16,20 @@ at success, a fall or 1,000 physics steps). Up to each episode's end it records,
 - ``foot_lift_mm``: the largest rise of a foot's lowest tip node above its start height;
 - ``peak_tilt_deg``: the largest platform roll or pitch;
 - ``peak_normal_x_weight``: the largest total floor normal force over the robot's weight;
-- ``peak_friction_ratio``: the largest ratio of the total tangential to the total normal
-  floor force (μ = 5 bounds it where every contact slides one way);
-- ``beyond_cone``: the part of the episode's friction impulse (Σ over actions and nodes of
-  |f_t|) that lies outside each node's Coulomb cone at that step's own normal force,
-  Σ max(0, |f_t| − μ f_n) / Σ |f_t|: friction with a lagged normal force exceeds the cone
-  where the load falls within a step (a foot lifting off);
+- ``beyond_cone``: the part of the episode's friction impulse (Σ over physics steps and
+  nodes of |f_t|) outside each node's Coulomb cone at that step's own normal force,
+  Σ max(0, |f_t| − μ fₙ) / Σ |f_t| (0 for the projected contact, which enforces the cone);
+- ``beyond_lagged_cone``: the part outside even the cone of the step's lagged load (the
+  smooth contact's friction uses the penalty at the start of the step, f(d̃)):
+  Σ max(0, |f_t| − μ max(fₙ, f(d̃))) / Σ |f_t|. The difference to ``beyond_cone`` is grip
+  from a load that fell within the step (a foot unloading); this part comes from the
+  friction's linearisation at the start-of-step slip (a slip that speeds up in the step);
 - ``peak_kinetic_mJ``: the largest kinetic energy (mJ).
 
-Forces and velocities are those of the last physics step of each action.
+Forces, velocities and the kinetic energy are those of the last physics step of each action;
+the cone measures sum every physics step (each action is stepped a second time for them, with
+the env's own physics step, from the same state). The JSON also gives the cone measures
+pooled over all episodes.
 
 Usage::
 
@@ -47,12 +52,33 @@ import jax.numpy as jnp
 import numpy as np
 
 from tripod import envs
+from tripod.fem import contact as con
 from tripod.train.checkpoints import latest_checkpoint, load_policy
 from tripod.train.evaluate import control_steps, protocol_env_config
 
 KEYS = ("steps", "peak_speed_mm_s", "mean_speed_mm_s", "foot_slip_mm", "foot_lift_mm",
-        "peak_tilt_deg", "peak_normal_x_weight", "peak_friction_ratio", "beyond_cone",
+        "peak_tilt_deg", "peak_normal_x_weight", "beyond_cone", "beyond_lagged_cone",
         "peak_kinetic_mJ")
+
+
+def _cone(env, params, ps, u):
+    """One physics step from ``ps`` under commands ``u``: the next state and the step's
+    friction sums (kg·mm/s²) Σ|f_t|, the part beyond the cone of its own normal force, and
+    the part beyond the cone of the lagged start-of-step load."""
+    floor, h = env.scene.body.config.floor, env.scene.body.config.dt
+    n = jnp.asarray(floor.normal)
+    mu = params.friction
+    gap, vn = ps.x @ n - floor.level, ps.v @ n
+    eps = floor.slip_speed
+    approach = 0.5 * (jnp.sqrt(vn * vn + eps * eps) - vn - eps)  # as contact.smooth_terms
+    lagged, _ = con.penalty_force(
+        floor, jnp.maximum(h * approach - gap, 0.0) * env.scene.body.contact_mask)
+    ns = env._step(params, ps, u)
+    fn = ns.contact @ n
+    ft = jnp.linalg.norm(ns.contact - fn[:, None] * n, axis=-1)
+    fn = jnp.maximum(fn, 0.0)
+    return ns, jnp.stack([ft.sum(), jnp.maximum(ft - mu * fn, 0.0).sum(),
+                          jnp.maximum(ft - mu * jnp.maximum(fn, lagged), 0.0).sum()])
 
 
 def _rollout(env, policy, s0, n: int):
@@ -62,28 +88,30 @@ def _rollout(env, policy, s0, n: int):
     body = env.scene.body
     tips = jnp.stack([jnp.asarray(body.node_sets[f"leg{i}_tip"]) for i in range(3)])
     mass = body.mass_w * env.scene.params.mass  # (N,) kg
-    mu = env.scene.params.friction
     key = jax.random.PRNGKey(0)
 
     def record(ps):
         pose = env.pose(ps)
         feet = ps.x[tips]  # (3, 8, 3)
-        f = ps.contact
-        ft = jnp.linalg.norm(f[:, :2], axis=-1)  # (N,)
         return dict(pos=pose.position, tilt=pose.rpy[:2], feet=feet.mean(1),
-                    feet_low=feet[..., 2].min(1), fn=f[:, 2].sum(),
-                    ft=jnp.linalg.norm(f[:, :2].sum(0)), ft_abs=ft.sum(),
-                    excess=jnp.maximum(ft - mu * jnp.maximum(f[:, 2], 0.0), 0.0).sum(),
+                    feet_low=feet[..., 2].min(1), fn=ps.contact[:, 2].sum(),
                     ke=0.5 * jnp.sum(mass[:, None] * ps.v ** 2))
+
+    def cone(st, a):  # the action's physics steps again, for the friction sums
+        u, params = env.commands(a, st.info), st.info["params"]
+        _, sums = jax.lax.scan(lambda ps, _: _cone(env, params, ps, u), st.pipeline_state,
+                               None, length=env.config.control_steps)
+        return sums.sum(0)
 
     def one(s, _):
         a, _ = policy(s.obs, key)
         ns = jax.vmap(env.step)(s, a)
+        sums = jax.vmap(cone)(s, a) * (1.0 - s.done)[:, None]
         ns = jax.tree_util.tree_map(
             lambda new, old: jnp.where(
                 jnp.reshape(s.done, s.done.shape + (1,) * (new.ndim - 1)) > 0, old, new), ns, s)
         return ns, dict(jax.vmap(record)(ns.pipeline_state), done=ns.done,
-                        success=ns.metrics["success"])
+                        success=ns.metrics["success"], friction=sums)
 
     s, out = jax.jit(lambda s: jax.lax.scan(one, s, None, length=n))(s0)
     return jax.tree_util.tree_map(np.asarray, out), jax.tree_util.tree_map(
@@ -105,6 +133,7 @@ def motion(run: str, n_goals: int = 50, seed: int = 0, max_steps: int = 1000,
     weight = float(np.sum(env.scene.body.mass_w * env.scene.params.mass)) * 9810.0
     T = len(r["done"])
     first = np.where(r["done"].max(0) > 0, np.argmax(r["done"] > 0, axis=0) + 1, T)
+    fr = r["friction"].sum(0)  # (B, 3) the episodes' friction sums
     episodes = []
     for b in range(n_goals):
         t1 = int(first[b])
@@ -121,12 +150,14 @@ def motion(run: str, n_goals: int = 50, seed: int = 0, max_steps: int = 1000,
             foot_lift_mm=float((sl["feet_low"] - sl["feet_low"][:1]).max()),
             peak_tilt_deg=float(np.rad2deg(np.abs(sl["tilt"]).max())),
             peak_normal_x_weight=float(sl["fn"].max() / weight),
-            peak_friction_ratio=float((sl["ft"][1:] / np.maximum(sl["fn"][1:], 1e-9)).max()),
-            beyond_cone=float(sl["excess"][1:].sum() / max(sl["ft_abs"][1:].sum(), 1e-9)),
+            beyond_cone=float(fr[b, 1] / max(fr[b, 0], 1e-9)),
+            beyond_lagged_cone=float(fr[b, 2] / max(fr[b, 0], 1e-9)),
             peak_kinetic_mJ=float(sl["ke"].max() * 1e-3)))  # kg mm²/s² = µJ
     out = dict(run=str(run), checkpoint=str(ckpt), env_config=cfg, control_steps=k,
                weight_N=weight * 1e-3,
-               success_rate=float(np.mean([e["success"] for e in episodes])))
+               success_rate=float(np.mean([e["success"] for e in episodes])),
+               pooled_beyond_cone=float(fr[:, 1].sum() / fr[:, 0].sum()),
+               pooled_beyond_lagged_cone=float(fr[:, 2].sum() / fr[:, 0].sum()))
     for key in KEYS:
         vals = np.array([e[key] for e in episodes], float)
         out[f"median_{key}"] = float(np.median(vals))
@@ -156,7 +187,9 @@ def main(argv=None):
     for run in a.runs:
         res.append(motion(run, a.goals, a.seed, env_overrides=over))
         r = res[-1]
-        print(f"{run}: success {r['success_rate']:.0%}; median / max: " + ", ".join(
+        print(f"{run}: success {r['success_rate']:.0%}; pooled beyond cone "
+              f"{r['pooled_beyond_cone']:.3f} (lagged {r['pooled_beyond_lagged_cone']:.3f}); "
+              "median / max: " + ", ".join(
             f"{k} {r[f'median_{k}']:.3g} / {r[f'max_{k}']:.3g}" for k in KEYS), flush=True)
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         Path(a.out).write_text(json.dumps(res, indent=1))
