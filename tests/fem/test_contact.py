@@ -123,6 +123,8 @@ def test_tripod_static_friction_holds_a_sideways_load(tripod32, rollout_fn):
     assert creep < 0.01
     f = np.asarray(traj.contact[-1]).sum(0)
     assert f[0] == pytest.approx(-0.3 * G * 2.0, rel=0.01)
+    # the projected contact keeps every node's friction within its cone (to round-off)
+    assert float(np.max(np.asarray(traj.diag.friction_excess))) < 1e-5
 
 
 def test_contact_jit_vmap_and_derivative(rollout_fn, jit_once):

@@ -62,6 +62,30 @@ def test_robot_on_the_smooth_floor_reports_its_residual_to_the_env_metrics(smoot
     assert 0 < float(st.metrics["solver_residual"]) < BOUNDS["tripod_floor"]
 
 
+def _beyond_cone(contact, mu):
+    """Σ max(0, |f_t| − μ fₙ) / Σ |f_t| per step from contact forces (…, N, 3), float64."""
+    f = np.asarray(contact, np.float64)
+    fn, ft = f[..., 2], np.linalg.norm(f[..., :2], axis=-1)
+    return np.maximum(ft - mu * np.maximum(fn, 0.0), 0.0).sum(-1) / ft.sum(-1)
+
+
+def test_friction_excess_is_the_friction_outside_coulombs_cone(smooth_robot):
+    """``diag.friction_excess`` is the part of the floor friction outside each node's cone at
+    its own normal force, recomputed here from the step's contact forces; on the smooth
+    contact, legs jerked 0 ↔ 25 mm on alternate steps unload their feet within a step and
+    push the friction out of the cone (the projected contact's 0: test_contact)."""
+    sc = smooth_robot
+    u = jnp.zeros((10, 9), jnp.float32).at[::2, :3].set(25.0).at[1::2, 3:6].set(25.0)
+    _, traj = jax.jit(fem.rollout)(sc.body, sc.params, sc.settled, u)
+    got = np.asarray(traj.diag.friction_excess)
+    want = _beyond_cone(traj.contact, float(sc.params.friction))
+    np.testing.assert_allclose(got, want, atol=1e-4)
+    assert 0.01 < got.max() < 1.0
+    # standing still (the same compiled rollout): the small friction that holds it is inside
+    _, rest = jax.jit(fem.rollout)(sc.body, sc.params, sc.settled, jnp.zeros_like(u))
+    assert float(np.max(np.asarray(rest.diag.friction_excess))) < 1e-4
+
+
 def test_clamped_beam_above_the_dense_limit_settles_to_its_sag_with_default_settings(
         jit_running):
     """A slender cantilever of 8,640 tetrahedra (6,027 dofs: above the dense preconditioner's

@@ -7,9 +7,10 @@ warm-up (compile time reported apart) and reports:
 * ``env_steps_per_s`` — copies × steps per second (one env-step = one 0.01 s step of one copy),
 * ``element_iterations_per_s`` — tetrahedra × CG iterations × copies per second (the hot loop),
 * ``us_per_copy_step`` and ``ns_per_element_iteration`` — cost per copy and per element,
-* ``residual_max`` / ``residual_median``, ``cable_error_max_mm`` and ``cg_iterations_max`` —
-  the last step's solver diagnostics over the copies (:class:`tripod.fem.Diagnostics`): how
-  converged the CG count left the solve, and how many iterations its solves took.
+* ``residual_max`` / ``residual_median``, ``cable_error_max_mm``, ``cg_iterations_max`` and
+  ``friction_excess_max`` — the last step's diagnostics over the copies
+  (:class:`tripod.fem.Diagnostics`): how converged the CG count left the solve, how many
+  iterations its solves took, and how much floor friction left Coulomb's cone.
 
 Scenes: the leg (fixed top, 3 cables) and the whole tripod (9 cables), free-falling or, with
 ``--floor``, standing on the floor with contact and friction (the full robot scene of
@@ -151,6 +152,7 @@ def bench_one(mesh_name: str, copies: int, tangent: str, cg_iters: int, steps: i
         "residual_median": float(jnp.median(out.diag.residual)),
         "cable_error_max_mm": float(jnp.max(out.diag.cable_error)),
         "cg_iterations_max": float(jnp.max(out.diag.cg_iterations)),
+        "friction_excess_max": float(jnp.max(out.diag.friction_excess)),
     }
 
 

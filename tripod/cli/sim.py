@@ -196,7 +196,8 @@ def _simulate(scene, state, commands, keep_v: bool, progress: bool, chunk: int =
             tens.append(np.asarray(traj.tension[:n]))
             diags.append(np.stack([np.asarray(traj.diag.residual[:n]),
                                    np.asarray(traj.diag.cable_error[:n]),
-                                   np.asarray(traj.diag.cg_iterations[:n])], 1))
+                                   np.asarray(traj.diag.cg_iterations[:n]),
+                                   np.asarray(traj.diag.friction_excess[:n])], 1))
             state = state_next if n == chunk else jax.tree_util.tree_map(
                 lambda a, n=n: a[n - 1], traj)
             bar.update(n)
@@ -238,7 +239,8 @@ def run(argv=None) -> Path:
               "median_solver_residual": float(np.median(diag[:, 0])),
               "max_cable_length_error_mm": float(diag[:, 1].max()),
               "mean_cg_iterations_per_step": float(diag[:, 2].mean()),
-              "max_cg_iterations_per_step": float(diag[:, 2].max())}
+              "max_cg_iterations_per_step": float(diag[:, 2].max()),
+              "max_friction_excess": float(diag[:, 3].max())}
     every = a.vtk_every if a.vtk_every > 0 else 50
     times = (np.arange(steps) + 1) * cfg.dt
     if a.video:

@@ -253,7 +253,7 @@ class TripodWalk(Env):
     def metric_names(self):
         return ("reward", "reward_distance", "reward_roll", "reward_pitch", "reward_velocity",
                 "reward_progress", "reward_success", "distance", "success", "fell",
-                "solver_residual", "solver_iterations")
+                "solver_residual", "solver_iterations", "friction_excess")
 
     def commands(self, action, info) -> jnp.ndarray:
         """Cable shortenings (C,) mm for an action in [−1, 1] (clipped)."""
@@ -315,7 +315,8 @@ class TripodWalk(Env):
         metrics.update(distance=jnp.where(finite, dist, 0.0), success=success.astype(
             jnp.float32), fell=fell.astype(jnp.float32), reward=reward.astype(jnp.float32),
             solver_residual=jnp.where(finite, ps.diag.residual, 0.0).astype(jnp.float32),
-            solver_iterations=ps.diag.cg_iterations.astype(jnp.float32))
+            solver_iterations=ps.diag.cg_iterations.astype(jnp.float32),
+            friction_excess=ps.diag.friction_excess.astype(jnp.float32))
         return state.replace(pipeline_state=ps, obs=obs.astype(jnp.float32),
                              reward=reward.astype(jnp.float32), done=done, metrics=metrics,
                              info=info)

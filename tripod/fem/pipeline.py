@@ -375,7 +375,23 @@ def step_batch(body: Body, params: Params, state: State, u) -> State:
                                          to_internal(state.contact))
     return State(x=from_internal(x), v=from_internal(v), t=state.t + body.config.dt,
                  tension=ten.T, contact=from_internal(fc),
-                 diag=Diagnostics(residual=res, cable_error=err, cg_iterations=n_cg))
+                 diag=Diagnostics(residual=res, cable_error=err, cg_iterations=n_cg,
+                                  friction_excess=friction_excess(body, pb, fc)))
+
+
+def friction_excess(body: Body, pb, fc):
+    """``Diagnostics.friction_excess`` (B,) of the contact forces fc (3, N, B) (kg·mm/s²)
+    with per-copy parameters ``pb``: 0 without a floor. Not differentiated (the norms'
+    derivative at zero force would be undefined)."""
+    floor = body.config.floor
+    if floor is None:
+        return jnp.zeros(fc.shape[-1], fc.dtype)
+    fc = jax.lax.stop_gradient(fc)
+    n = jnp.asarray(floor.normal, fc.dtype)[:, None, None]
+    fn = jnp.sum(n * fc, axis=0)  # (N, B)
+    ft = jnp.sqrt(jnp.sum(jnp.square(fc - n * fn), axis=0))
+    over = jnp.maximum(ft - pb["friction"][None, :] * jnp.maximum(fn, 0.0), 0.0)
+    return jnp.sum(over, axis=0) / jnp.maximum(jnp.sum(ft, axis=0), TINY)
 
 
 def step(body: Body, params: Params, state: State, u) -> State:

@@ -145,16 +145,23 @@ class Diagnostics:
         solve is exact to round-off), in the tolerance mode those this copy needed to reach
         ``cg_tol`` (the batch runs on to its slowest copy). A float, like the other fields; 0
         for the explicit integrator.
+      friction_excess: () the part of the step's floor friction outside Coulomb's cone at
+        each node's own normal force, ``Σ max(0, |f_t| − μ fₙ) / Σ |f_t|`` over the nodes
+        (0 without friction). The projected contact enforces the cone (0 to round-off); the
+        smooth contact's friction, computed with the start-of-step load and linearised at
+        the start-of-step slip, leaves it where a node unloads or starts to slide within the
+        step.
     """
 
     residual: jnp.ndarray
     cable_error: jnp.ndarray
     cg_iterations: jnp.ndarray
+    friction_excess: jnp.ndarray
 
     @classmethod
     def zeros(cls, zero):
         """Every field ``zero`` (the diagnostics of a state before its first step)."""
-        return cls(residual=zero, cable_error=zero, cg_iterations=zero)
+        return cls(residual=zero, cable_error=zero, cg_iterations=zero, friction_excess=zero)
 
 
 @struct.dataclass
