@@ -52,6 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tripod import envs
+from tripod.cli.common import key_values
 from tripod.fem import contact as con
 from tripod.train.checkpoints import latest_checkpoint, load_policy
 from tripod.train.evaluate import control_steps, protocol_env_config
@@ -182,7 +183,7 @@ def main(argv=None):
                    help="env config overrides KEY=VALUE for every policy (values as JSON)")
     p.add_argument("--out", required=True)
     a = p.parse_args(argv)
-    over = {k: _value(v) for k, v in (kv.split("=", 1) for kv in a.env_set)}
+    over = key_values(a.env_set, "--env-set", cast=_value)
     res = []
     for run in a.runs:
         res.append(motion(run, a.goals, a.seed, env_overrides=over))

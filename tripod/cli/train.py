@@ -57,25 +57,25 @@ def parser() -> ArgumentParser:
     return p
 
 
+def _own_config(a, what: str, more=()) -> None:
+    """Refuse the settings a run's own config makes (and ``more``) beside --resume/--extend."""
+    extra = [f"--{k.replace('_', '-')}" for k in ("preset", "env", "env_set", "ppo_set",
+                                                  "seed", "config", *more)
+             if getattr(a, k) is not None]
+    if extra:
+        raise UsageError(f"{what} with its own config; drop {extra}")
+
+
 def run(argv=None):
     """Train; returns the run folder."""
     a = parser().parse_args(argv)
     if a.resume:
-        extra = [f"--{k.replace('_', '-')}" for k in ("preset", "env", "env_set", "ppo_set",
-                                                      "steps", "seed", "name", "config",
-                                                      "extend")
-                 if getattr(a, k) is not None]
-        if extra:
-            raise UsageError(f"--resume continues a run with its own config; drop {extra}")
+        _own_config(a, "--resume continues a run", ("steps", "name", "extend"))
         out = train(resume=a.resume, progress=not a.no_progress, evaluate=not a.no_eval)
         print(f"run folder: {out}")
         return out
     if a.extend:
-        extra = [f"--{k.replace('_', '-')}" for k in ("preset", "env", "env_set", "ppo_set",
-                                                      "seed", "config")
-                 if getattr(a, k) is not None]
-        if extra:
-            raise UsageError(f"--extend trains a run further with its own config; drop {extra}")
+        _own_config(a, "--extend trains a run further")
         if a.steps is None:
             raise UsageError("--extend needs --steps: the env steps in all, counting the run's")
         out = extend(a.extend, a.steps, out=a.out, run_name=a.name,

@@ -281,10 +281,8 @@ def train(preset: str = "residual", env: str | None = None, env_overrides: dict 
 
 def _new_run(out, run_name, name, env_cfg, cfg, preset, **extra):
     """A fresh, empty run folder and its resolved config (env, PPO settings, preset, device)."""
-    run = Path(out) / (run_name or f"train-{name}-{time.strftime('%Y%m%d-%H%M%S')}")
-    if run.exists() and any(run.iterdir()):
-        raise FileExistsError(f"run folder {run} exists and is not empty")
-    run.mkdir(parents=True, exist_ok=True)
+    run = _empty_folder(Path(out) / (run_name
+                                      or f"train-{name}-{time.strftime('%Y%m%d-%H%M%S')}"))
     device = jax.devices()[0]
     return run, dict(env=name, env_config=as_dict(env_cfg), ppo=as_dict(cfg), preset=preset,
                      device=f"{device.platform}:{device.device_kind}", **extra)
@@ -322,15 +320,12 @@ def extend(source: str | Path, steps: int, out: str | Path | None = None,
     if epochs * epoch <= done:
         raise ValueError(f"cannot extend {src} to {int(steps):,} env steps: it has trained "
                          f"{done:,} (epochs of {epoch:,}); give more")
-    run = Path(out if out is not None else src.parent) / (
-        run_name or f"{src.name}-{epochs * epoch // 1000}k")
-    if run.exists() and any(run.iterdir()):
-        raise FileExistsError(f"run folder {run} exists and is not empty")
+    run = _empty_folder(Path(out if out is not None else src.parent)
+                        / (run_name or f"{src.name}-{epochs * epoch // 1000}k"))
     resolved = dict(resolved, ppo=dict(resolved["ppo"], num_timesteps=epochs * epoch,
                                        num_evals=epochs + 1),
                     extended_from=str(ckpt.absolute()))
     resolved.pop("train_seconds", None)
-    run.mkdir(parents=True, exist_ok=True)
     (run / "config.json").write_text(json.dumps(resolved, indent=1))
     shutil.copytree(ckpt, run / "checkpoints" / ckpt.name)
     if (src / "tb").is_dir():  # the whole curve in one TensorBoard log
@@ -339,6 +334,15 @@ def extend(source: str | Path, steps: int, out: str | Path | None = None,
         rows = (src / "metrics.jsonl").read_text().splitlines()[:int(saved["rows"])]
         (run / "metrics.jsonl").write_text("".join(r + "\n" for r in rows))
     return train(resume=run, progress=progress, evaluate=evaluate)
+
+
+def _empty_folder(run: Path) -> Path:
+    """``run``, created; a folder that exists with something in it is refused (a run's
+    results are never overwritten)."""
+    if run.exists() and any(run.iterdir()):
+        raise FileExistsError(f"run folder {run} exists and is not empty")
+    run.mkdir(parents=True, exist_ok=True)
+    return run
 
 
 def _read_run(source, verb: str):
