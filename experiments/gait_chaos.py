@@ -37,7 +37,6 @@ VARIANTS = {
     "projected_node": ({}, {"friction_model": "projected"}, {}, {"contact_patches": "node"}),
     "smooth": ({}, {"friction_model": "smooth", "passes": 1}, {}),
     "smooth_100N": ({"max_cable_tension": 1.0e5}, {"friction_model": "smooth", "passes": 1}, {}),
-    "smooth_2pass": ({}, {"friction_model": "smooth", "passes": 1, "friction_passes": 2}, {}),
 }
 
 

@@ -26,7 +26,7 @@ from tripod.robot.scenes import robot_config, study_floor, tripod_scene
 
 def walk(directions=(0.0, 90.0, 180.0, 270.0), steps: int = 1000, mesh="tripod_coarse",
          robust: int = 1, spread: float = 0.1, gait_dir=None, passes: int = 2,
-         model: str | None = None, tension="scene", friction_passes: int = 1):
+         model: str | None = None, tension="scene"):
     """Per direction: along (mm), side (mm), max tilt (deg), finite, gait parameters.
 
     With ``robust`` = R > 1 every gait also runs on R copies whose friction μ is spread
@@ -34,10 +34,9 @@ def walk(directions=(0.0, 90.0, 180.0, 270.0), steps: int = 1000, mesh="tripod_c
     run's distance is one sample); ``along_mm`` etc. are then the nominal copy's and
     ``robust`` holds the min / mean / max over the R copies. ``model``: the floor's friction
     model (default: by ``passes``); ``tension``: the cables' force limit (mN, None: unbounded,
-    ``"scene"``: the scene's for the model); ``friction_passes``: the smooth model's solves
-    per step (``Floor.friction_passes``).
+    ``"scene"``: the scene's for the model).
     """
-    floor = dataclasses.replace(study_floor(passes, model), friction_passes=friction_passes)
+    floor = study_floor(passes, model)
     cfg = robot_config(floor.friction_model)
     if tension != "scene":
         cfg = cfg.replace(max_cable_tension=tension)
@@ -96,8 +95,6 @@ def main(argv=None):
                    help="contact solves per step (Floor); 1 = the lagged friction model")
     p.add_argument("--friction-model", default=None,
                    help="Floor.friction_model (default: by --passes)")
-    p.add_argument("--friction-passes", type=int, choices=(1, 2), default=1,
-                   help="solves per step of the smooth contact (Floor.friction_passes)")
     p.add_argument("--max-cable-tension", type=float, default=None,
                    help="cable force limit (mN; 0 = unbounded, SOFA's); default: the scene's "
                         "for the friction model")
@@ -107,8 +104,7 @@ def main(argv=None):
     tension = (robot_config(model).max_cable_tension if a.max_cable_tension is None
                else a.max_cable_tension or None)
     res = walk(tuple(a.directions), steps=a.steps, robust=a.robust, gait_dir=a.gait_dir,
-               passes=a.passes, model=a.friction_model, tension=tension,
-               friction_passes=a.friction_passes)
+               passes=a.passes, model=a.friction_model, tension=tension)
     for r in res:
         print(f"{r['direction_deg']:5.0f}°: along {r['along_mm']:7.1f} mm, side "
               f"{r['side_mm']:7.1f} mm, max tilt {r['max_tilt_deg']:5.1f}°")
@@ -122,7 +118,6 @@ def main(argv=None):
     out.parent.mkdir(parents=True, exist_ok=True)
     doc = {"steps": a.steps, "robust": a.robust, "passes": a.passes,
            "friction_model": a.friction_model, "max_cable_tension_mN": tension,
-           "friction_passes": a.friction_passes,
            "wall_s": time.perf_counter() - t0, "results": res}
     if a.merge and out.exists():
         old = json.loads(out.read_text())

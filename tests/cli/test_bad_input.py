@@ -72,7 +72,6 @@ CASES = [
     (bench, ["--meshes", "{tmp}/nothing.msh", "--copies", "1"], "nothing.msh"),
     (bench, ["--friction-model", "sticky"], "invalid choice"),
     (bench, ["--roaming-slots", "-1"], "--roaming-slots"),
-    (bench, ["--floor", "--friction-passes", "2"], "--friction-model smooth"),
     (sweep, ["{tmp}/missing.yaml"], "not found"),
     (sweep, ["{tmp}/bad.yaml"], "bad.yaml"),
     (sweep, ["{tmp}/unknown.json", "--dry-run"], "nope"),

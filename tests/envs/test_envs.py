@@ -230,10 +230,6 @@ def test_registry_and_bad_config():
     with pytest.raises(ValueError, match="friction_model must be one of"):
         envs.make_config("TripodWalk", {"friction_model": "sticky"})
     assert envs.make_config("TripodWalk", {"friction_model": "smooth"}).friction_model == "smooth"
-    with pytest.raises(ValueError, match="friction_passes must be 1, or 2 with"):
-        envs.make_config("TripodWalk", {"friction_passes": 2})  # the projected floor
-    assert envs.make_config("TripodWalk", {"friction_model": "smooth", "friction_passes": 2}
-                            ).friction_passes == 2
     cfg = envs.make_config("TripodWalk", {"success_bonus": "1000", "obs_velocity": "true"})
     assert cfg.success_bonus == 1000.0 and cfg.obs_velocity is True
 

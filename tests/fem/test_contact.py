@@ -288,11 +288,6 @@ def test_bad_floor_config_is_rejected():
         fem.Floor(distance=-1.0)
     with pytest.raises(ValueError, match="implicit"):
         fem.SimConfig(floor=fem.Floor(), integrator="explicit")
-    with pytest.raises(ValueError, match="friction_passes"):
-        fem.Floor(friction_model="smooth", friction_passes=3)
-    with pytest.raises(ValueError, match="newton_iters=1"):
-        fem.SimConfig(floor=fem.Floor(friction_model="smooth", friction_passes=2),
-                      newton_iters=2)
     with pytest.raises(ValueError, match="friction"):
         fem.Params.create(friction=-1.0)
 

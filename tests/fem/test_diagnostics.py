@@ -86,41 +86,6 @@ def test_friction_excess_is_the_friction_outside_coulombs_cone(smooth_robot):
     assert float(np.max(np.asarray(rest.diag.friction_excess))) < 1e-4
 
 
-def test_a_second_friction_pass_brings_the_friction_back_near_the_cone(smooth_robot):
-    """``Floor.friction_passes = 2``: the friction linearised again at the first solve's
-    end-of-step load and slip, and the step solved again. Under the same jerked legs as
-    above, the friction outside the cone falls to a fraction of the one-solve step's; each
-    step takes two solves of ``cg_iters``; at rest the two steps agree (the second
-    linearisation is the first one there)."""
-    sc = smooth_robot
-    floor = dataclasses.replace(sc.body.config.floor, friction_passes=2)
-    two = sc.body.replace(config=sc.body.config.replace(floor=floor))
-    u = jnp.zeros((10, 9), jnp.float32).at[::2, :3].set(25.0).at[1::2, 3:6].set(25.0)
-    run = jax.jit(fem.rollout)
-    _, one_traj = run(sc.body, sc.params, sc.settled, u)
-    _, traj = run(two, sc.params, sc.settled, u)
-    mu = float(sc.params.friction)
-    got = np.asarray(traj.diag.friction_excess)
-    np.testing.assert_allclose(got, _beyond_cone(traj.contact, mu), atol=1e-4)
-
-    def pooled(t):
-        f = np.asarray(t.contact, np.float64)
-        fn, ft = f[..., 2], np.linalg.norm(f[..., :2], axis=-1)
-        return np.maximum(ft - mu * np.maximum(fn, 0.0), 0.0).sum() / ft.sum()
-
-    assert pooled(one_traj) > 0.1
-    assert pooled(traj) < 0.3 * pooled(one_traj)
-    np.testing.assert_array_equal(np.asarray(traj.diag.cg_iterations)[1:],
-                                  2 * sc.body.config.cg_iters)
-    assert float(np.max(np.asarray(traj.diag.residual))) < 0.1
-    # at rest (the same compiled rollouts): the same motion, no friction outside the cone
-    zero = jnp.zeros_like(u)
-    fin1, _ = run(sc.body, sc.params, sc.settled, zero)
-    fin2, rest = run(two, sc.params, sc.settled, zero)
-    np.testing.assert_allclose(np.asarray(fin2.x), np.asarray(fin1.x), atol=1e-3)
-    assert float(np.max(np.asarray(rest.diag.friction_excess))) < 1e-4
-
-
 def test_clamped_beam_above_the_dense_limit_settles_to_its_sag_with_default_settings(
         jit_running):
     """A slender cantilever of 8,640 tetrahedra (6,027 dofs: above the dense preconditioner's

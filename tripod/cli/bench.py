@@ -30,7 +30,6 @@ Examples::
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import platform
@@ -68,12 +67,10 @@ def _machine() -> dict:
 
 def _scene(mesh_name: str, cfg, floor: bool = False, floor_passes: int = 2,
            max_cable_tension: float | None | str = "scene",
-           friction_model: str | None = None, roaming_slots: int | None = None,
-           friction_passes: int = 1):
+           friction_model: str | None = None, roaming_slots: int | None = None):
     """(body, params, initial state) of the benchmarked scene."""
     if floor and not mesh_name.startswith("leg"):
-        fl = dataclasses.replace(study_floor(floor_passes, friction_model),
-                                 friction_passes=friction_passes)
+        fl = study_floor(floor_passes, friction_model)
         if max_cable_tension == "scene":
             max_cable_tension = robot_config(fl.friction_model).max_cable_tension
         sc = tripod_scene(mesh_name, config=cfg.replace(max_cable_tension=max_cable_tension),
@@ -96,20 +93,18 @@ def bench_one(mesh_name: str, copies: int, tangent: str, cg_iters: int, steps: i
               repeats: int = 3, max_cable_speed: float | None = 500.0,
               floor: bool = False, floor_passes: int = 2,
               max_cable_tension: float | None | str = "scene",
-              friction_model: str | None = None, roaming_slots: int | None = None,
-              friction_passes: int = 1) -> dict:
+              friction_model: str | None = None, roaming_slots: int | None = None) -> dict:
     """Time ``steps`` jitted steps (one ``lax.scan``) for ``copies`` copies; best of repeats.
 
     ``floor_passes`` (contact solves per step: 2 = projected friction, the scene default; 1 =
     lagged friction), ``friction_model`` (``Floor.friction_model``; None: chosen by the
     passes) and ``max_cable_tension`` (mN, None = no limit and no clamp re-solve, ``"scene"``
-    = the scene's for the friction model), ``roaming_slots`` (None: the scene's) and
-    ``friction_passes`` (``Floor.friction_passes``, the smooth model's solves) set the floor
-    scene's solver variant; they are ignored without ``floor``.
+    = the scene's for the friction model) and ``roaming_slots`` (None: the scene's) set the
+    floor scene's solver variant; they are ignored without ``floor``.
     """
     cfg = fem.SimConfig(tangent=tangent, cg_iters=cg_iters, max_cable_speed=max_cable_speed)
     body, params, s0 = _scene(mesh_name, cfg, floor, floor_passes, max_cable_tension,
-                              friction_model, roaming_slots, friction_passes)
+                              friction_model, roaming_slots)
     state = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (copies,) + a.shape), s0)
     rng = np.random.default_rng(0)
     controls = jnp.asarray(rng.uniform(0, 25, (steps, copies, body.n_cables)), jnp.float32)
@@ -142,8 +137,6 @@ def bench_one(mesh_name: str, copies: int, tangent: str, cg_iters: int, steps: i
         "contact_passes": body.config.floor.passes if body.config.floor is not None else None,
         "friction_model": (body.config.floor.friction_model if body.config.floor is not None
                            else None),
-        "friction_passes": (body.config.floor.friction_passes
-                            if body.config.floor is not None else None),
         "max_cable_tension_mN": body.config.max_cable_tension,
         "copies": copies, "tangent": tangent,
         "cg_iters": cg_iters,
@@ -186,9 +179,6 @@ def parser() -> ArgumentParser:
     p.add_argument("--roaming-slots", type=int, default=None,
                    help="preconditioner slots per copy for floor contacts off the feet "
                         "(default: the scene's, 8 for the smooth contact)")
-    p.add_argument("--friction-passes", type=int, choices=(1, 2), default=1,
-                   help="solves per step of the smooth contact (Floor.friction_passes): 2 "
-                        "linearises its friction again at the first solve's end")
     p.add_argument("--quick", action="store_true", help="1 and 64 copies, leg only")
     add_common(p, out=None, seed=False, out_help="JSON path (default runs/bench/bench-<dev>.json)")
     return p
@@ -200,8 +190,6 @@ def run(argv=None) -> Path:
     a = p.parse_args(argv)
     if min(a.copies) < 1 or a.steps < 1 or a.cg_iters < 1:
         p.error("--copies, --steps and --cg-iters must be >= 1")
-    if a.friction_passes == 2 and (a.friction_model != "smooth" or not a.floor):
-        p.error("--friction-passes 2 needs --floor --friction-model smooth")
     if a.roaming_slots is not None and a.roaming_slots < 0:
         p.error(f"--roaming-slots must be >= 0, got {a.roaming_slots}")
     for m in a.meshes:  # a bad mesh name stops here, before any timing
@@ -221,8 +209,7 @@ def run(argv=None) -> Path:
                       floor_passes=a.floor_passes,
                       max_cable_tension=("scene" if a.max_cable_tension is None
                                          else a.max_cable_tension or None),
-                      friction_model=a.friction_model, roaming_slots=a.roaming_slots,
-                      friction_passes=a.friction_passes)
+                      friction_model=a.friction_model, roaming_slots=a.roaming_slots)
         rows.append(r)
         tqdm.write(f"{mesh:14s} {r['n_tets']:6d} {tangent:8s} {copies:6d} "
                    f"{r['env_steps_per_s']:12.0f} {r['element_iterations_per_s'] / 1e6:11.2f} "

@@ -56,9 +56,6 @@ class WalkConfig:
         ``lagged`` (stick or slide per node from the previous step) or ``smooth`` (penalty
         and regularised friction, one solve, smooth in the state); the cables' force limit
         is that model's (:data:`tripod.robot.scenes.CABLE_TENSION_LIMIT`).
-      friction_passes: the smooth model's solves per step (``Floor.friction_passes``): 2
-        linearises its friction again at the first solve's end, keeping it near Coulomb's
-        cone where feet unload or start to slide, at twice the solves.
       control_steps: physics steps (0.01 s) per action.
       action_mode: ``absolute``, ``delta`` or ``residual``; max_shortening: mm; delta_scale:
         mm per step; residual_mm: largest correction (mm) of the ``residual`` mode.
@@ -83,7 +80,6 @@ class WalkConfig:
     mesh: str = "tripod_coarse"
     cg_iters: int = 4
     friction_model: str = "projected"
-    friction_passes: int = 1
     control_steps: int = 1
     action_mode: str = "absolute"
     max_shortening: float = 25.0
@@ -118,10 +114,6 @@ class WalkConfig:
         if self.friction_model not in FRICTION_MODELS:
             raise ValueError(f"friction_model must be one of {FRICTION_MODELS}, got "
                              f"{self.friction_model!r}")
-        if self.friction_passes not in (1, 2) or (self.friction_passes == 2
-                                                   and self.friction_model != "smooth"):
-            raise ValueError(f"friction_passes must be 1, or 2 with friction_model='smooth'; "
-                             f"got {self.friction_passes!r} with {self.friction_model!r}")
         if self.action_mode not in ("absolute", "delta", "residual"):
             raise ValueError(f"action_mode must be 'absolute', 'delta' or 'residual', got "
                              f"{self.action_mode!r}")
@@ -146,11 +138,10 @@ class WalkConfig:
                 raise ValueError(f"{k} must be positive, got {getattr(self, k)}")
 
 
-def _scene(mesh: str, cg_iters: int, friction_model: str, friction_passes: int):
-    floor = dataclasses.replace(study_floor(model=friction_model),
-                                friction_passes=friction_passes)
+def _scene(mesh: str, cg_iters: int, friction_model: str):
     return tripod_scene(mesh, config=robot_config(friction_model).replace(cg_iters=cg_iters),
-                        floor=floor, dtype=jnp.float32)
+                        floor=study_floor(model=friction_model),
+                        dtype=jnp.float32)
 
 
 #: (4, 2) signs of (x_g, y_g) in the quadrants of ``WalkConfig.goal_quadrant_weights``
@@ -169,16 +160,14 @@ class TripodWalk(Env):
 
     def __init__(self, config: WalkConfig | None = None, scene=None):
         self.config = config = config or WalkConfig()
-        self.scene = scene or _scene(config.mesh, config.cg_iters, config.friction_model,
-                                     config.friction_passes)
+        self.scene = scene or _scene(config.mesh, config.cg_iters, config.friction_model)
         floor = self.scene.body.config.floor
         have = (self.scene.mesh.name, self.scene.body.config.cg_iters,
-                *((floor.friction_model, floor.friction_passes) if floor is not None
-                  else (None, None)))
-        want = (config.mesh, config.cg_iters, config.friction_model, config.friction_passes)
+                floor.friction_model if floor is not None else None)
+        want = (config.mesh, config.cg_iters, config.friction_model)
         if have != want:
-            raise ValueError(f"the scene given is (mesh, cg_iters, friction_model, "
-                             f"friction_passes) = {have}; the config asks for {want}")
+            raise ValueError(f"the scene given is (mesh, cg_iters, friction_model) = {have}; "
+                             f"the config asks for {want}")
         p = self.scene.params
         if config.params_file:
             p = load_params(config.params_file, p)

@@ -116,13 +116,6 @@ class Floor:
         loses per step turn the friction's linearisation from the fixed-point step to
         Newton's (see :func:`smooth_terms`); 0 is Newton's for every slip faster than ε_v
         (unstable for sticking contacts), a large value the fixed-point step everywhere.
-      friction_passes: (``"smooth"``) linear solves per step: 1 (default) the one-solve
-        step above, whose friction, with the start-of-step load and linearised at the
-        start-of-step slip, leaves Coulomb's cone where a foot unloads or starts to slide
-        within the step (``Diagnostics.friction_excess``); 2 linearises the friction again
-        at the first solve's end-of-step load and slip (:func:`relinearise`) and solves the
-        step again from the first solve's result. Still smooth in the state, with no active
-        set; twice the solves (needs ``SimConfig.newton_iters = 1``).
     """
 
     height: float = -200.0
@@ -136,7 +129,6 @@ class Floor:
     stiff_depth: float = 2.0
     slip_speed: float = 2.0
     newton_margin: float = 1.0
-    friction_passes: int = 1
 
     def __post_init__(self):
         n = np.asarray(self.normal, dtype=float)
@@ -147,8 +139,6 @@ class Floor:
                 raise ValueError(f"Floor.{k} must be finite, got {getattr(self, k)}")
         if self.distance < 0:
             raise ValueError(f"Floor.distance must be >= 0, got {self.distance}")
-        if self.friction_passes not in (1, 2):
-            raise ValueError(f"Floor.friction_passes must be 1 or 2, got {self.friction_passes}")
         if self.passes not in (1, 2):
             raise ValueError(f"Floor.passes must be 1 or 2, got {self.passes}")
         if self.friction_model not in FRICTION_MODELS:
@@ -529,63 +519,17 @@ def smooth_terms(floor: Floor, mask, x, v, mu, mass, h) -> SmoothContact:
     approach = 0.5 * (jnp.sqrt(vn * vn + eps * eps) - vn - eps)
     depth = jnp.maximum(h * approach - gap, 0.0) * mask[:, None]
     fn, stiff = penalty_force(floor, depth)
-    a, ka, kb, root_c = _friction_terms(floor, fn, vt, mu, mass, h, None)
-    return SmoothContact(normal=n, force0=nvec(n, fn) - a * vt, kn=h * h * stiff, ka=ka,
-                         kb=kb, slip=vt, root_c=root_c, act=(fn > 0.0).astype(x.dtype))
-
-
-def _friction_terms(floor: Floor, fn, vt, mu, mass, h, sliding):
-    """The linearised friction of :func:`smooth_terms` at load fn (N, B) and slip vt (3, N, B):
-    ``(a = μ fₙ / s (kg/s), ka, kb, root_c)`` (see :class:`SmoothContact`). ``sliding`` (N, B)
-    in [0, 1] (or None) raises the Newton weight w to at least it."""
-    eps = floor.slip_speed
-    v2 = ndot(vt, vt)
-    s2 = v2 + eps * eps
-    a = mu[None, :] * fn / jnp.sqrt(s2)  # kg/s
+    s2 = ndot(vt, vt) + eps * eps
+    s = jnp.sqrt(s2)
+    a = mu[None, :] * fn / s  # kg/s
     ka = h * a
+    v2 = ndot(vt, vt)
     # the speed a rigid body's slide loses in one step under Coulomb friction (per copy)
     stop = h * mu * jnp.sum(fn, axis=0) / mass  # (B,) mm/s
     vs = floor.newton_margin * stop[None, :]
     w = v2 / (v2 + vs * vs + eps * eps)  # 0 (fixed point) … 1 (Newton)
-    if sliding is not None:
-        w = jnp.maximum(w, sliding)
     q = w * v2 / s2  # the relative reduction of D along the slip, < 1
     kb = ka * w / s2
     root_c = _safe_sqrt(ka) * (w / s2) / (1.0 + jnp.sqrt(1.0 - q))
-    return a, ka, kb, root_c
-
-
-@jax.named_scope("contact")
-def relinearise(floor: Floor, cs: SmoothContact, v, dv, mu, mass, h) -> SmoothContact:
-    """The smooth contact's friction linearised again at the end of a first solve
-    (``Floor.friction_passes = 2``): the same normal terms; friction of :func:`smooth_terms`
-    with the first solve's end-of-step normal force as its load, linearised at its end-of-step
-    slip ``v + dv``. A node whose first-solve friction reached that load's cone slides: its
-    linearisation turns to Newton's (weight w → 1 as the ratio |f_t| / μ fₙ goes from 0.8 to
-    1.2, a C¹ blend), which keeps the friction's magnitude at μ fₙ along the slip where the
-    fixed-point step would grip harder as the slip speeds up.
-
-    Args:
-      cs: the step's first linearisation (:func:`smooth_terms`).
-      v: (3, N, B) start-of-step velocities (mm/s); dv: (3, N, B) the first solve's velocity
-        change.
-      mu: (B,) friction coefficient; mass: (B,) total mass (kg); h: step (s).
-
-    Returns the contact force as a function of the step's velocity change Δv, as ``cs``:
-    ``f(Δv) = force0 − D Δv / h``, exact at Δv = dv.
-    """
-    n = floor.normal
-    f1 = cs.force(dv, h)
-    fn = jnp.maximum(ndot(n, f1), 0.0)  # the first solve's end-of-step load (N, B)
-    ft1 = f1 - nvec(n, ndot(n, f1))
-    cap = mu[None, :] * fn
-    ratio = jnp.sqrt(ndot(ft1, ft1)) / jnp.where(cap > 0.0, cap, 1.0) * (cap > 0.0)
-    t = jnp.clip((ratio - 0.8) / 0.4, 0.0, 1.0)
-    v1 = v + dv
-    vt = v1 - nvec(n, ndot(n, v1))
-    a, ka, kb, root_c = _friction_terms(floor, fn, vt, mu, mass, h, t * t * (3.0 - 2.0 * t))
-    # f_t(Δv) = −a v_t(dv) − J (Δv − dv)_t with h J = ka (I − n nᵀ) − kb v̄ v̄ᵀ
-    dvt = dv - nvec(n, ndot(n, dv))
-    ft0 = -a * vt + (ka * dvt - vt * (kb * ndot(vt, dvt))) / h
-    return dataclasses.replace(cs, force0=nvec(n, ndot(n, cs.force0)) + ft0, ka=ka, kb=kb,
-                               slip=vt, root_c=root_c)
+    return SmoothContact(normal=n, force0=nvec(n, fn) - a * vt, kn=h * h * stiff, ka=ka,
+                         kb=kb, slip=vt, root_c=root_c, act=(fn > 0.0).astype(x.dtype))

@@ -80,8 +80,6 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
               cg=jnp.zeros(x.shape[-1:], x.dtype))
     for k in range(cfg.newton_iters):
         it, cs, ops, r, active = _newton_solve(body, pb, k, x, v, tension, u, cs, it)
-    if smooth and cfg.floor.friction_passes == 2:
-        it, cs, ops, r = _friction_pass(body, pb, ops, cs, v, it)
     v_k = it["v_k"]
     new_tension = u if mode == "force" else -it["mu"] / h
     if smooth:
@@ -173,17 +171,12 @@ def _newton_solve(body: Body, pb, k: int, x, v, tension, u, cs, it):
     if mode == "force" or n_c == 0:
         delta, r, n = solver.plain_solve(ops, rhs, delta_c, cable_force, cfg.cg_iters)
         dmu, c, active = jnp.zeros_like(mu_acc), None, None
-
-        def again(ops2, shift, warm):
-            d, r2, n2 = solver.plain_solve(ops2, rhs + shift, delta_c, cable_force,
-                                           cfg.cg_iters, warm)
-            return d, dmu, r2, n2
     else:
         c = (target - length) / h - (cab.jac_apply(grad, body.cable_nodes, body.cable_w, v)
                                      if k == 0 else 0.0)
-        delta, dmu, r, n, active, held, again = _cable_solve(
-            ops, k, grad, rhs, c, delta_c, length, target, tension, v_k, mu_acc, lagged_limit,
-            held)
+        delta, dmu, r, n, active, held = _cable_solve(ops, k, grad, rhs, c, delta_c, length,
+                                                   target, tension, v_k, mu_acc, lagged_limit,
+                                                   held)
     contact_pass = cs is not None and not smooth and k == 0 and cfg.floor.passes == 2
     clamp_pass = (cfg.max_cable_tension is not None and k == 0 and n_c and mode != "force"
                   and not lagged_limit)
@@ -198,8 +191,7 @@ def _newton_solve(body: Body, pb, k: int, x, v, tension, u, cs, it):
         delta = solver.rigid_balance(ops, delta, r)
     it = dict(v_k=(v_k + delta) * body.free[:, :, None], mu=mu_acc + dmu,
               p=p_acc + cs.constrained(r) if (cs is not None and not smooth) else p_acc,
-              target=target, held=held, cg=it["cg"] + jax.lax.stop_gradient(n),
-              again=again if smooth else None)
+              target=target, held=held, cg=it["cg"] + jax.lax.stop_gradient(n))
     return it, cs, ops, r, active
 
 
@@ -209,9 +201,7 @@ def _cable_solve(ops: Ops, k: int, grad, rhs, c, delta_c, length, target, tensio
     ``pull_only``'s two-pass active set on the sign of the tension). With ``lagged_limit``
     (the smooth contact's one-solve step) cables at the actuator's force limit in the last
     step are held at it, decided at k = 0 (``held`` (C, B) 0/1 is kept for later Newton
-    corrections). → ``(δ, Δμ, r, CG iterations (B,), active rows (C, B), held, again)``,
-    ``again(ops2, shift, warm) → (δ, Δμ, r, n)`` the same solve, on the final active rows,
-    with other operators, the right-hand side plus ``shift`` and δ started at ``warm``."""
+    corrections). → ``(δ, Δμ, r, CG iterations (B,), active rows (C, B), held)``."""
     body, cfg, h = ops.body, ops.cfg, ops.h
     free_rows = jnp.ones_like(c)
     t_fixed = None
@@ -231,36 +221,9 @@ def _cable_solve(ops: Ops, k: int, grad, rhs, c, delta_c, length, target, tensio
         active = active * ((-(mu_acc + dmu)) > 0).astype(c.dtype)
         delta, dmu, r, n = solver.kkt_solve(ops, grad, rhs, c, active, cfg.cg_iters, delta_c)
         n = n1 + n
-    def held_tension(dmu):  # held cables report their limited tension
-        return dmu if t_fixed is None else dmu - h * t_fixed
-
-    def again(ops2, shift, warm):
-        d, m, r2, n2 = solver.kkt_solve(ops2, grad, rhs + shift, c, active, cfg.cg_iters,
-                                        delta_c, warm=warm)
-        return d, held_tension(m), r2, n2
-
-    return delta, held_tension(dmu), r, n, active, held, again
-
-
-def _friction_pass(body: Body, pb, ops: Ops, cs, v, it):
-    """The smooth contact's second solve (``Floor.friction_passes = 2``): the friction
-    linearised again at the first solve's end-of-step load and slip
-    (:func:`tripod.fem.contact.relinearise`), and the step's system solved again from the
-    first solve's result (the rotations and elastic forces are not recomputed; the
-    preconditioner's contact correction and the cable columns are). ``it`` is the first
-    solve's iterate (:func:`_newton_solve`).
-    → ``(it, cs, ops, r)`` of the second solve."""
-    cfg, h = body.config, body.config.dt
-    dv = it["v_k"] - v
-    cs2 = materialise_contact(con.relinearise(cfg.floor, cs, v, dv, pb["friction"],
-                                              pb["mass"], h))
-    ops2 = ops.with_contact(cs2)
-    delta, dmu, r, n = it["again"](ops2, h * (cs2.force0 - cs.force0) * ops.free, dv)
-    if cfg.rigid_balance and not body.has_fixed:
-        delta = solver.rigid_balance(ops2, delta, r)
-    it = dict(it, v_k=(v + delta) * body.free[:, :, None], mu=dmu,
-              cg=it["cg"] + jax.lax.stop_gradient(n))
-    return it, cs2, ops2, r
+    if t_fixed is not None:
+        dmu = dmu - h * t_fixed  # held cables report their limited tension
+    return delta, dmu, r, n, active, held
 
 
 def _explicit_step(body: Body, pb, x, v, u, contact_force):

@@ -83,13 +83,12 @@ def _plain_split(ops: Ops):
     return lambda r: (r, ops.precond(r), None)
 
 
-def plain_solve(ops: Ops, rhs, delta_c, cable_force, iters: int, warm=None):
+def plain_solve(ops: Ops, rhs, delta_c, cable_force, iters: int):
     """PCG without cable constraints (no cables, or commanded tensions ``cable_force`` = h Jᵀu
-    on the right-hand side); constrained components start at ``delta_c``, or all at ``warm``
-    (3, N, B). → (δ, r, n)."""
+    on the right-hand side); constrained components start at ``delta_c``. → (δ, r)."""
     if cable_force is not None:
         rhs = rhs - cable_force * ops.free
-    x0 = warm if warm is not None else jnp.zeros_like(rhs) if delta_c is None else delta_c
+    x0 = jnp.zeros_like(rhs) if delta_c is None else delta_c
     delta, _, r, n = pcg(ops, rhs, x0, _plain_split(ops), iters, None)
     return delta, r, n
 
@@ -128,7 +127,7 @@ def cable_columns(ops: Ops, grad, active):
     return pcols, W
 
 
-def kkt_solve(ops: Ops, grad, rhs, c, active, iters: int, delta_c=None, warm=None):
+def kkt_solve(ops: Ops, grad, rhs, c, active, iters: int, delta_c=None):
     """Solve ``A δ = rhs + Jᵀ μ + p, J δ = c`` (active cable rows only), with the components
     constrained by ``ops.keep`` prescribed to ``delta_c`` and ``p`` their reaction impulse,
     by projected PCG.
@@ -137,7 +136,6 @@ def kkt_solve(ops: Ops, grad, rhs, c, active, iters: int, delta_c=None, warm=Non
       grad: (3, C, P, B) cable point gradients defining J.
       rhs: (3, N, B); c: (C, B) constraint right-hand sides; active: (C, B) 0/1.
       delta_c: (3, N, B) prescribed values of the constrained components (or None: 0).
-      warm: (3, N, B) a start for δ (or None); its cable rows are first put back on J δ = c.
 
     Returns:
       ``(δ (3, N, B), μ (C, B), r (3, N, B), n (B,))``; μ is zero on inactive rows; r is the
@@ -149,7 +147,7 @@ def kkt_solve(ops: Ops, grad, rhs, c, active, iters: int, delta_c=None, warm=Non
     jac = functools.partial(cab.jac_apply, grad, body.cable_nodes, body.cable_w)
     jac_t = functools.partial(cab.jac_transpose_apply, grad, body.cable_nodes, body.cable_w,
                               n_nodes=body.n_nodes)
-    x0 = warm if warm is not None else jnp.zeros_like(rhs) if delta_c is None else delta_c
+    x0 = jnp.zeros_like(rhs) if delta_c is None else delta_c
     if n_c == 0:
         delta, _, r, n = pcg(ops, rhs, x0, _plain_split(ops), iters, None)
         return delta, jnp.zeros_like(c), r, n
@@ -172,8 +170,7 @@ def kkt_solve(ops: Ops, grad, rhs, c, active, iters: int, delta_c=None, warm=Non
         y = w_solve(jac(pr) * active) * active
         return r - jac_t(y) * ops.free, pr - combine(y), y
 
-    start = delta_c is not None or warm is not None
-    delta0 = x0 + combine(w_solve((c - (jac(x0) if start else 0.0)) * active))
+    delta0 = x0 + combine(w_solve((c - (jac(x0) if delta_c is not None else 0.0)) * active))
     delta, mu, r, n = pcg(ops, rhs, delta0, split, iters, jnp.zeros_like(c))
     # Remove round-off drift off the constraint manifold (exact for the linearised constraint).
     delta = delta + combine(w_solve((c - jac(delta)) * active))

@@ -301,9 +301,6 @@ class SimConfig:
                 raise ValueError(f"SimConfig.floor must be a Floor or None, got {self.floor!r}")
             if self.integrator != "implicit":
                 raise ValueError("SimConfig.floor (contact) needs integrator='implicit'")
-            if self.floor.smooth and self.floor.friction_passes == 2 and self.newton_iters != 1:
-                raise ValueError("Floor.friction_passes=2 needs SimConfig.newton_iters=1 (the "
-                                 "second solve repeats the linearised step)")
         if not (self.cg_tol is None or self.cg_tol == "auto" or (
                 isinstance(self.cg_tol, (int, float)) and 0 < self.cg_tol < 1)):
             raise ValueError(f"SimConfig.cg_tol must be None, 'auto' or a number in (0, 1), "
