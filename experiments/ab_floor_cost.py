@@ -37,7 +37,9 @@ def _parse(variant: str):
         return None
     model, _, slots = variant.partition(":")
     if model not in ("projected", "lagged", "smooth"):
-        raise SystemExit(f"unknown variant {variant!r}: free or <friction model>[:<slots>]")
+        raise ValueError(f"unknown variant {variant!r}: free or <friction model>[:<slots>]")
+    if slots and not slots.isdigit():
+        raise ValueError(f"variant {variant!r}: the roaming slots must be a count >= 0")
     return model, int(slots) if slots else None
 
 
@@ -73,10 +75,13 @@ def main(argv=None) -> dict:
     p.add_argument("--rounds", type=int, default=6)
     p.add_argument("--out", type=Path, default=None, help="JSON file for the results")
     a = p.parse_args(argv)
-    for v in a.variants:
-        _parse(v)
+    try:
+        for v in a.variants:
+            _parse(v)
+    except ValueError as e:
+        p.error(str(e))  # one line, exit code 2
     if a.copies < 1 or a.steps < 1 or a.rounds < 1:
-        raise SystemExit("--copies, --steps and --rounds must be >= 1")
+        p.error("--copies, --steps and --rounds must be >= 1")
     fns = {v: compiled_step(v, a.copies, a.steps) for v in a.variants}
     times = {v: [] for v in fns}
     for _ in range(a.rounds):
