@@ -13,7 +13,13 @@ of each variant and its ratio to the free robot's median::
     python experiments/ab_floor_cost.py --copies 256 --variants free smooth:8 projected
 
 A variant is ``free`` or ``<friction model>[:<roaming slots>]`` (the scene's slots when
-omitted).
+omitted), optionally ``@<CG iterations>`` (default 4); ``<friction model>:none`` turns the
+preconditioner's contact slots off altogether (the shared P0 alone, from the same settled
+state). The last step's relative residual (largest and median over the copies) is printed
+beside the time: a cheaper variant that leaves the solve unconverged is not a faster one::
+
+    python experiments/ab_floor_cost.py --copies 256 --variants free smooth smooth:none \
+        smooth:none@8 smooth:none@16
 """
 
 from __future__ import annotations
@@ -32,28 +38,35 @@ from tripod.cli.bench import _scene
 
 
 def _parse(variant: str):
-    """``free`` → None; ``smooth:8`` → ("smooth", 8); ``projected`` → ("projected", None)."""
-    if variant == "free":
-        return None
-    model, _, slots = variant.partition(":")
+    """``free`` → (None, None, 4); ``smooth:8@6`` → ("smooth", 8, 6); ``smooth:none`` →
+    ("smooth", "none", 4); ``projected`` → ("projected", None, 4)."""
+    name, _, cg = variant.partition("@")
+    if cg and not (cg.isdigit() and int(cg) >= 1):
+        raise ValueError(f"variant {variant!r}: the CG iterations must be a count >= 1")
+    cg = int(cg) if cg else 4
+    if name == "free":
+        return None, None, cg
+    model, _, slots = name.partition(":")
     if model not in ("projected", "lagged", "smooth"):
-        raise ValueError(f"unknown variant {variant!r}: free or <friction model>[:<slots>]")
-    if slots and not slots.isdigit():
-        raise ValueError(f"variant {variant!r}: the roaming slots must be a count >= 0")
-    return model, int(slots) if slots else None
+        raise ValueError(f"unknown variant {variant!r}: free or <friction model>[:<slots>]"
+                         "[@<CG iterations>]")
+    if slots and slots != "none" and not slots.isdigit():
+        raise ValueError(f"variant {variant!r}: the roaming slots must be a count >= 0 or none")
+    return model, (slots if slots == "none" else int(slots)) if slots else None, cg
 
 
 def compiled_step(variant: str, copies: int, steps: int, seed: int = 0):
     """The jitted ``steps``-step scan of ``variant`` for ``copies`` copies, compiled, with
-    its inputs: ``(fn, state, controls)``."""
-    cfg = fem.SimConfig(tangent="element", cg_iters=4, max_cable_speed=500.0)
-    spec = _parse(variant)
-    if spec is None:
+    its inputs and the last step's residuals: ``(fn, state, controls, (largest, median))``."""
+    model, slots, cg = _parse(variant)
+    cfg = fem.SimConfig(tangent="element", cg_iters=cg, max_cable_speed=500.0)
+    if model is None:
         body, params, s0 = _scene("tripod_coarse", cfg)
     else:
-        model, slots = spec
         body, params, s0 = _scene("tripod_coarse", cfg, True, 2 if model == "projected" else 1,
-                                  "scene", model, slots)
+                                  "scene", model, None if slots == "none" else slots)
+        if slots == "none":  # the step builds no slot correction without slots
+            body = body.replace(contact_slots=0, contact_roaming_slots=0)
     state = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (copies,) + a.shape), s0)
     rng = np.random.default_rng(seed)
     controls = jnp.asarray(rng.uniform(0.0, 25.0, (steps, copies, body.n_cables)), jnp.float32)
@@ -62,8 +75,8 @@ def compiled_step(variant: str, copies: int, steps: int, seed: int = 0):
         return jax.lax.scan(lambda st, u: (fem.step_batch(body, params, st, u), None), s, c)[0]
 
     fn = jax.jit(run).lower(state, controls).compile()
-    fn(state, controls).x.block_until_ready()
-    return fn, state, controls
+    res = fn(state, controls).diag.residual
+    return fn, state, controls, (float(jnp.max(res)), float(jnp.median(res)))
 
 
 def main(argv=None) -> dict:
@@ -85,21 +98,24 @@ def main(argv=None) -> dict:
     fns = {v: compiled_step(v, a.copies, a.steps) for v in a.variants}
     times = {v: [] for v in fns}
     for _ in range(a.rounds):
-        for v, (fn, s, c) in fns.items():
+        for v, (fn, s, c, _) in fns.items():
             t0 = time.perf_counter()
             fn(s, c).x.block_until_ready()
             times[v].append(1e6 * (time.perf_counter() - t0) / a.steps / a.copies)
     med = {v: float(np.median(t)) for v, t in times.items()}
-    free = med.get("free")
+    free = next((med[v] for v in fns if _parse(v)[0] is None), None)  # the first free one
     res = dict(copies=a.copies, steps=a.steps, rounds=a.rounds,
                device=str(jax.devices()[0].device_kind), variants={})
     for v in fns:
         ratio = med[v] / free if free else None
+        r_max, r_med = fns[v][3]
         res["variants"][v] = dict(us_per_copy_step_median=round(med[v], 1),
                                   rounds=[round(t, 1) for t in times[v]],
-                                  ratio_to_free=None if ratio is None else round(ratio, 3))
+                                  ratio_to_free=None if ratio is None else round(ratio, 3),
+                                  residual_max=r_max, residual_median=r_med)
         print(f"{a.copies} copies  {v:<14} median {med[v]:7.1f} µs per copy-step"
               + ("" if ratio is None else f"  ÷ free {ratio:.3f}")
+              + f"  residual {r_max:.1e} / {r_med:.1e} (largest / median)"
               + f"  (rounds {np.round(times[v]).astype(int).tolist()})", flush=True)
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)
