@@ -16,12 +16,10 @@ import argparse
 import importlib.util
 import time
 
-import jax
 import jax.numpy as jnp
 import numpy as np
+from ab_floor_cost import compiled_step
 
-from tripod import fem
-from tripod.cli.bench import _scene
 from tripod.fem import operators, precond
 
 
@@ -37,24 +35,18 @@ def main(argv=None):
     spec = importlib.util.spec_from_file_location("precond_old", a.old)
     old = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(old)
-    cfg = fem.SimConfig(tangent="element", cg_iters=4, max_cable_speed=500.0)
-    body, params, s0 = _scene("tripod_coarse", cfg, True, 2, "scene", a.friction_model)
-    b = a.copies
-    state = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (b,) + v.shape), s0)
-    rng = np.random.default_rng(0)
-    controls = jnp.asarray(rng.uniform(0, 25, (a.steps, b, body.n_cables)), jnp.float32)
-
-    def run(st, c):
-        return jax.lax.scan(lambda s, u: (fem.step_batch(body, params, s, u), None), st, c)[0]
 
     def compiled(cls):
         operators.SlotCorrection = cls  # Ops builds its corrections from this name
-        try:
-            return jax.jit(run).lower(state, controls).compile()
+        try:  # the scene, commands and scan of ab_floor_cost.py (one source)
+            return compiled_step(a.friction_model, a.copies, a.steps)[:3]
         finally:
             operators.SlotCorrection = precond.SlotCorrection
 
-    fs = {"old": compiled(old.SlotCorrection), "new": compiled(precond.SlotCorrection)}
+    progs = {"old": compiled(old.SlotCorrection), "new": compiled(precond.SlotCorrection)}
+    state, controls = progs["new"][1:]
+    fs = {k: v[0] for k, v in progs.items()}
+    b = a.copies
     outs = {k: f(state, controls) for k, f in fs.items()}
     print("largest |x_new − x_old| (mm):", float(jnp.max(jnp.abs(outs["new"].x - outs["old"].x))))
     times = {k: [] for k in fs}
