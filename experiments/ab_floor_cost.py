@@ -12,8 +12,10 @@ of each variant and its ratio to the free robot's median::
     python experiments/ab_floor_cost.py --copies 1024 --variants free smooth:8 smooth:4 smooth:0
     python experiments/ab_floor_cost.py --copies 256 --variants free smooth:8 projected
 
-A variant is ``free`` or ``<friction model>[:<roaming slots>]`` (the scene's slots when
-omitted), optionally ``@<CG iterations>`` (default 4); ``<friction model>:none`` turns the
+A variant is ``free`` or ``<friction model>[:<roaming slots>][/<roaming share>]`` (the
+scene's slots and share when omitted; ``smooth/1`` builds the roaming slots for every copy,
+``smooth/0.125`` for an eighth of them, see ``make_body(contact_roaming_share=...)``),
+optionally ``@<CG iterations>`` (default 4); ``<friction model>:none`` turns the
 preconditioner's contact slots off altogether (the shared P0 alone, from the same settled
 state). The last step's relative residual (largest and median over the copies) is printed
 beside the time: a cheaper variant that leaves the solve unconverged is not a faster one::
@@ -38,27 +40,35 @@ from tripod.cli.bench import _scene
 
 
 def _parse(variant: str):
-    """``free`` → (None, None, 4); ``smooth:8@6`` → ("smooth", 8, 6); ``smooth:none`` →
-    ("smooth", "none", 4); ``projected`` → ("projected", None, 4)."""
+    """``free`` → (None, None, 4, None); ``smooth:8/1@6`` → ("smooth", 8, 6, 1.0);
+    ``smooth:none`` → ("smooth", "none", 4, None); ``projected`` → ("projected", None, 4,
+    None)."""
     name, _, cg = variant.partition("@")
     if cg and not (cg.isdigit() and int(cg) >= 1):
         raise ValueError(f"variant {variant!r}: the CG iterations must be a count >= 1")
     cg = int(cg) if cg else 4
+    name, _, share = name.partition("/")
+    try:
+        share = float(share) if share else None
+    except ValueError:
+        share = -1.0
+    if share is not None and not 0.0 < share <= 1.0:
+        raise ValueError(f"variant {variant!r}: the roaming share must be a number in (0, 1]")
     if name == "free":
-        return None, None, cg
+        return None, None, cg, None
     model, _, slots = name.partition(":")
     if model not in ("projected", "lagged", "smooth"):
         raise ValueError(f"unknown variant {variant!r}: free or <friction model>[:<slots>]"
                          "[@<CG iterations>]")
     if slots and slots != "none" and not slots.isdigit():
         raise ValueError(f"variant {variant!r}: the roaming slots must be a count >= 0 or none")
-    return model, (slots if slots == "none" else int(slots)) if slots else None, cg
+    return model, (slots if slots == "none" else int(slots)) if slots else None, cg, share
 
 
 def compiled_step(variant: str, copies: int, steps: int, seed: int = 0):
     """The jitted ``steps``-step scan of ``variant`` for ``copies`` copies, compiled, with
     its inputs and the last step's residuals: ``(fn, state, controls, (largest, median))``."""
-    model, slots, cg = _parse(variant)
+    model, slots, cg, share = _parse(variant)
     cfg = fem.SimConfig(tangent="element", cg_iters=cg, max_cable_speed=500.0)
     if model is None:
         body, params, s0 = _scene("tripod_coarse", cfg)
@@ -67,6 +77,8 @@ def compiled_step(variant: str, copies: int, steps: int, seed: int = 0):
                                   "scene", model, None if slots == "none" else slots)
         if slots == "none":  # the step builds no slot correction without slots
             body = body.replace(contact_slots=0, contact_roaming_slots=0)
+        if share is not None:
+            body = body.replace(contact_roaming_share=share)
     state = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (copies,) + a.shape), s0)
     rng = np.random.default_rng(seed)
     controls = jnp.asarray(rng.uniform(0.0, 25.0, (steps, copies, body.n_cables)), jnp.float32)

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from ab_floor_cost import compiled_step
 
-from tripod.fem import operators, precond
+from tripod.fem import precond
 
 
 def main(argv=None):
@@ -37,13 +37,14 @@ def main(argv=None):
     spec.loader.exec_module(old)
 
     def compiled(cls):
-        operators.SlotCorrection = cls  # Ops builds its corrections from this name
+        precond.SlotCorrection = cls  # slot_correction builds from this name
         try:  # the scene, commands and scan of ab_floor_cost.py (one source)
             return compiled_step(a.friction_model, a.copies, a.steps)[:3]
         finally:
-            operators.SlotCorrection = precond.SlotCorrection
+            precond.SlotCorrection = new
 
-    progs = {"old": compiled(old.SlotCorrection), "new": compiled(precond.SlotCorrection)}
+    new = precond.SlotCorrection
+    progs = {"old": compiled(old.SlotCorrection), "new": compiled(new)}
     state, controls = progs["new"][1:]
     fs = {k: v[0] for k, v in progs.items()}
     b = a.copies

@@ -72,6 +72,7 @@ CASES = [
     (bench, ["--meshes", "{tmp}/nothing.msh", "--copies", "1"], "nothing.msh"),
     (bench, ["--friction-model", "sticky"], "invalid choice"),
     (bench, ["--roaming-slots", "-1"], "--roaming-slots"),
+    (bench, ["--roaming-share", "0"], "--roaming-share"),
     (sweep, ["{tmp}/missing.yaml"], "not found"),
     (sweep, ["{tmp}/bad.yaml"], "bad.yaml"),
     (sweep, ["{tmp}/unknown.json", "--dry-run"], "nope"),

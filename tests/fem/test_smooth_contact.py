@@ -260,6 +260,77 @@ def test_roaming_slots_make_the_preconditioner_exact_off_the_static_slot_set():
             assert float(err[0]) < 1e-9 * scale
 
 
+def test_roaming_slots_for_a_share_of_the_copies_keep_the_preconditioner_exact():
+    """Roaming slots built for the C copies touching off the static set only (the others
+    get the static slots alone): the corrected preconditioner still inverts ``A0 + D`` on
+    every copy, also on many columns at once; with C below the copies that touch off the set
+    the one left out is not exact. In a step (64 copies: the subset's batch size), a batch
+    with more copies touching off the set than C falls back to roaming slots for all: both
+    cases step like the share of 1 to round-off."""
+    from tripod.fem import precond
+
+    m = box_mesh((40.0, 40.0, 20.0), (3, 3, 2))
+    bottom = np.flatnonzero(m.nodes[:, 2] < 1e-9)  # 16 nodes
+    floor = fem.Floor(height=-5.0, distance=5.0, friction_model="smooth")
+    p = fem.Params.create(mass=0.1)
+    n, b = m.n_nodes, 4
+    rng = np.random.default_rng(2)
+    x = np.repeat(m.nodes.T[:, :, None], b, 2)
+    v = np.zeros((3, n, b))
+    x[2, bottom[:11], 0] -= rng.uniform(0.5, 3.0, 11)  # copy 0: 3 contacts off the set
+    x[2, bottom[:8], 1] -= rng.uniform(0.5, 3.0, 8)  # copy 1: on the set only
+    x[2, bottom[4:15], 3] -= rng.uniform(0.5, 3.0, 11)  # copy 3: 7 off; copy 2: none
+    v[:2, bottom] = rng.normal(0.0, 1.0, (2, 16, b)) * rng.choice([0.1, 10.0, 300.0],
+                                                                   (1, 16, b))
+    xr = jnp.broadcast_to(jnp.asarray(m.nodes.T)[:, :, None], (3, n, b))
+    w = jax.random.normal(jax.random.PRNGKey(0), (3, n, b), jnp.float64)
+    cols = jax.random.normal(jax.random.PRNGKey(1), (3, n, 4, b), jnp.float64)
+    scale = float(jnp.abs(w).max())
+    cfg = fem.SimConfig(floor=floor)
+    body = fem.make_body(m, config=cfg, params=p, contact_slots=8, contact_slot_nodes=bottom[:8],
+                         contact_roaming_slots=8, contact_roaming_share=0.5)
+    cs = con.smooth_terms(floor, body.contact_mask, jnp.asarray(x), jnp.asarray(v),
+                          jnp.full(b, 5.0), jnp.full(b, 0.1), 0.01)
+    assert np.asarray(jnp.sum(precond.roaming_score(body, cs) > 0, 0)).tolist() == [3, 0, 0, 7]
+    assert precond.roaming_copies(body, b) is None  # below the subset's batch size
+    assert precond.roaming_copies(body, 64) == 32
+    def subset_precond(copies, w, cols):  # jitted: eagerly, the ops ran one by one (20 s)
+        ops = operators.Ops(body, operators.batched_params(p, b, jnp.float64), xr, None, cs)
+        ops.slots = precond.RoamingSubset(body, cs, ops.R, copies)
+        one_by_one = jnp.stack([ops.precond(cols[:, :, j]) for j in range(4)], 2)
+        return ops.precond(ops.system(w)), ops.precond(cols), one_by_one, ops.slots.sub
+
+    for copies in (2, 1):
+        back, many, one_by_one, sub = jax.jit(subset_precond, static_argnums=0)(copies, w, cols)
+        err = jnp.abs(back - w).max(axis=(0, 1))
+        if copies == 2:
+            assert sorted(np.asarray(sub).tolist()) == [0, 3]
+            assert float(err.max()) < 1e-9 * scale
+            np.testing.assert_allclose(np.asarray(many), np.asarray(one_by_one),
+                                       atol=1e-12 * float(jnp.abs(one_by_one).max()))
+        else:  # copy 3 has the most: copy 0 is left with the static slots
+            assert float(err[0]) > 1e-3 * scale and float(err[1:].max()) < 1e-9 * scale
+    with pytest.raises(ValueError, match="contact_roaming_share must be in"):
+        fem.make_body(m, config=cfg, params=p, contact_slots=8, contact_roaming_share=0.0)
+    with pytest.raises(ValueError, match="needs the smooth contact"):
+        fem.make_body(m, config=fem.SimConfig(), params=p, contact_slots=8,
+                      contact_roaming_share=0.5)
+
+    # the step: 64 copies, C = 8; 2 resp. 16 of them touching off the set
+    body = body.replace(contact_roaming_share=1 / 8)
+    step = jax.jit(fem.step_batch)
+    for touching in (2, 16):
+        xs = np.repeat(m.nodes[None], 64, 0)  # the bottom on the contact surface
+        xs[:touching, bottom[8:], 2] -= 1.0  # pressed 1 mm into the contact band
+        xs[:, bottom[:8], 2] -= 1.0
+        s0 = fem.State(x=jnp.asarray(xs), v=jnp.zeros_like(jnp.asarray(xs)), t=jnp.zeros(64),
+                       tension=jnp.zeros((64, 0)), contact=jnp.zeros_like(jnp.asarray(xs)))
+        a = step(body, p, s0, jnp.zeros((64, 0)))
+        ref = step(body.replace(contact_roaming_share=1.0), p, s0, jnp.zeros((64, 0)))
+        np.testing.assert_allclose(np.asarray(a.x), np.asarray(ref.x), atol=1e-9)
+        assert float(a.diag.residual.max()) < 1e-3
+
+
 def test_smooth_contact_jit_vmap_and_gradients_match_central_differences(jit_once):
     """jit == eager, a batch over μ == one copy at a time, and the gradient of the distance
     slid in 25 steps with respect to μ, E and the initial speed equals central differences

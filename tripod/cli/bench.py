@@ -67,14 +67,16 @@ def _machine() -> dict:
 
 def _scene(mesh_name: str, cfg, floor: bool = False, floor_passes: int = 2,
            max_cable_tension: float | None | str = "scene",
-           friction_model: str | None = None, roaming_slots: int | None = None):
+           friction_model: str | None = None, roaming_slots: int | None = None,
+           roaming_share: float | None = None):
     """(body, params, initial state) of the benchmarked scene."""
     if floor and not mesh_name.startswith("leg"):
         fl = study_floor(floor_passes, friction_model)
         if max_cable_tension == "scene":
             max_cable_tension = robot_config(fl.friction_model).max_cable_tension
         sc = tripod_scene(mesh_name, config=cfg.replace(max_cable_tension=max_cable_tension),
-                          floor=fl, roaming_slots=roaming_slots, dtype=jnp.float32)
+                          floor=fl, roaming_slots=roaming_slots, roaming_share=roaming_share,
+                          dtype=jnp.float32)
         return sc.body, sc.params, sc.settled
 
     mesh = fem.load_mesh(mesh_name)
@@ -93,18 +95,19 @@ def bench_one(mesh_name: str, copies: int, tangent: str, cg_iters: int, steps: i
               repeats: int = 3, max_cable_speed: float | None = 500.0,
               floor: bool = False, floor_passes: int = 2,
               max_cable_tension: float | None | str = "scene",
-              friction_model: str | None = None, roaming_slots: int | None = None) -> dict:
+              friction_model: str | None = None, roaming_slots: int | None = None,
+              roaming_share: float | None = None) -> dict:
     """Time ``steps`` jitted steps (one ``lax.scan``) for ``copies`` copies; best of repeats.
 
     ``floor_passes`` (contact solves per step: 2 = projected friction, the scene default; 1 =
     lagged friction), ``friction_model`` (``Floor.friction_model``; None: chosen by the
     passes) and ``max_cable_tension`` (mN, None = no limit and no clamp re-solve, ``"scene"``
-    = the scene's for the friction model) and ``roaming_slots`` (None: the scene's) set the
-    floor scene's solver variant; they are ignored without ``floor``.
+    = the scene's for the friction model), ``roaming_slots`` and ``roaming_share`` (None: the
+    scene's) set the floor scene's solver variant; they are ignored without ``floor``.
     """
     cfg = fem.SimConfig(tangent=tangent, cg_iters=cg_iters, max_cable_speed=max_cable_speed)
     body, params, s0 = _scene(mesh_name, cfg, floor, floor_passes, max_cable_tension,
-                              friction_model, roaming_slots)
+                              friction_model, roaming_slots, roaming_share)
     state = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (copies,) + a.shape), s0)
     rng = np.random.default_rng(0)
     controls = jnp.asarray(rng.uniform(0, 25, (steps, copies, body.n_cables)), jnp.float32)
@@ -134,6 +137,7 @@ def bench_one(mesh_name: str, copies: int, tangent: str, cg_iters: int, steps: i
         "n_cables": body.n_cables, "floor": body.config.floor is not None,
         "contact_slots": body.contact_slots,
         "contact_roaming_slots": body.contact_roaming_slots,
+        "contact_roaming_share": body.contact_roaming_share,
         "contact_passes": body.config.floor.passes if body.config.floor is not None else None,
         "friction_model": (body.config.floor.friction_model if body.config.floor is not None
                            else None),
@@ -179,6 +183,9 @@ def parser() -> ArgumentParser:
     p.add_argument("--roaming-slots", type=int, default=None,
                    help="preconditioner slots per copy for floor contacts off the feet "
                         "(default: the scene's, 8 for the smooth contact)")
+    p.add_argument("--roaming-share", type=float, default=None,
+                   help="share of the copies those slots are built for, in (0, 1] (default: "
+                        "the scene's, 1/32 for the smooth contact; 1: every copy)")
     p.add_argument("--quick", action="store_true", help="1 and 64 copies, leg only")
     add_common(p, out=None, seed=False, out_help="JSON path (default runs/bench/bench-<dev>.json)")
     return p
@@ -192,6 +199,8 @@ def run(argv=None) -> Path:
         p.error("--copies, --steps and --cg-iters must be >= 1")
     if a.roaming_slots is not None and a.roaming_slots < 0:
         p.error(f"--roaming-slots must be >= 0, got {a.roaming_slots}")
+    if a.roaming_share is not None and not 0.0 < a.roaming_share <= 1.0:
+        p.error(f"--roaming-share must be in (0, 1], got {a.roaming_share}")
     for m in a.meshes:  # a bad mesh name stops here, before any timing
         fem.load_mesh(m)
     if a.quick:
@@ -209,7 +218,8 @@ def run(argv=None) -> Path:
                       floor_passes=a.floor_passes,
                       max_cable_tension=("scene" if a.max_cable_tension is None
                                          else a.max_cable_tension or None),
-                      friction_model=a.friction_model, roaming_slots=a.roaming_slots)
+                      friction_model=a.friction_model, roaming_slots=a.roaming_slots,
+                      roaming_share=a.roaming_share)
         rows.append(r)
         tqdm.write(f"{mesh:14s} {r['n_tets']:6d} {tangent:8s} {copies:6d} "
                    f"{r['env_steps_per_s']:12.0f} {r['element_iterations_per_s'] / 1e6:11.2f} "

@@ -116,6 +116,7 @@ class Body:
     name: str = struct.field(pytree_node=False, default="body")
     contact_slots: int = struct.field(pytree_node=False, default=0)
     contact_roaming_slots: int = struct.field(pytree_node=False, default=0)
+    contact_roaming_share: float = struct.field(pytree_node=False, default=1.0)
     has_fixed: bool = struct.field(pytree_node=False, default=False)
 
     @property
@@ -192,7 +193,8 @@ def _resolve_fixed(mesh: Mesh, fixed) -> np.ndarray:
 def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] | None = None,
               config: SimConfig | None = None, params: Params | None = None,
               anchor_radius: float = 0.0, contact_nodes="surface", contact_slots: int = 0,
-              contact_slot_nodes=None, contact_roaming_slots: int = 0, contact_patches="body",
+              contact_slot_nodes=None, contact_roaming_slots: int = 0,
+              contact_roaming_share: float = 1.0, contact_patches="body",
               cable_max_outside: float = 5.0, dtype=None) -> Body:
     """Build a :class:`Body` from a mesh.
 
@@ -231,6 +233,13 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         (without them, 4 CG iterations left such contacts unresolved and a flipped robot
         under random commands sank through the floor and inverted elements). Dense
         preconditioner only.
+      contact_roaming_share: smooth contact, batches of at least
+        :data:`tripod.fem.precond.ROAMING_SUBSET_MIN_BATCH` copies: the roaming slots are
+        built for the ``ceil(share · B)`` copies with the stiffest contacts off
+        ``contact_slot_nodes``, the others get the static slots alone (exact for them: a
+        copy with no such contact has nothing for a roaming slot to correct). A step in which
+        more copies than that touch off the set gives every copy the roaming slots (the
+        result is the same; only the cost differs). 1 (default): every copy, every step.
       contact_patches: friction patches of the ``projected`` friction model (each patch sticks
         or slides as a whole, on the cone of its summed normal force, like a foot):
         ``"body"`` (default: one patch), ``"node"`` (every contact node on its own), or a list
@@ -298,6 +307,11 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
     if contact_roaming_slots and not use_dense:
         raise ValueError("contact_roaming_slots needs the dense preconditioner (their columns "
                          "are gathered from it per copy)")
+    if not 0.0 < contact_roaming_share <= 1.0:
+        raise ValueError(f"contact_roaming_share must be in (0, 1], got {contact_roaming_share}")
+    if contact_roaming_share < 1.0 and not (config.floor is not None and config.floor.smooth):
+        raise ValueError("contact_roaming_share < 1 needs the smooth contact "
+                         "(Floor(friction_model='smooth'))")
     roam_nodes = np.setdiff1d(np.flatnonzero(contact > 0), slot_nodes)
     contact_roaming_slots = int(min(contact_roaming_slots, len(roam_nodes)))
     if not contact_roaming_slots:
@@ -328,6 +342,7 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         slot_nodes=jnp.asarray(slot_nodes, jnp.int32), precond_slot_cols=arr(slot_cols),
         precond_slot_block=arr(slot_block), roam_nodes=jnp.asarray(roam_nodes, jnp.int32),
         contact_roaming_slots=contact_roaming_slots,
+        contact_roaming_share=float(contact_roaming_share),
         has_fixed=bool((free3 < 1).any()),
         config=config, cable_names=names, node_sets=node_sets, dense_precond=use_dense,
         name=mesh.name)

@@ -16,7 +16,7 @@ from tripod.fem import cables as cab
 from tripod.fem import contact as con
 from tripod.fem import elements as el
 from tripod.fem.body import Body
-from tripod.fem.precond import SlotCorrection, node_rotations, two_level_apply
+from tripod.fem.precond import node_rotations, slot_correction, two_level_apply
 from tripod.fem.types import Params
 from tripod.fem.xla import PLANES_MIN_BATCH, sparse_matmul
 
@@ -91,14 +91,14 @@ class Ops:
         self.grad = el.grad_planes if big else el.grad_field
         self.slots = None
         if contact is not None and body.contact_slots:  # (make_body: a shared P0 to slot)
-            self.slots = SlotCorrection(body, contact, self.R)
+            self.slots = slot_correction(body, contact, self.R)
 
     def with_contact(self, contact):
         """The same linearisation with another contact active set (rotations and forces are
         not recomputed)."""
         new = copy.copy(self)
         new.contact = contact
-        new.slots = (SlotCorrection(self.body, contact, self.R) if self.slots is not None
+        new.slots = (slot_correction(self.body, contact, self.R) if self.slots is not None
                      else None)
         return new
 

@@ -54,6 +54,7 @@ from tripod.fem.operators import (
     from_internal,
     to_internal,
 )
+from tripod.fem.precond import roaming_copies, roaming_score
 from tripod.fem.types import Diagnostics, Params, State
 from tripod.fem.xla import materialise, materialise_contact
 
@@ -71,8 +72,24 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
     cfg = body.config
     if cfg.integrator == "explicit":
         return _explicit_step(body, pb, x, v, u, contact_force)
-    h, mode, n_c = cfg.dt, cfg.cable_mode, body.n_cables
     x, v, contact_force, cs = _contact_terms(body, pb, x, v, contact_force)
+    copies = roaming_copies(body, x.shape[-1]) if cs is not None else None
+    if copies is None:
+        return _implicit_core(body, pb, x, v, tension, u, contact_force, cs)
+    # roaming slots for `copies` copies (RoamingSubset), unless more touch off the static
+    # slot set this step: then for all (the same preconditioner, at the full cost)
+    touching = jnp.sum(jnp.any(roaming_score(body, cs) > 0, axis=0))
+    return jax.lax.cond(
+        touching <= copies,
+        lambda: _implicit_core(body, pb, x, v, tension, u, contact_force, cs),
+        lambda: _implicit_core(body.replace(contact_roaming_share=1.0), pb, x, v, tension, u,
+                               contact_force, cs))
+
+
+def _implicit_core(body: Body, pb, x, v, tension, u, contact_force, cs):
+    """The implicit step after the floor's terms (``cs``; see :func:`_step_core`)."""
+    cfg = body.config
+    h, mode, n_c = cfg.dt, cfg.cable_mode, body.n_cables
     smooth = cs is not None and cfg.floor.smooth
     it = dict(v_k=v, mu=jnp.zeros_like(u) if n_c else jnp.zeros((0, x.shape[-1]), x.dtype),
               p=jnp.zeros_like(x),

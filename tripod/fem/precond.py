@@ -7,10 +7,14 @@ Above the limit the node blocks get a coarse space of the rest matrix's lowest e
 (:func:`coarse_space`, the two-level preconditioner).
 Per step it is rotated by per-node frames (:func:`node_rotations`), and corrected exactly for
 contacts on a small static node set by a Woodbury update (:class:`SlotCorrection`), whose
-factor needs a triangular inverse (:func:`lower_inverse`).
+factor needs a triangular inverse (:func:`lower_inverse`); contacts off that set get roaming
+slots, in big batches only for the copies that have such contacts (:class:`RoamingSubset`).
 """
 
 from __future__ import annotations
+
+import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -21,6 +25,11 @@ import scipy.sparse.linalg
 from tripod.fem import contact as con
 from tripod.fem import elements as el
 from tripod.fem.xla import materialise
+
+#: Batches at least this big (copies) build the roaming slots for a share of their copies
+#: only (``make_body(contact_roaming_share=...)``, :class:`RoamingSubset`); smaller ones for
+#: every copy, in one program (the subset's step compiles the full one too, as its fallback).
+ROAMING_SUBSET_MIN_BATCH = 64
 
 
 def nominal_inverse(k0, mass_node, free3, h: float, alpha: float, beta: float, dense: bool):
@@ -164,8 +173,7 @@ class SlotCorrection:
         smooth = isinstance(cs, con.SmoothContact)
         self.n_roam = k = body.contact_roaming_slots
         if k:  # the K stiffest contacts off the static set, per copy
-            score = (cs.kn + cs.ka) if smooth else cs.act
-            _, pick = jax.lax.top_k(jax.lax.stop_gradient(score[body.roam_nodes]).T, k)
+            _, pick = jax.lax.top_k(roaming_score(body, cs).T, k)
             idx_r = body.roam_nodes[pick.T]  # (K, B)
             idx = jnp.concatenate([idx, idx_r], 0)
         self.loc, self.idx, self.body_nodes = loc, idx, nodes
@@ -282,6 +290,69 @@ class SlotCorrection:
         s = self.p0s.shape[1] // 3
         bidx = jnp.arange(q.shape[-1])[None, :]
         return jnp.zeros((3, s, q.shape[-1]), q.dtype).at[:, self.loc, bidx].add(q)
+
+
+def roaming_score(body, cs):
+    """How stiff each contact off the static slot set is, (E, B) over ``body.roam_nodes``
+    (no derivative): the trace of D for the smooth contact (kg), 1 on active nodes of the
+    projected one; 0 where a node carries no contact."""
+    score = (cs.kn + cs.ka) if isinstance(cs, con.SmoothContact) else cs.act
+    return jax.lax.stop_gradient(score[body.roam_nodes])
+
+
+def roaming_copies(body, batch: int) -> int | None:
+    """How many of ``batch`` copies get the roaming slots (:class:`RoamingSubset`), or None
+    when every copy does (no roaming slots, ``contact_roaming_share`` = 1, a batch below
+    :data:`ROAMING_SUBSET_MIN_BATCH`, or a share that rounds up to the whole batch)."""
+    if not body.contact_roaming_slots or body.contact_roaming_share >= 1.0:
+        return None
+    if batch < ROAMING_SUBSET_MIN_BATCH:
+        return None
+    c = math.ceil(body.contact_roaming_share * batch)
+    return c if c < batch else None
+
+
+def slot_correction(body, cs, R):
+    """The step's contact-slot correction: :class:`RoamingSubset` when only some copies get
+    roaming slots (:func:`roaming_copies`), else :class:`SlotCorrection`."""
+    copies = roaming_copies(body, R.shape[-1])
+    return SlotCorrection(body, cs, R) if copies is None else RoamingSubset(body, cs, R, copies)
+
+
+class RoamingSubset:
+    """Roaming slots for C of the B copies: the C with the stiffest contacts off the static
+    slot set (the summed :func:`roaming_score`).
+
+    Every copy gets the static slots (:class:`SlotCorrection` without roaming slots); the C
+    copies are gathered into a batch of their own that gets static and roaming slots, and
+    their corrections replace the static ones. A copy with no contact off the static set has
+    nothing for a roaming slot to correct (its roaming slots would hold D = 0), so as long as
+    at most C copies touch off the set (the step checks this and otherwise builds the roaming
+    slots for every copy, see :func:`tripod.fem.pipeline.step_batch`) the preconditioner is
+    the full one for every copy, and the roaming slots' per-copy columns, (3K × 3N) each, are
+    gathered for C copies instead of B.
+    """
+
+    def __init__(self, body, cs, R, copies: int):
+        if not isinstance(cs, con.SmoothContact):
+            raise ValueError("roaming slots for a share of the copies need the smooth contact")
+        _, self.sub = jax.lax.top_k(jnp.sum(roaming_score(body, cs), 0), copies)  # (C,)
+
+        def take(a):
+            return jnp.take(a, self.sub, axis=-1)
+
+        names = [f.name for f in dataclasses.fields(cs) if f.name != "normal"]
+        cs_sub = dataclasses.replace(cs, **{k: take(getattr(cs, k)) for k in names})
+        self.r_sub = take(R)  # (3, 3, N, C)
+        self.static = SlotCorrection(body.replace(contact_roaming_slots=0), cs, R)
+        self.full = SlotCorrection(body, cs_sub, self.r_sub)
+
+    def correction(self, a, R):
+        """``P Cᵀ (C P Cᵀ)⁻¹ C a`` for a = P r' (3, N, B) or (3, N, M, B), R the node frames
+        of all B copies (see :meth:`SlotCorrection.correction`)."""
+        z = self.static.correction(a, R)
+        z_sub = self.full.correction(jnp.take(a, self.sub, axis=-1), self.r_sub)
+        return z.at[..., self.sub].set(z_sub)
 
 
 def _with_roaming_blocks(body, g, idx, k: int):

@@ -80,6 +80,13 @@ SLOT_HEIGHT = 30.0
 #: They cost 15–30 % of the smooth floor step's throughput (``python -m tripod.bench --floor
 #: --friction-model smooth --roaming-slots 0``; see experiments/README.md).
 ROAMING_SLOTS = 8
+#: The share of a batch's copies that get them (``make_body(contact_roaming_share=...)``):
+#: the copies touching off the feet, usually none of them; a step in which more touch builds
+#: them for every copy. Random commands from the settled state touched off the feet with 18
+#: of 256 copies in their second step and with at most 1 in the next 38. At 1,024 copies a
+#: share of 1/32 made the step 12 % cheaper, 1/8 9 % (``experiments/ab_floor_cost.py``; the
+#: gathers and scatters of the subset's copies cost the rest).
+ROAMING_SHARE = 1 / 32
 
 #: Zero-command steps of the drop-and-settle that produces the reset state (2 s).
 SETTLE_STEPS = 200
@@ -221,7 +228,7 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
                  anchor_radius: float = ANCHOR_RADIUS, settle_steps: int = SETTLE_STEPS,
                  cable_max_outside: float = 5.0, contact_patches=LEG_PATCHES,
                  roaming_slots: int | None = None, contact_slots: int | None = None,
-                 dtype=None) -> Scene:
+                 roaming_share: float | None = None, dtype=None) -> Scene:
     """The whole robot on the floor (see the module docstring).
 
     Args:
@@ -240,6 +247,8 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
       roaming_slots: preconditioner slots per copy for contacts off the feet (default
         :data:`ROAMING_SLOTS` for the smooth contact with the dense preconditioner, 0
         otherwise; see :func:`tripod.fem.make_body`).
+      roaming_share: the share of a batch's copies that get them (default
+        :data:`ROAMING_SHARE` with roaming slots, else 1).
       contact_slots: preconditioner slots per copy of the constraint contacts (default
         :data:`CONTACT_SLOT_SHARE` of the foot nodes below :data:`SLOT_HEIGHT`; the smooth
         contact always gives every such node its own slot; the dense and the two-level
@@ -273,6 +282,9 @@ def tripod_scene(mesh: str | Mesh = "tripod_coarse", config: SimConfig | None = 
     body = make_body(m, config=config, params=params, anchor_radius=anchor_radius,
                      contact_slots=slots, contact_slot_nodes=slot_nodes,
                      contact_roaming_slots=roaming_slots if slots else 0,
+                     contact_roaming_share=(
+                         roaming_share if roaming_share is not None
+                         else ROAMING_SHARE if slots and roaming_slots and smooth else 1.0),
                      contact_patches=_patches(m, contact_patches),
                      cable_max_outside=cable_max_outside, dtype=dtype)
     return Scene(body=body, params=params, mesh=m, readout="platform", pose_set="platform",
