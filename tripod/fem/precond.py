@@ -328,7 +328,7 @@ class RoamingSubset:
     their corrections replace the static ones. A copy with no contact off the static set has
     nothing for a roaming slot to correct (its roaming slots would hold D = 0), so as long as
     at most C copies touch off the set (the step checks this and otherwise builds the roaming
-    slots for every copy, see :func:`tripod.fem.pipeline.step_batch`) the preconditioner is
+    slots for every copy: a ``lax.cond`` in :mod:`tripod.fem.pipeline`) the preconditioner is
     the full one for every copy, and the roaming slots' per-copy columns, (3K × 3N) each, are
     gathered for C copies instead of B.
     """

@@ -77,8 +77,9 @@ SLOT_HEIGHT = 30.0
 #: leg's side by random commands rests on 20–80 such nodes; without these slots 4 CG
 #: iterations left its contacts unresolved (relative residual ≈ 1), it sank through the
 #: floor and 2 of 1,024 soaked copies inverted elements (``experiments/soak_replay.py``).
-#: They cost 15–30 % of the smooth floor step's throughput (``python -m tripod.bench --floor
-#: --friction-model smooth --roaming-slots 0``; see experiments/README.md).
+#: Built for every copy they cost 15–30 % of the smooth floor step's throughput (``python -m
+#: tripod.bench --floor --friction-model smooth --roaming-slots 0``), for the copies that need
+#: them (:data:`ROAMING_SHARE`) 2–6 % (see experiments/README.md).
 ROAMING_SLOTS = 8
 #: The share of a batch's copies that get them (``make_body(contact_roaming_share=...)``):
 #: the copies touching off the feet, usually none of them; a step in which more touch builds
