@@ -206,24 +206,33 @@ def test_smooth_slot_correction_is_the_exact_inverse_with_the_contact_stiffness(
         jnp.abs(w).max())
 
 
+def _pressed_box(b, presses):
+    """b copies of a 40×40×20 mm box (3×3×2 cells) standing on the contact surface of a
+    smooth floor, internal layout: for each ``(bottom-node slice, copy)`` of ``presses`` those
+    bottom nodes pressed 0.5–3 mm into the contact band, and every bottom node sliding at
+    random speeds of 0.1, 10 or 300 mm/s. → ``(mesh, bottom (16,), floor, params, x, v)``."""
+    m = box_mesh((40.0, 40.0, 20.0), (3, 3, 2))
+    bottom = np.flatnonzero(m.nodes[:, 2] < 1e-9)  # 16 nodes
+    floor = fem.Floor(height=-5.0, distance=5.0, friction_model="smooth")
+    rng = np.random.default_rng(2)
+    x = np.repeat(m.nodes.T[:, :, None], b, 2)
+    v = np.zeros((3, m.n_nodes, b))
+    for nodes, copy in presses:
+        x[2, bottom[nodes], copy] -= rng.uniform(0.5, 3.0, len(bottom[nodes]))
+    v[:2, bottom] = rng.normal(0.0, 1.0, (2, 16, b)) * rng.choice([0.1, 10.0, 300.0],
+                                                                   (1, 16, b))
+    return m, bottom, floor, fem.Params.create(mass=0.1), x, v
+
+
 def test_roaming_slots_make_the_preconditioner_exact_off_the_static_slot_set():
     """Contacts off the static slot set (a robot on its platform: the feet are the static
     set) get exact roaming slots, the K stiffest per copy: with K ≥ the contacts off the set
     the corrected preconditioner inverts ``A0 + D`` at rest; with fewer it does not. Many
     columns at once (the cables' P Jᵀ) equal the columns one by one."""
 
-    m = box_mesh((40.0, 40.0, 20.0), (3, 3, 2))
-    bottom = np.flatnonzero(m.nodes[:, 2] < 1e-9)  # 16 nodes
-    floor = fem.Floor(height=-5.0, distance=5.0, friction_model="smooth")
-    p = fem.Params.create(mass=0.1)
-    n, b = m.n_nodes, 2
-    rng = np.random.default_rng(2)
-    x = np.repeat(m.nodes.T[:, :, None], b, 2)
-    v = np.zeros((3, n, b))
-    x[2, bottom[:11], 0] -= rng.uniform(0.5, 3.0, 11)  # copy 0: 3 contacts off the set
-    x[2, bottom[4:15], 1] -= rng.uniform(0.5, 3.0, 11)  # copy 1: 7 off the set
-    v[:2, bottom] = rng.normal(0.0, 1.0, (2, 16, b)) * rng.choice([0.1, 10.0, 300.0],
-                                                                   (1, 16, b))
+    b = 2  # copy 0: 3 contacts off the set (the first 8 bottom nodes), copy 1: 7
+    m, bottom, floor, p, x, v = _pressed_box(b, [(slice(0, 11), 0), (slice(4, 15), 1)])
+    n = m.n_nodes
     xr = jnp.broadcast_to(jnp.asarray(m.nodes.T)[:, :, None], (3, n, b))
     w = jax.random.normal(jax.random.PRNGKey(0), (3, n, b), jnp.float64)
     scale = float(jnp.abs(w).max())
@@ -269,19 +278,10 @@ def test_roaming_slots_for_a_share_of_the_copies_keep_the_preconditioner_exact()
     cases step like the share of 1 to round-off."""
     from tripod.fem import precond
 
-    m = box_mesh((40.0, 40.0, 20.0), (3, 3, 2))
-    bottom = np.flatnonzero(m.nodes[:, 2] < 1e-9)  # 16 nodes
-    floor = fem.Floor(height=-5.0, distance=5.0, friction_model="smooth")
-    p = fem.Params.create(mass=0.1)
-    n, b = m.n_nodes, 4
-    rng = np.random.default_rng(2)
-    x = np.repeat(m.nodes.T[:, :, None], b, 2)
-    v = np.zeros((3, n, b))
-    x[2, bottom[:11], 0] -= rng.uniform(0.5, 3.0, 11)  # copy 0: 3 contacts off the set
-    x[2, bottom[:8], 1] -= rng.uniform(0.5, 3.0, 8)  # copy 1: on the set only
-    x[2, bottom[4:15], 3] -= rng.uniform(0.5, 3.0, 11)  # copy 3: 7 off; copy 2: none
-    v[:2, bottom] = rng.normal(0.0, 1.0, (2, 16, b)) * rng.choice([0.1, 10.0, 300.0],
-                                                                   (1, 16, b))
+    b = 4  # copy 0: 3 contacts off the set, copy 1: on the set only, copy 2: none, copy 3: 7
+    m, bottom, floor, p, x, v = _pressed_box(
+        b, [(slice(0, 11), 0), (slice(0, 8), 1), (slice(4, 15), 3)])
+    n = m.n_nodes
     xr = jnp.broadcast_to(jnp.asarray(m.nodes.T)[:, :, None], (3, n, b))
     w = jax.random.normal(jax.random.PRNGKey(0), (3, n, b), jnp.float64)
     cols = jax.random.normal(jax.random.PRNGKey(1), (3, n, 4, b), jnp.float64)
