@@ -47,19 +47,25 @@ def _parse(variant: str):
     if cg and not (cg.isdigit() and int(cg) >= 1):
         raise ValueError(f"variant {variant!r}: the CG iterations must be a count >= 1")
     cg = int(cg) if cg else 4
-    name, _, share = name.partition("/")
-    try:
-        share = float(share) if share else None
-    except ValueError:
-        share = -1.0
-    if share is not None and not 0.0 < share <= 1.0:
-        raise ValueError(f"variant {variant!r}: the roaming share must be a number in (0, 1]")
+    name, slash, share = name.partition("/")
     if name == "free":
+        if slash:
+            raise ValueError(f"variant {variant!r}: the free robot has no roaming share")
         return None, None, cg, None
+    if slash:
+        try:
+            share = float(share)
+        except ValueError:
+            share = None
+        if share is None or not 0.0 < share <= 1.0:
+            raise ValueError(f"variant {variant!r}: the roaming share must be a number in "
+                             "(0, 1]")
+    else:
+        share = None
     model, _, slots = name.partition(":")
     if model not in ("projected", "lagged", "smooth"):
         raise ValueError(f"unknown variant {variant!r}: free or <friction model>[:<slots>]"
-                         "[@<CG iterations>]")
+                         "[/<roaming share>][@<CG iterations>]")
     if slots and slots != "none" and not slots.isdigit():
         raise ValueError(f"variant {variant!r}: the roaming slots must be a count >= 0 or none")
     return model, (slots if slots == "none" else int(slots)) if slots else None, cg, share

@@ -36,6 +36,8 @@ def main(argv=None):
     old = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(old)
 
+    new = precond.SlotCorrection
+
     def compiled(cls):
         precond.SlotCorrection = cls  # slot_correction builds from this name
         try:  # the scene, commands and scan of ab_floor_cost.py (one source)
@@ -43,7 +45,6 @@ def main(argv=None):
         finally:
             precond.SlotCorrection = new
 
-    new = precond.SlotCorrection
     progs = {"old": compiled(old.SlotCorrection), "new": compiled(new)}
     state, controls = progs["new"][1:]
     fs = {k: v[0] for k, v in progs.items()}
