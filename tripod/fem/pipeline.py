@@ -54,7 +54,7 @@ from tripod.fem.operators import (
     from_internal,
     to_internal,
 )
-from tripod.fem.precond import roaming_copies, roaming_score
+from tripod.fem.precond import roaming_copies, roaming_need
 from tripod.fem.types import Diagnostics, Params, State
 from tripod.fem.xla import materialise, materialise_contact
 
@@ -78,9 +78,8 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
         return _implicit_core(body, pb, x, v, tension, u, contact_force, cs)
     # roaming slots for `copies` copies (RoamingSubset), unless more touch off the static
     # slot set this step: then for all (the same preconditioner, at the full cost)
-    touching = jnp.sum(jnp.any(roaming_score(body, cs) > 0, axis=0))
     return jax.lax.cond(
-        touching <= copies,
+        jnp.sum(roaming_need(body, cs) > 0) <= copies,
         lambda: _implicit_core(body, pb, x, v, tension, u, contact_force, cs),
         lambda: _implicit_core(body.replace(contact_roaming_share=1.0), pb, x, v, tension, u,
                                contact_force, cs))

@@ -300,6 +300,12 @@ def roaming_score(body, cs):
     return jax.lax.stop_gradient(score[body.roam_nodes])
 
 
+def roaming_need(body, cs):
+    """Each copy's summed :func:`roaming_score` (B,): > 0 where a copy touches off the static
+    slot set, i.e. needs its roaming slots; :class:`RoamingSubset` takes the largest."""
+    return jnp.sum(roaming_score(body, cs), 0)
+
+
 def roaming_copies(body, batch: int) -> int | None:
     """How many of ``batch`` copies get the roaming slots (:class:`RoamingSubset`), or None
     when every copy does (no roaming slots, ``contact_roaming_share`` = 1, a batch below
@@ -321,7 +327,7 @@ def slot_correction(body, cs, R):
 
 class RoamingSubset:
     """Roaming slots for C of the B copies: the C with the stiffest contacts off the static
-    slot set (the summed :func:`roaming_score`).
+    slot set (:func:`roaming_need`).
 
     Every copy gets the static slots (:class:`SlotCorrection` without roaming slots); the C
     copies are gathered into a batch of their own that gets static and roaming slots, and
@@ -336,7 +342,7 @@ class RoamingSubset:
     def __init__(self, body, cs, R, copies: int):
         if not isinstance(cs, con.SmoothContact):
             raise ValueError("roaming slots for a share of the copies need the smooth contact")
-        _, self.sub = jax.lax.top_k(jnp.sum(roaming_score(body, cs), 0), copies)  # (C,)
+        _, self.sub = jax.lax.top_k(roaming_need(body, cs), copies)  # (C,)
 
         def take(a):
             return jnp.take(a, self.sub, axis=-1)
