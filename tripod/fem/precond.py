@@ -406,7 +406,8 @@ def lower_inverse(low):
     ``[[A, 0], [C, D]]⁻¹ = [[A⁻¹, 0], [−D⁻¹ C A⁻¹, D⁻¹]]``, all blocks of a level in one
     batched product. Sizes other than 3·2ᵏ are padded with an identity block. This replaces
     LAPACK's ``trsm`` against an identity, which took ~190 µs per copy-step and
-    factorisation inside the robot's step on XLA CPU (jaxlib 0.10.2; 30–40 µs alone)."""
+    factorisation inside the robot's step on XLA CPU (jaxlib 0.10.2; 30–40 µs alone), and in
+    a later try the step with it never finished (``experiments/README.md``)."""
     b, n = low.shape[0], low.shape[-1]
     if n % 3:
         raise ValueError(f"matrix size {n} is not a multiple of 3")
