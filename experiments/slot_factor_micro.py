@@ -23,10 +23,14 @@ import numpy as np
 from tripod.fem.precond import lower_inverse
 
 
-def split_factor(w, n1: int = 48):
-    """``L⁻¹`` with W split into a leading (n1 × n1) block and its Schur complement, both of
-    sizes 3·2ᵏ for n = 72 (no padding): ``[[L_A⁻¹, 0], [−L_S⁻¹ Y L_A⁻¹, L_S⁻¹]]``."""
+def split_factor(w):
+    """``L⁻¹`` with W split into a leading block of the largest size n₁ = 3·2ᵏ < n and its
+    Schur complement (72 = 48 + 24: both without padding):
+    ``[[L_A⁻¹, 0], [−L_S⁻¹ Y L_A⁻¹, L_S⁻¹]]``."""
     n = w.shape[-1]
+    n1 = 3
+    while 2 * n1 < n:
+        n1 *= 2
     la_inv = lower_inverse(jnp.linalg.cholesky(w[:, :n1, :n1]))
     y = w[:, n1:, :n1] @ jnp.swapaxes(la_inv, 1, 2)
     ls_inv = lower_inverse(jnp.linalg.cholesky(w[:, n1:, n1:] - y @ jnp.swapaxes(y, 1, 2)))
@@ -50,7 +54,8 @@ def variants(n: int):
         "lower_inverse alone (of L)": (lower_inverse, True),
         "jnp.linalg.inv (LU; W⁻¹, not L⁻¹)": (jnp.linalg.inv, False),
         "cholesky + LAPACK triangular solve against I": (trsm, True),
-        "split 48 + 24 (two choleskys, two unpadded lower_inverse)": (split_factor, True),
+        "split: leading 3·2ᵏ block + Schur complement (72 = 48 + 24; unpadded)":
+            (split_factor, True),
     }
 
 
