@@ -49,6 +49,14 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 #: clamped beam's 0.6 s of CG iterations ran 8× longer and the sysid tests 1.8×.
 ONCE = {"xla_backend_optimization_level": 0}
 
+#: ``@pytest.mark.compile_bound``: every program the test compiles is built with JAX's
+#: ``jax_disable_most_optimizations`` (LLVM at -O0, as ``ONCE``, and LLVM's expensive passes
+#: off), for a test whose programs come from library code (an env's step, the eval CLI's
+#: rollouts) and run a few steps. Fixtures of a wider scope are set up before it, on the
+#: default level. On 24 such tests, one core each, the whole process at -O0 took 330 s
+#: against 455 s (``experiments/README.md``).
+COMPILE_BOUND = "compile_bound"
+
 #: The per-program override back to XLA's default code generator (see ``_EMITTERS``).
 DEFAULT_CODEGEN = {"xla_cpu_use_fusion_emitters": True}
 
@@ -81,6 +89,19 @@ def pytest_collection_modifyitems(config, items):
     tests = Path(__file__).resolve().parent
     rank = {str(tests / f): i for i, f in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(str(item.path), len(rank)))
+
+
+@pytest.fixture(autouse=True)
+def _compile_bound_programs(request):
+    """See :data:`COMPILE_BOUND`; the flag is restored however the test ends."""
+    if request.node.get_closest_marker(COMPILE_BOUND) is None:
+        yield
+        return
+    jax.config.update("jax_disable_most_optimizations", True)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_disable_most_optimizations", False)
 
 
 @pytest.fixture(scope="session")

@@ -8,6 +8,7 @@ import pytest
 from tripod.cli import bench, sim
 
 
+@pytest.mark.compile_bound
 def test_sim_writes_a_complete_run_folder(tmp_path):
     run = sim.run(["--steps", "100", "--amplitude", "6", "--vtk-every", "50",
                     "--out", str(tmp_path)])
@@ -42,6 +43,7 @@ def test_sim_replays_recorded_commands_and_rejects_bad_files(tmp_path):
         sim.run(["--commands", str(tmp_path / "missing.npy"), "--out", str(tmp_path)])
 
 
+@pytest.mark.compile_bound
 def test_bench_reports_consistent_rates(tmp_path):
     out = tmp_path / "b.json"
     bench.run(["--meshes", "leg_coarse", "--copies", "2", "--tangents", "element",
@@ -55,6 +57,7 @@ def test_bench_reports_consistent_rates(tmp_path):
     assert "device" in data["machine"]
 
 
+@pytest.mark.compile_bound
 def test_sim_tripod_gait_writes_pose_video_frames_and_summary(tmp_path):
     from tripod.cli import sim
 

@@ -1,11 +1,14 @@
 """The house rules, checked: no import circle inside ``tripod``, no arrow from a lower layer to
 a higher one, imports at module top (outside ``tripod/cli/__init__.py``'s quiet brax import),
-and one list of parameter names."""
+one list of parameter names, and the suite's ``compile_bound`` marker."""
 
 import ast
 import dataclasses
 import inspect
 from pathlib import Path
+
+import jax
+import pytest
 
 import tripod
 from tripod import fem, sysid
@@ -90,3 +93,15 @@ def test_parameter_names_have_one_source():
     assert list(PARAM_NAMES) == fields
     assert set(fields) <= set(inspect.signature(fem.Params.create).parameters)
     assert set(sysid.PARAM_SPACE) == set(PARAM_NAMES) | set(sysid.NUISANCE)
+
+
+@pytest.mark.compile_bound
+def test_a_compile_bound_test_compiles_with_most_optimizations_off():
+    """tests/conftest.py's fixture sets JAX's flag for the test (its programs then compile at
+    LLVM -O0) ..."""
+    assert jax.config.values["jax_disable_most_optimizations"] is True
+
+
+def test_and_the_next_test_compiles_with_them_on_again():
+    """... and puts it back after it."""
+    assert jax.config.values["jax_disable_most_optimizations"] is False

@@ -31,6 +31,7 @@ def _check_state(env, s):
     assert s.done.shape == () and s.reward.shape == ()
 
 
+@pytest.mark.compile_bound
 def test_leg_env_shapes_jit_eager_and_vmap_loop(leg):
     s0 = leg.reset(jax.random.PRNGKey(1))
     _check_state(leg, s0)
@@ -70,6 +71,7 @@ def test_walk_reward_terms_match_a_hand_computation(walk):
     assert float(terms0["reward_distance"]) == pytest.approx(20.0)
 
 
+@pytest.mark.compile_bound
 def test_walk_shapes_termination_and_nan_guards(walk):
     s0 = walk.reset(jax.random.PRNGKey(0))
     _check_state(walk, s0)
@@ -118,6 +120,7 @@ def test_walk_shapes_termination_and_nan_guards(walk):
     assert bool(jnp.all(jnp.isfinite(r.pipeline_state.x)))
 
 
+@pytest.mark.compile_bound
 def test_goal_quadrant_weights_set_the_odds_of_each_quadrant_and_keep_the_ranges(walk):
     cls = type(walk)
     w = (1.0, 1.0, 1.0, 3.0)  # quadrant order: +x+y, -x+y, -x-y, +x-y
@@ -140,6 +143,7 @@ def test_goal_quadrant_weights_set_the_odds_of_each_quadrant_and_keep_the_ranges
             envs.make_config("TripodWalk", {"goal_quadrant_weights": bad})
 
 
+@pytest.mark.compile_bound
 def test_goals_follow_the_study_distribution_and_are_redrawn_on_reset(walk):
     g = np.asarray(jax.vmap(walk.sample_goal)(jax.random.split(jax.random.PRNGKey(0), 2000)))
     rel = np.abs(g - np.asarray(walk._xy0))
@@ -166,6 +170,7 @@ def test_goals_follow_the_study_distribution_and_are_redrawn_on_reset(walk):
     assert np.all(np.asarray(s.info["steps"]) == 1)
 
 
+@pytest.mark.compile_bound
 def test_track_env_advances_waypoints(walk):
     xy0 = tuple(float(v) for v in walk._xy0)
     track = envs.make("TripodTrack", waypoints=((0.0, 0.0), (60.0, 0.0)))
@@ -178,6 +183,7 @@ def test_track_env_advances_waypoints(walk):
     assert float(s.done) == 0.0
 
 
+@pytest.mark.compile_bound
 def test_held_actions_and_the_progress_term(walk):
     """An action held for k physics steps is k steps of the same command; the progress term is
     the approach speed over them; the study's protocol counts physics steps."""
@@ -247,6 +253,7 @@ def test_compat_device_put_replicated_matches_the_removed_jax_function():
         device_put_replicated(tree, [])
 
 
+@pytest.mark.compile_bound
 def test_domain_randomisation_and_traced_hyperparameters(leg):
     """Per-copy physical parameters are pytree leaves drawn at reset; reward scales and
     spreads can be traced values (what batched sweeps vary); bad values raise."""
@@ -276,6 +283,7 @@ def test_domain_randomisation_and_traced_hyperparameters(leg):
         envs.make_config("TripodWalk", {"randomize_E": 1.0})
 
 
+@pytest.mark.compile_bound
 def test_nested_vmap_of_the_physics_step_merges_the_copy_axes(leg):
     """vmap over configurations of vmap over env copies runs the batched kernel on all K·B
     copies at once, with per-configuration parameters, and equals K separate batches."""
@@ -298,6 +306,7 @@ def test_nested_vmap_of_the_physics_step_merges_the_copy_axes(leg):
     assert float(jnp.max(jnp.abs(out.x - st.x))) > 1.0  # it moved
 
 
+@pytest.mark.compile_bound
 def test_residual_mode_plays_the_gait_controller_plus_the_correction(walk, smooth_robot):
     """action_mode='residual': zero action = the scripted GaitController's commands, step by
     step (same gait choice, same phase); an action adds ±residual_mm, clipped to 0..25 mm."""

@@ -34,6 +34,7 @@ def _lengths(body, x):
     return np.asarray(length[:, 0])
 
 
+@pytest.mark.compile_bound
 @pytest.mark.parametrize("mode", ["two_sided", "pull_only"])
 def test_one_cable_bends_toward_it_with_beam_curvature(scenes, mode):
     sc = scenes[mode]
@@ -72,6 +73,7 @@ def test_three_cables_shorten_without_bending(scenes):
                                atol=1e-3)
 
 
+@pytest.mark.compile_bound
 def test_pull_only_cable_goes_slack_under_compression(scenes):
     """Load that shortens the leg (gravity reversed, 20 g): two-sided cables push to hold their
     length, pull-only cables carry no force and get shorter than their rest length."""
@@ -85,6 +87,7 @@ def test_pull_only_cable_goes_slack_under_compression(scenes):
     assert np.all(_lengths(b, pull.x) - np.asarray(b.cable_rest) < -0.02)
 
 
+@pytest.mark.compile_bound
 def test_force_mode_tension_bends_like_displacement(scenes):
     """Force control: commanding the tension found by displacement control reproduces its
     bend (same equilibrium, other cables slack in force mode so only the sign is compared)."""
@@ -106,6 +109,7 @@ def test_embedding_reproduces_polyline(scenes):
         assert abs(float(b.cable_rest[i]) - 157.5) < 1e-6
 
 
+@pytest.mark.compile_bound
 def test_actuator_force_limit_holds_the_tension_at_the_limit():
     """A cable asked for more than the actuator can pull stops at the limit: tension equals
     the limit and the length falls short; a weaker limit leaves it shorter still."""

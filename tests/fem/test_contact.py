@@ -44,6 +44,7 @@ def rollout_fn():
 MODELS = ["projected", "lagged"]
 
 
+@pytest.mark.compile_bound
 @pytest.mark.parametrize("model", MODELS)
 @pytest.mark.parametrize("theta", [20.0, 35.0])
 def test_block_on_incline_sticks_below_and_slides_above_friction_angle(theta, model,
@@ -69,6 +70,7 @@ def test_block_on_incline_sticks_below_and_slides_above_friction_angle(theta, mo
         assert f @ n == pytest.approx(0.1 * G * np.cos(np.deg2rad(theta)), rel=0.02)
 
 
+@pytest.mark.compile_bound
 @pytest.mark.parametrize("model", MODELS)
 def test_sliding_block_decelerates_at_mu_g_then_sticks(model, rollout_fn):
     mu = 0.5
@@ -91,6 +93,7 @@ def tripod32():
     return tripod_scene("tripod_coarse", dtype=jnp.float32)
 
 
+@pytest.mark.compile_bound
 def test_tripod_settles_and_stands_still(tripod32, rollout_fn):
     sc = tripod32
     s0 = sc.settled
@@ -127,6 +130,7 @@ def test_tripod_static_friction_holds_a_sideways_load(tripod32, rollout_fn):
     assert float(np.max(np.asarray(traj.diag.friction_excess))) < 1e-5
 
 
+@pytest.mark.compile_bound
 def test_contact_jit_vmap_and_derivative(rollout_fn, jit_once):
     jax.config.update("jax_enable_x64", True)
     b, p, n, down = _block_on_incline(35.0, 0.5)
@@ -349,6 +353,7 @@ def test_contact_slot_correction_is_exact_at_large_batches(roaming):
     np.testing.assert_allclose(out, ref, atol=2e-3 * np.abs(ref).max())
 
 
+@pytest.mark.compile_bound
 def test_robot_copies_are_independent_of_the_batch_size(tripod32):
     """vmap == loop at scale: 8 copies alone and the same 8 tiled into a batch of 512 take the
     same step on the floor (contacts, friction, cables). Before the fix above, B = 512 moved
@@ -387,6 +392,7 @@ def _two_copy_contacts(floor, bottom, n: int):
                                   fn_prev=jnp.zeros((n, 2)))
 
 
+@pytest.mark.compile_bound
 def test_slot_corrected_preconditioner_is_the_exact_constrained_inverse():
     """At the nominal rest state (R = I, A = A0) the preconditioner with the Woodbury slot
     correction inverts the contact-constrained system exactly when every contact sits in a
@@ -456,6 +462,7 @@ def test_slot_correction_on_the_two_level_preconditioner_inverts_its_constrained
         jnp.abs(v).max())
 
 
+@pytest.mark.compile_bound
 def test_cable_columns_from_per_cable_blocks_match_the_full_preconditioner(tripod32):
     """P Jᵀ of the nine cables, computed from each cable's own block of P0 columns, equals the
     preconditioner applied to the full Jᵀ columns (filter, rotation, shared P0, slot

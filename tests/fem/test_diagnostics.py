@@ -29,6 +29,7 @@ def _leg_run(mesh, cg, steps=20):
     return traj
 
 
+@pytest.mark.compile_bound
 @pytest.mark.parametrize("mesh,iters", [("leg_coarse", (1, 4, 16)), ("leg_fine", (1, 4))])
 def test_residual_is_reported_bounded_and_shrinks_with_iterations(mesh, iters):
     res = [np.asarray(_leg_run(mesh, cg).diag.residual).max() for cg in iters]
@@ -47,6 +48,7 @@ def test_cable_error_is_the_nonlinear_remainder_of_the_length_constraint():
     assert float(s0.diag.residual) == 0.0 and float(s0.diag.cable_error) == 0.0
 
 
+@pytest.mark.compile_bound
 def test_robot_on_the_smooth_floor_reports_its_residual_to_the_env_metrics(smooth_robot):
     from tripod.envs.walk import TripodWalk, WalkConfig
 
@@ -120,6 +122,7 @@ def test_clamped_beam_above_the_dense_limit_settles_to_its_sag_with_default_sett
     np.testing.assert_allclose(tip16, tip, rtol=0.01)
 
 
+@pytest.mark.compile_bound
 def test_iteration_count_is_what_each_copy_needed():
     """``diag.cg_iterations``: the fixed count per solve (times the solves of the step), and in
     the tolerance mode, per copy, the first count at which that copy's relative residual met

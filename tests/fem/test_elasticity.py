@@ -113,6 +113,7 @@ def test_corotational_force_matches_autodiff_oracle(cube):
         gravity=jnp.zeros(3)), x)), float(energy2(x)), rtol=1e-10)
 
 
+@pytest.mark.compile_bound
 def test_warped_tangent_equals_element_tangent_when_the_body_turns_rigidly(cube):
     """The warped tangent R K0 Rᵀ (one shared sparse rest stiffness, rotated per node) equals
     the element tangent Σ Q K0ₑ Qᵀ when every element and node turns by the same R (and at
@@ -143,6 +144,7 @@ def _static(body, params, x0, steps=40, jit=jax.jit):
     return run(s)
 
 
+@pytest.mark.compile_bound
 @pytest.mark.parametrize("material", ["corotational", "neo_hookean"])
 def test_uniaxial_stretch_recovers_E_and_nu(material):
     lx, w = 100.0, 20.0

@@ -28,6 +28,7 @@ def _controls(steps, c=3, scale=3.0, seed=0):
     return jnp.asarray(rng.uniform(0, scale, size=(steps, c)))
 
 
+@pytest.mark.compile_bound
 def test_jit_equals_eager(leg32):
     b, p = leg32.body, leg32.params
     s = fem.init_state(b)
@@ -44,6 +45,7 @@ def test_jit_equals_eager(leg32):
     np.testing.assert_allclose(np.asarray(jitted.tension), np.asarray(eager.tension), rtol=2e-3)
 
 
+@pytest.mark.compile_bound
 def test_vmap_and_batch_equal_python_loop(leg32):
     b = leg32.body
     n = 4
@@ -150,6 +152,7 @@ def _spin(mesh, scale=200.0):
     return jnp.asarray(v)
 
 
+@pytest.mark.compile_bound
 def test_momentum_conserved_without_gravity(free_block):
     """Internal forces sum to zero and the element tangent is translation invariant."""
     for integ, kw in (("implicit", {}), ("explicit", {"substeps": 200})):
@@ -183,6 +186,7 @@ def test_explicit_conserves_energy_implicit_dissipates(free_block):
     assert all(b <= a * (1 + 1e-6) for a, b in zip(e_impl, e_impl[1:], strict=False))
 
 
+@pytest.mark.compile_bound
 def test_newton_iterations_converge_to_same_equilibrium(leg64):
     base = leg64
     newton = leg_scene(config=fem.SimConfig(newton_iters=3, cg_iters=3, tangent="element"))
@@ -192,6 +196,7 @@ def test_newton_iterations_converge_to_same_equilibrium(leg64):
     np.testing.assert_allclose(np.asarray(a.x), np.asarray(b.x), atol=1e-4)
 
 
+@pytest.mark.compile_bound
 def test_stable_for_10x_softer_and_stiffer_material():
     for factor in (0.1, 10.0):
         sc = leg_scene()

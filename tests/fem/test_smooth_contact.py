@@ -50,6 +50,7 @@ def _slide(b, p, down, rollout_fn, steps):
     return traj, (com - com[0]) @ down
 
 
+@pytest.mark.compile_bound
 def test_block_slides_down_a_slope_at_g_sin_minus_mu_cos(rollout_fn):
     theta, mu = 30.0, 0.3
     b, p, n, down = _block(theta, mu, drop=2.0)
@@ -63,6 +64,7 @@ def test_block_slides_down_a_slope_at_g_sin_minus_mu_cos(rollout_fn):
     assert -(f @ down) == pytest.approx(mu * MASS * G * np.cos(th), rel=0.03)  # μ times it
 
 
+@pytest.mark.compile_bound
 @pytest.mark.parametrize("theta,mu", [(20.0, 0.5), (25.0, 5.0)])
 def test_block_on_a_slope_inside_the_cone_creeps_at_the_regularised_rate(theta, mu,
                                                                         rollout_fn):
@@ -89,6 +91,7 @@ def _energy(b, p, x, v):
     return (fem.kinetic_energy(b, p, v) + fem.potential_energy(b, p, x) + jnp.sum(pen))
 
 
+@pytest.mark.compile_bound
 def test_dropped_block_gains_no_energy_and_never_reaches_the_floor_plane(rollout_fn):
     b, p, n, _ = _block(0.0, 0.5, drop=50.0)
     _, traj = rollout_fn(b, p, fem.init_state(b), jnp.zeros((100, 0)))
@@ -107,6 +110,7 @@ def test_dropped_block_gains_no_energy_and_never_reaches_the_floor_plane(rollout
     assert np.abs(v[-1]).max() < 1.0  # and it comes to rest
 
 
+@pytest.mark.compile_bound
 def test_momentum_balance_at_rest(rollout_fn):
     """Resting on the floor, the contact impulse over 1 s equals weight × time."""
     b, p, _, _ = _block(0.0, 0.5, drop=0.0)
@@ -118,6 +122,7 @@ def test_momentum_balance_at_rest(rollout_fn):
     np.testing.assert_allclose(mom, 0.0, atol=1e-3 * MASS * G)
 
 
+@pytest.mark.compile_bound
 def test_step_is_continuous_as_the_last_contact_leaves_the_floor():
     """Off the floor the step removes the unconverged CG residual's net force and torque by
     a rigid correction (``solver.rigid_balance``); on it the contacts take the balance. The
@@ -154,6 +159,7 @@ def test_step_is_continuous_as_the_last_contact_leaves_the_floor():
     assert near == pytest.approx(0.01 * wide, rel=0.05)
 
 
+@pytest.mark.compile_bound
 def test_sliding_block_decelerates_at_mu_g_and_never_reverses(rollout_fn):
     mu = 0.5
     b, p, _, _ = _block(0.0, mu, drop=0.0)
@@ -172,6 +178,7 @@ def test_sliding_block_decelerates_at_mu_g_and_never_reverses(rollout_fn):
     assert abs(vel[-1]) < 1.0
 
 
+@pytest.mark.compile_bound
 def test_smooth_slot_correction_is_the_exact_inverse_with_the_contact_stiffness():
     """At rest (R = I) the preconditioner with the Woodbury slot correction inverts
     ``A0 + D`` exactly when every contact node sits in a slot (any loads and slips, nodes
@@ -224,6 +231,7 @@ def _pressed_box(b, presses):
     return m, bottom, floor, fem.Params.create(mass=0.1), x, v
 
 
+@pytest.mark.compile_bound
 def test_roaming_slots_make_the_preconditioner_exact_off_the_static_slot_set():
     """Contacts off the static slot set (a robot on its platform: the feet are the static
     set) get exact roaming slots, the K stiffest per copy: with K ≥ the contacts off the set
@@ -269,6 +277,7 @@ def test_roaming_slots_make_the_preconditioner_exact_off_the_static_slot_set():
             assert float(err[0]) < 1e-9 * scale
 
 
+@pytest.mark.compile_bound
 def test_roaming_slots_for_a_share_of_the_copies_keep_the_preconditioner_exact():
     """Roaming slots built for the C copies touching off the static set only (the others
     get the static slots alone): the corrected preconditioner still inverts ``A0 + D`` on
@@ -331,6 +340,7 @@ def test_roaming_slots_for_a_share_of_the_copies_keep_the_preconditioner_exact()
         assert float(a.diag.residual.max()) < 1e-3
 
 
+@pytest.mark.compile_bound
 def test_smooth_contact_jit_vmap_and_gradients_match_central_differences(jit_once):
     """jit == eager, a batch over μ == one copy at a time, and the gradient of the distance
     slid in 25 steps with respect to μ, E and the initial speed equals central differences
@@ -375,6 +385,7 @@ def test_smooth_contact_jit_vmap_and_gradients_match_central_differences(jit_onc
                                             rel=0.1)
 
 
+@pytest.mark.compile_bound
 def test_smooth_robot_stands_at_the_contact_distance_and_holds_a_25_degree_slope(
         smooth_robot, rollout_fn):
     sc = smooth_robot
@@ -403,6 +414,7 @@ def test_smooth_robot_stands_at_the_contact_distance_and_holds_a_25_degree_slope
     assert np.isfinite(x).all()
 
 
+@pytest.mark.compile_bound
 def test_smooth_robot_force_limit_is_decided_from_the_last_step(smooth_robot, rollout_fn):
     """One solve per step: a cable beyond the actuator's force limit exceeds it for one step
     (the reported tension says so), is then held at exactly the limit while short of its

@@ -75,6 +75,7 @@ def _fields(e):
     return {f.name: getattr(e, f.name) for f in dataclasses.fields(e)}
 
 
+@pytest.mark.compile_bound
 def test_lab_files_round_trip_on_their_own_clock_frame_and_dropouts(tmp_path):
     """Tracks at 120 Hz in a camera frame, 15 ms behind the commands, 10 % samples missing,
     commands logged every other step: the simulation at the true parameters, frame and
@@ -112,6 +113,7 @@ def test_lab_files_round_trip_on_their_own_clock_frame_and_dropouts(tmp_path):
     np.testing.assert_allclose(t, frame["frame_translation"], atol=5.0)
 
 
+@pytest.mark.compile_bound
 def test_lab_files_with_bad_content_are_rejected(tmp_path):
     _, cmds = candidate_commands("leg", "displacement", 10, 5, 10.0, seed=0)
     setup = sysid.generate_lab(tmp_path / "lab", "leg", {}, commands=cmds, rows=10)

@@ -312,6 +312,7 @@ def test_bad_training_config_is_rejected(tmp_path):
         ppo.train(out=tmp_path, resume=tmp_path / "missing", progress=False)
 
 
+@pytest.mark.compile_bound
 def test_eval_cli_runs_on_the_shipped_policy(tmp_path, capsys):
     if not (ev.SHIPPED / "final").is_dir():
         pytest.fail(f"the shipped policy is missing at {ev.SHIPPED}")
@@ -369,6 +370,7 @@ def test_the_residual_smooth_preset_is_the_recorded_smooth_run():
     assert ppo_diff == {"init_action_std", "critic_warmup_steps", "learning_rate"}
 
 
+@pytest.mark.compile_bound
 def test_eval_cli_runs_the_gait_controller(tmp_path):
     """The scripted steering baseline goes through the same protocol and files; it moves the
     robot toward its goals (closest distance below the start distance)."""
