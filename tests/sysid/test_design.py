@@ -12,6 +12,7 @@ from tripod.cli import sysid as cli
 from tripod.sysid.experiment_design import candidate_commands
 
 
+@pytest.mark.compile_bound
 def test_fisher_matrix_equals_central_differences_and_design_beats_random_excitation():
     """F = JᵀJ of the marker residuals, J by forward mode through the rollout, equals the
     central-difference J (float64, on an excitation of 15 mm levels held 5 steps; on the

@@ -31,6 +31,7 @@ def test_loss_gradient_matches_central_differences(jit_once):
         assert g[i] == pytest.approx(fd, rel=1e-4, abs=1e-9 * abs(float(lf(p0))) / h)
 
 
+@pytest.mark.compile_bound
 def test_split_jacobian_equals_forward_mode_through_everything(tmp_path, jit_once):
     """The fit's Jacobian pushes only the simulation's parameters (E, cable offsets) through
     the rollout and the observation ones (camera frame, clock, marker offsets) through the

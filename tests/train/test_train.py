@@ -255,6 +255,7 @@ def test_the_progress_bar_moves_between_evaluations_and_only_with_a_bar(tmp_path
     assert any(Path(jax.config.jax_compilation_cache_dir).glob("jit__epoch_one-*"))
 
 
+@pytest.mark.compile_bound
 def test_checkpoint_save_load_gives_identical_actions(tmp_path):
     from brax.training.acme import running_statistics, specs
     from brax.training.agents.ppo import networks as ppo_networks
