@@ -53,8 +53,9 @@ ONCE = {"xla_backend_optimization_level": 0}
 #: ``jax_disable_most_optimizations`` (LLVM at -O0, as ``ONCE``, and LLVM's expensive passes
 #: off), for a test whose programs come from library code (an env's step, the eval CLI's
 #: rollouts) and run a few steps. Fixtures of a wider scope are set up before it, on the
-#: default level. On 24 such tests, one core each, the whole process at -O0 took 330 s
-#: against 455 s (``experiments/README.md``).
+#: default level; a jitted function the test compiles keeps its -O0 program in memory for a
+#: later test calling it with the same shapes. On 24 such tests, one core each, the whole
+#: process at -O0 took 330 s against 455 s (``experiments/README.md``).
 COMPILE_BOUND = "compile_bound"
 
 #: The per-program override back to XLA's default code generator (see ``_EMITTERS``).
@@ -93,15 +94,17 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture(autouse=True)
 def _compile_bound_programs(request):
-    """See :data:`COMPILE_BOUND`; the flag is restored however the test ends."""
+    """See :data:`COMPILE_BOUND`; the flag's earlier value (``JAX_DISABLE_MOST_OPTIMIZATIONS``
+    may set it for the whole run) is restored however the test ends."""
     if request.node.get_closest_marker(COMPILE_BOUND) is None:
         yield
         return
+    before = jax.config.values["jax_disable_most_optimizations"]
     jax.config.update("jax_disable_most_optimizations", True)
     try:
         yield
     finally:
-        jax.config.update("jax_disable_most_optimizations", False)
+        jax.config.update("jax_disable_most_optimizations", before)
 
 
 @pytest.fixture(scope="session")

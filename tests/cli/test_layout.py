@@ -5,6 +5,7 @@ one list of parameter names, and the suite's ``compile_bound`` marker."""
 import ast
 import dataclasses
 import inspect
+import os
 from pathlib import Path
 
 import jax
@@ -103,5 +104,8 @@ def test_a_compile_bound_test_compiles_with_most_optimizations_off():
 
 
 def test_and_the_next_test_compiles_with_them_on_again():
-    """... and puts it back after it."""
-    assert jax.config.values["jax_disable_most_optimizations"] is False
+    """... and puts it back after it (as the run started: off unless
+    ``JAX_DISABLE_MOST_OPTIMIZATIONS`` says so)."""
+    run_wide = os.environ.get("JAX_DISABLE_MOST_OPTIMIZATIONS", "").lower() in (
+        "y", "yes", "t", "true", "on", "1")  # what JAX reads as true
+    assert jax.config.values["jax_disable_most_optimizations"] is run_wide
