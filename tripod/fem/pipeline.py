@@ -403,11 +403,17 @@ def friction_excess(body: Body, pb, fc):
     if floor is None:
         return jnp.zeros(fc.shape[-1], fc.dtype)
     fc = jax.lax.stop_gradient(fc)
-    n = jnp.asarray(floor.normal, fc.dtype)[:, None, None]
-    fn = jnp.sum(n * fc, axis=0)  # (N, B)
-    ft = jnp.sqrt(jnp.sum(jnp.square(fc - n * fn), axis=0))
+    n = floor.normal
+    fn = con.ndot(n, fc)  # (N, B)
+    t = fc - con.nvec(n, fn)
+    ft = jnp.sqrt(con.ndot(t, t))
     over = jnp.maximum(ft - pb["friction"][None, :] * jnp.maximum(fn, 0.0), 0.0)
-    return jnp.sum(over, axis=0) / jnp.maximum(jnp.sum(ft, axis=0), TINY)
+    # the components as explicit sums and both node sums in one reduction: written as
+    # reductions over the component axis and then the nodes, XLA CPU (jaxlib 0.10.2) made
+    # one YNNPACK fusion of it that took 16 µs per copy at 1,024 copies and 120–160 µs at
+    # 4,096 (≈ 0.4 µs this way; experiments/README.md)
+    s = jnp.sum(jnp.stack([over, ft]), axis=1)  # (2, B)
+    return s[0] / jnp.maximum(s[1], TINY)
 
 
 def step(body: Body, params: Params, state: State, u) -> State:
