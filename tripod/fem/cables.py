@@ -147,7 +147,9 @@ def pack_cables(nodes, tets, cables: dict[str, np.ndarray], max_outside: float =
 
 def cable_points(x, cnodes, cweights):
     """Current cable points: x (3, N, B), nodes/weights (C, P, K) → (3, C, P, B)."""
-    return jnp.sum(x[:, cnodes] * cweights[None, :, :, :, None], axis=3)
+    # unrolled over the K embedding nodes (see :mod:`tripod.fem.xla`)
+    return sum(x[:, cnodes[:, :, k]] * cweights[None, :, :, k, None]
+               for k in range(cnodes.shape[2]))
 
 
 @jax.named_scope("cable_geometry")
@@ -193,7 +195,8 @@ def hessian_apply(segments, cnodes, cweights, weight, v, n_nodes: int):
     t, inv_len = segments
     pv = cable_points(v, cnodes, cweights)
     dv = pv[:, :, 1:] - pv[:, :, :-1]
-    proj = (dv - t * jnp.sum(t * dv, axis=0, keepdims=True)) * (inv_len * weight[:, None, :])
+    tdv = t[0] * dv[0] + t[1] * dv[1] + t[2] * dv[2]  # (see :mod:`tripod.fem.xla`)
+    proj = (dv - t * tdv[None]) * (inv_len * weight[:, None, :])
     zero = jnp.zeros_like(proj[:, :, :1])
     pf = jnp.concatenate([zero, proj], axis=2) - jnp.concatenate([proj, zero], axis=2)
     return _scatter_points(pf, cnodes, cweights, n_nodes)
@@ -224,7 +227,8 @@ def jac_apply_columns(grad, cnodes, cweights, cols):
     # product were materialised by XLA CPU (27 MB at 256 copies)
     pts = sum(cols[:, cnodes[:, :, k]] * cweights[None, :, :, k, None, None]
               for k in range(cnodes.shape[2]))  # (3, C, P, M, B)
-    return jnp.sum(grad[:, :, :, None, :] * pts, axis=(0, 2))
+    s = sum(grad[c][:, :, None, :] * pts[c] for c in range(3))  # (C, P, M, B)
+    return sum(s[:, q] for q in range(s.shape[1]))  # unrolled (see :mod:`tripod.fem.xla`)
 
 
 def jac_apply(grad, cnodes, cweights, v):

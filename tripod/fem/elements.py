@@ -191,13 +191,18 @@ def _cofactor(a):
     return jnp.stack(rows)
 
 
+def _frobenius_sq(a):
+    """Σ_ij a_ij² of (3, 3, ...) fields → (...), as explicit adds (see :mod:`tripod.fem.xla`)."""
+    return sum(a[i, j] * a[i, j] for i in range(3) for j in range(3))
+
+
 def polar_rotation(F, iters: int = 8):
     """Rotation factor of F = Q S by scaled Newton iterations (Higham); (3, 3, ...)."""
 
     def body(_, X):
         inv_t = _cofactor(X) / det3(X)
-        fro = jnp.sqrt(jnp.sum(X * X, axis=(0, 1)))
-        fro_inv = jnp.sqrt(jnp.sum(inv_t * inv_t, axis=(0, 1)))
+        fro = jnp.sqrt(_frobenius_sq(X))
+        fro_inv = jnp.sqrt(_frobenius_sq(inv_t))
         zeta = jnp.sqrt(fro_inv / fro)
         return 0.5 * (zeta * X + inv_t / zeta)
 
@@ -265,5 +270,5 @@ def neo_hookean_density(F, lam, mu):
     (λ, μ) to first order, finite for inverted elements.
     """
     J = det3(F)
-    ic = jnp.sum(F * F, axis=(0, 1))
+    ic = _frobenius_sq(F)
     return 0.5 * mu * (ic - 3.0) - mu * (J - 1.0) + 0.5 * (lam + mu) * (J - 1.0) ** 2

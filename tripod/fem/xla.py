@@ -5,6 +5,17 @@ value into memory once (XLA would recompute cheap producers inside every consume
 ``sparse_matmul`` pads BCSR products to a column count XLA handles well,
 ``PLANES_MIN_BATCH`` is where the element kernels switch to lists of (E, B) planes, and
 ``SYSID_COMPILER_OPTIONS`` keeps the fits clear of a YNNPACK crash.
+
+One workaround is a way of writing code, not a function here: a sum over a leading axis of a
+copies-minor array into a large output (the 3 components of a (3, N, B) field into (N, B);
+the embedding nodes of a (3, C, P, K, B) gather; the components and points of the cable
+columns' (3, C, P, M, B) product) is written as explicit adds of its slices (as
+``tripod.fem.contact.ndot`` and ``tripod.fem.elements.matvec`` do), not as ``jnp.sum`` or an
+``einsum``. XLA CPU turned those reductions into YNNPACK reduction fusions that ran 20–300×
+slower: (3, 396, 1,024) → (396, 1,024) took 3.4 µs per copy against 0.1, and the contact's
+friction diagnostic 16 µs per copy at 1,024 copies and 120 µs at 4,096, against 0.4
+(``experiments/README.md``). Sums into (B,), or over a middle axis into a small output, were
+not affected.
 """
 
 from __future__ import annotations
