@@ -1,6 +1,8 @@
 """Time stepping: jit == eager, vmap == loop, gradients == finite differences, conservation laws,
 energy behaviour, Newton/explicit options, clear errors on bad input."""
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -284,3 +286,34 @@ def test_materialise_is_the_identity_with_identity_derivative():
         jnp.stack([x, 2 * x]))), np.asarray(jnp.stack([x, 2 * x])))
     g = jax.grad(lambda y: jnp.sum(xla.materialise((y ** 2,))[0] * x))(x)
     np.testing.assert_allclose(np.asarray(g), np.asarray(2 * x * x))
+
+
+def _ynnpack_reductions(hlo: str):
+    """Output sizes of the reductions inside YNNPACK fusions of compiled HLO text."""
+    comps = {m.group(1): m.group(2) for m in re.finditer(
+        r"^(%[\w.\-]+) \([^\n]*\) -> [^\n]* \{\n(.*?)\n\}", hlo, re.S | re.M)}
+    sizes = []
+    for line in hlo.splitlines():
+        if "__ynn_fusion" in line and " fusion(" in line:
+            body = comps.get(re.search(r"calls=(%[\w.\-]+)", line).group(1), "")
+            for shape in re.findall(r"= f32\[([\d,]*)\]\S* reduce\(", body):
+                sizes.append(int(np.prod([int(d) for d in shape.split(",") if d])))
+    return sizes
+
+
+def test_the_robots_step_has_no_reduction_fusion_over_a_leading_axis(smooth_robot):
+    """No YNNPACK reduction fusion of the robot's compiled step (smooth floor, cables, XLA's
+    default code generator) reduces into more than 16 values per copy. Those were sums over a
+    leading axis of a copies-minor array (the components of a (3, N, B) field, a cable point's
+    embedding nodes), which XLA CPU ran 20–300× slower than the same sums written as explicit
+    adds (:mod:`tripod.fem.xla`); on the tree before that rewrite this finds 14 of them
+    (outputs (396, B), (9, 11, 3, B), …). Not a timing: the compiled program's structure."""
+    sc, b = smooth_robot, 16
+    state = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), sc.settled)
+    u = jnp.zeros((b, sc.body.n_cables), jnp.float32)
+    options = {"xla_cpu_use_fusion_emitters": True, "xla_backend_optimization_level": 0}
+    hlo = jax.jit(lambda s, c: fem.step_batch(sc.body, sc.params, s, c),
+                  compiler_options=options).lower(state, u).compile().as_text()
+    sizes = _ynnpack_reductions(hlo)
+    assert sizes, "no YNNPACK reduction fusion found: the check would pass vacuously"
+    assert max(sizes) <= 16 * b, sorted(sizes)[-5:]
