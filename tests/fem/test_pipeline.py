@@ -301,7 +301,8 @@ def _ynnpack_reductions(hlo: str):
     return sizes
 
 
-def test_the_robots_step_has_no_reduction_fusion_over_a_leading_axis(smooth_robot):
+@pytest.mark.compile_bound
+def test_the_robots_step_has_no_reduction_fusion_over_a_leading_axis(smooth_robot, jit_running):
     """No YNNPACK reduction fusion of the robot's compiled step (smooth floor, cables, XLA's
     default code generator) reduces into more than 16 values per copy. Those were sums over a
     leading axis of a copies-minor array (the components of a (3, N, B) field, a cable point's
@@ -311,9 +312,8 @@ def test_the_robots_step_has_no_reduction_fusion_over_a_leading_axis(smooth_robo
     sc, b = smooth_robot, 16
     state = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), sc.settled)
     u = jnp.zeros((b, sc.body.n_cables), jnp.float32)
-    options = {"xla_cpu_use_fusion_emitters": True, "xla_backend_optimization_level": 0}
-    hlo = jax.jit(lambda s, c: fem.step_batch(sc.body, sc.params, s, c),
-                  compiler_options=options).lower(state, u).compile().as_text()
+    hlo = jit_running(lambda s, c: fem.step_batch(sc.body, sc.params, s, c)).lower(
+        state, u).compile().as_text()
     sizes = _ynnpack_reductions(hlo)
     if not sizes:  # another jaxlib or CPU without YNNPACK fusions: nothing to check
         pytest.skip("XLA made no YNNPACK reduction fusion of the step")
