@@ -27,6 +27,7 @@ beside the time: a cheaper variant that leaves the solve unconverged is not a fa
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import time
 from pathlib import Path
@@ -34,9 +35,6 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-from tripod import fem
-from tripod.cli.bench import _scene
 
 
 def _parse(variant: str):
@@ -71,9 +69,13 @@ def _parse(variant: str):
     return model, (slots if slots == "none" else int(slots)) if slots else None, cg, share
 
 
-def compiled_step(variant: str, copies: int, steps: int, seed: int = 0):
+def compiled_step(variant: str, copies: int, steps: int, seed: int = 0, pkg: str = "tripod"):
     """The jitted ``steps``-step scan of ``variant`` for ``copies`` copies, compiled, with
-    its inputs and the last step's residuals: ``(fn, state, controls, (largest, median))``."""
+    its inputs and the last step's residuals: ``(fn, state, controls, (largest, median))``.
+    ``pkg`` names the package whose step it is (``experiments/ab_trees.py`` passes an old
+    tree's, ``tripod_old``)."""
+    fem = importlib.import_module(pkg + ".fem")
+    _scene = importlib.import_module(pkg + ".cli.bench")._scene
     model, slots, cg, share = _parse(variant)
     cfg = fem.SimConfig(tangent="element", cg_iters=cg, max_cable_speed=500.0)
     if model is None:

@@ -16,13 +16,12 @@ ratio new ÷ old and each tree's floor ÷ free, and writes them as JSON::
     python experiments/ab_trees.py --old HEAD~2 --copies 4096 --rounds 4 --steps 4
 
 A variant is ``free`` or a friction model (``smooth``, ``projected``, ``lagged``) with the
-scene's slots.
+scene's slots (each compiled by ``ab_floor_cost.compiled_step``).
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import re
 import subprocess
@@ -35,6 +34,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from ab_floor_cost import compiled_step
 
 ROOT = Path(__file__).resolve().parents[1]
 MODELS = ("free", "smooth", "projected", "lagged")
@@ -63,27 +63,6 @@ def extract_old(rev: str, dest: Path) -> str:
     return sha.stdout.strip()
 
 
-def compiled(pkg: str, variant: str, copies: int, steps: int, seed: int = 0):
-    """``(fn, state, controls)``: the jitted ``steps``-step scan of ``pkg``'s step, compiled."""
-    fem = importlib.import_module(pkg + ".fem")
-    bench = importlib.import_module(pkg + ".cli.bench")
-    cfg = fem.SimConfig(tangent="element", cg_iters=4, max_cable_speed=500.0)
-    if variant == "free":
-        body, params, s0 = bench._scene("tripod_coarse", cfg)
-    else:
-        body, params, s0 = bench._scene("tripod_coarse", cfg, True,
-                                        2 if variant == "projected" else 1, "scene", variant,
-                                        None)
-    state = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (copies,) + a.shape), s0)
-    rng = np.random.default_rng(seed)
-    controls = jnp.asarray(rng.uniform(0.0, 25.0, (steps, copies, body.n_cables)), jnp.float32)
-
-    def run(s, c):
-        return jax.lax.scan(lambda st, u: (fem.step_batch(body, params, st, u), None), s, c)[0]
-
-    return jax.jit(run).lower(state, controls).compile(), state, controls
-
-
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -105,7 +84,7 @@ def main(argv=None) -> dict:
         except ValueError as e:
             p.error(str(e))
         sys.path.insert(0, tmp)
-        fns = {(v, pkg): compiled(pkg, v, a.copies, a.steps)
+        fns = {(v, pkg): compiled_step(v, a.copies, a.steps, pkg=pkg)[:3]
                for v in a.variants for pkg in ("tripod_old", "tripod")}
     res = dict(old=sha, copies=a.copies, steps=a.steps, rounds=a.rounds,
                device=str(jax.devices()[0].device_kind), variants={})
