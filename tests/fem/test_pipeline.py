@@ -255,10 +255,11 @@ def test_divergence_is_reported():
         fem.check_finite(traj)
 
 
-@pytest.mark.parametrize("n", [3, 12, 36, 96])
+@pytest.mark.parametrize("n", [3, 12, 30, 36, 72, 96])
 def test_lower_triangular_inverse_matches_numpy(n):
     """The contact-slot factor's triangular inverse (closed-form 3×3 blocks merged level by
-    level; 36 is padded to 48) against numpy, float64, for two matrices at once."""
+    level; 30, 36 and 72 leave blocks of unequal sizes to merge) against numpy, float64, for
+    two matrices at once."""
     from tripod.fem.precond import lower_inverse as _lower_inverse
 
     rng = np.random.default_rng(n)

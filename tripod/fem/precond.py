@@ -398,26 +398,43 @@ def _diagonal_blocks(m, s: int):
     return jnp.moveaxis(m.reshape(m.shape[0], q, s, q, s)[:, i, :, i, :], 0, 1)
 
 
+#: Blocks up to this size are multiplied as sums of elementwise products in
+#: :func:`lower_inverse`: XLA CPU's batched dot ran the (B, 8, 6, 6) products of the 72-row
+#: slot matrix at 0.5 GFLOP/s (7.6 µs per copy-step at 1,024 copies); the larger ones it runs
+#: at 10–40 GFLOP/s as dots.
+_ELEMENTWISE_MAX = 6
+
+
+def _block_mm(a, b):
+    """``a @ b`` of batch-leading (…, m, k) and (…, k, n) blocks: a dot, or for blocks up to
+    :data:`_ELEMENTWISE_MAX` a sum of k elementwise products."""
+    if max(a.shape[-2:]) > _ELEMENTWISE_MAX or b.shape[-1] > _ELEMENTWISE_MAX:
+        return a @ b
+    return sum(a[..., :, k, None] * b[..., None, k, :] for k in range(a.shape[-1]))
+
+
+def _merge(xa, xd, c):
+    """The inverse of ``[[A, 0], [C, D]]`` from A⁻¹ (…, a, a), D⁻¹ (…, d, d) and C (…, d, a):
+    ``[[A⁻¹, 0], [−D⁻¹ C A⁻¹, D⁻¹]]``."""
+    zero = jnp.zeros(xa.shape[:-1] + xd.shape[-1:], xa.dtype)
+    return jnp.concatenate([jnp.concatenate([xa, zero], -1),
+                            jnp.concatenate([-_block_mm(xd, _block_mm(c, xa)), xd], -1)], -2)
+
+
 def lower_inverse(low):
     """Inverses of batch-leading lower-triangular matrices (B, n, n), n a multiple of 3.
 
-    Bottom-up over block sizes 3, 6, 12, …: the 3 × 3 diagonal blocks are inverted in closed
-    form, then pairs of neighbouring diagonal blocks are merged with
-    ``[[A, 0], [C, D]]⁻¹ = [[A⁻¹, 0], [−D⁻¹ C A⁻¹, D⁻¹]]``, all blocks of a level in one
-    batched product. Sizes other than 3·2ᵏ are padded with an identity block. This replaces
-    LAPACK's ``trsm`` against an identity, which took ~190 µs per copy-step and
-    factorisation inside the robot's step on XLA CPU (jaxlib 0.10.2; 30–40 µs alone), and in
-    a later try the step with it never finished (``experiments/README.md``)."""
+    Bottom-up: the 3 × 3 diagonal blocks are inverted in closed form, then neighbouring pairs
+    of equal diagonal blocks are merged with ``[[A, 0], [C, D]]⁻¹ = [[A⁻¹, 0], [−D⁻¹ C A⁻¹,
+    D⁻¹]]``, all pairs of a level in one batched product (an odd block out waits), until the
+    blocks left have the sizes of n/3's binary digits (72 rows: 48 and 24), which are merged
+    in turn. This replaces LAPACK's ``trsm`` against an identity, which took ~190 µs per
+    copy-step and factorisation inside the robot's step on XLA CPU (jaxlib 0.10.2; 30–40 µs
+    alone), and in a later try the step with it never finished (``experiments/README.md``).
+    (Padding n to 3·2ᵏ instead did 2.4× the work at n = 72.)"""
     b, n = low.shape[0], low.shape[-1]
     if n % 3:
         raise ValueError(f"matrix size {n} is not a multiple of 3")
-    size = 3
-    while size < n:
-        size *= 2
-    if size > n:
-        pad = jnp.broadcast_to(jnp.eye(size - n, dtype=low.dtype), (b, size - n, size - n))
-        low = jnp.concatenate([jnp.pad(low, ((0, 0), (0, 0), (0, size - n))),
-                               jnp.pad(pad, ((0, 0), (0, 0), (n, 0)))], axis=1)
     d = _diagonal_blocks(low, 3)  # (B, q, 3, 3): [[a, 0, 0], [b, c, 0], [d, e, f]]
     ia, ic, i_f = 1.0 / d[..., 0, 0], 1.0 / d[..., 1, 1], 1.0 / d[..., 2, 2]
     z = jnp.zeros_like(ia)
@@ -425,16 +442,26 @@ def lower_inverse(low):
                    jnp.stack([-d[..., 1, 0] * ia * ic, ic, z], -1),
                    jnp.stack([(d[..., 1, 0] * d[..., 2, 1] - d[..., 1, 1] * d[..., 2, 0])
                               * ia * ic * i_f, -d[..., 2, 1] * ic * i_f, i_f], -1)], -2)
-    s = 3
-    while s < size:
-        q2 = size // (2 * s)
-        i = jnp.arange(q2)
-        c = jnp.moveaxis(low.reshape(b, q2, 2, s, q2, 2, s)[:, i, 1, :, i, 0, :], 0, 1)
-        xa, xd = x[:, 0::2], x[:, 1::2]  # (B, q2, s, s) inverses of the A and D blocks
-        top = jnp.concatenate([xa, jnp.zeros_like(xa)], -1)
-        x = jnp.concatenate([top, jnp.concatenate([-(xd @ (c @ xa)), xd], -1)], -2)
-        s *= 2
-    return x[:, 0, :n, :n]
+    groups = [(0, x)]  # (row offset, inverses (B, count, s, s) of consecutive s-blocks)
+    while any(g.shape[1] > 1 for _, g in groups):
+        level = []
+        for off, g in groups:
+            cnt, s = g.shape[1], g.shape[-1]
+            if cnt == 1:
+                level.append((off, g))
+                continue
+            c2 = cnt // 2
+            sub = low[:, off:off + 2 * c2 * s, off:off + 2 * c2 * s]
+            i = jnp.arange(c2)
+            c = jnp.moveaxis(sub.reshape(b, c2, 2, s, c2, 2, s)[:, i, 1, :, i, 0, :], 0, 1)
+            level.append((off, _merge(g[:, 0:2 * c2:2], g[:, 1:2 * c2:2], c)))
+            if cnt % 2:
+                level.append((off + 2 * c2 * s, g[:, -1:]))
+        groups = level
+    x = groups[0][1][:, 0]
+    for off, g in groups[1:]:
+        x = _merge(x, g[:, 0], low[:, off:off + g.shape[-1], :off])
+    return x
 
 
 @jax.named_scope("node_frames")
