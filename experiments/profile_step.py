@@ -43,6 +43,8 @@ def main(argv=None) -> None:
     p.add_argument("--no-floor", action="store_true", help="the free robot (no floor)")
     p.add_argument("--roaming-slots", type=int, default=None,
                    help="preconditioner slots off the feet (default: the scene's)")
+    p.add_argument("--roaming-share", type=float, default=None,
+                   help="share of the copies that get the roaming slots (default: the scene's)")
     p.add_argument("--max-cable-tension", type=float, default=None,
                    help="actuator force limit (mN; 0 = none; default: the scene's)")
     a = p.parse_args(argv)
@@ -59,7 +61,7 @@ def main(argv=None) -> None:
     if a.no_floor:
         floor = None
     sc = tripod_scene(a.mesh, dtype=jnp.float32, config=cfg, floor=floor,
-                      roaming_slots=a.roaming_slots)
+                      roaming_slots=a.roaming_slots, roaming_share=a.roaming_share)
     b = a.copies
     state = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), sc.settled)
     u = jnp.asarray(np.random.default_rng(0).uniform(0, 25, (b, sc.body.n_cables)), jnp.float32)

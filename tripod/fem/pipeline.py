@@ -54,7 +54,7 @@ from tripod.fem.operators import (
     from_internal,
     to_internal,
 )
-from tripod.fem.precond import roaming_copies, roaming_need
+from tripod.fem.precond import roaming_copies, roaming_need, roaming_shares
 from tripod.fem.types import Diagnostics, Params, State
 from tripod.fem.xla import materialise, materialise_contact
 
@@ -73,16 +73,23 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
     if cfg.integrator == "explicit":
         return _explicit_step(body, pb, x, v, u, contact_force)
     x, v, contact_force, cs = _contact_terms(body, pb, x, v, contact_force)
-    copies = roaming_copies(body, x.shape[-1]) if cs is not None else None
-    if copies is None:
+    shares = roaming_shares(body, x.shape[-1]) if cs is not None else ()
+    if not shares:
         return _implicit_core(body, pb, x, v, tension, u, contact_force, cs)
-    # roaming slots for `copies` copies (RoamingSubset), unless more touch off the static
-    # slot set this step: then for all (the same preconditioner, at the full cost)
-    return jax.lax.cond(
-        jnp.sum(roaming_need(body, cs) > 0) <= copies,
-        lambda: _implicit_core(body, pb, x, v, tension, u, contact_force, cs),
-        lambda: _implicit_core(body.replace(contact_roaming_share=1.0), pb, x, v, tension, u,
-                               contact_force, cs))
+    # roaming slots for a subset of the copies (RoamingSubset): the smallest share whose
+    # subset holds every copy touching off the static slot set this step, else for all (the
+    # same preconditioner in every case, at different costs)
+    touching = jnp.sum(roaming_need(body, cs) > 0)
+
+    def core(share):
+        return lambda: _implicit_core(body.replace(contact_roaming_share=share), pb, x, v,
+                                      tension, u, contact_force, cs)
+
+    branch = core(1.0)
+    for share in reversed(shares):
+        subset = roaming_copies(body.replace(contact_roaming_share=share), x.shape[-1])
+        branch = functools.partial(jax.lax.cond, touching <= subset, core(share), branch)
+    return branch()
 
 
 def _implicit_core(body: Body, pb, x, v, tension, u, contact_force, cs):

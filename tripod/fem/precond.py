@@ -318,6 +318,29 @@ def roaming_copies(body, batch: int) -> int | None:
     return c if c < batch else None
 
 
+#: The larger subset tried before roaming slots for every copy, as a multiple of
+#: ``contact_roaming_share`` (see :func:`roaming_shares`).
+ROAMING_SHARE_STEP = 4
+
+
+def roaming_shares(body, batch: int) -> tuple:
+    """The roaming shares a step of ``batch`` copies may use, smallest first: the body's
+    share and :data:`ROAMING_SHARE_STEP` times it, each while it leaves out some copies (see
+    :func:`roaming_copies`); () when every copy gets the roaming slots. The step takes the
+    first whose subset holds every copy that touches off the static slot set, else roaming
+    slots for all. So a burst of such copies costs the larger subset, not the whole batch
+    (the bench's first jump of random commands from the settled state puts the leg sides of
+    5 % of the robots in contact for one step)."""
+    out, sizes = [], []
+    for share in (body.contact_roaming_share,
+                  min(body.contact_roaming_share * ROAMING_SHARE_STEP, 1.0)):
+        c = roaming_copies(body.replace(contact_roaming_share=share), batch)
+        if c is not None and c not in sizes:
+            out.append(share)
+            sizes.append(c)
+    return tuple(out)
+
+
 def slot_correction(body, cs, R):
     """The step's contact-slot correction: :class:`RoamingSubset` when only some copies get
     roaming slots (:func:`roaming_copies`), else :class:`SlotCorrection`."""
