@@ -15,8 +15,9 @@ ratio new ÷ old and each tree's floor ÷ free, and writes them as JSON::
     python experiments/ab_trees.py --old ba18c6e --copies 1024 --variants free smooth
     python experiments/ab_trees.py --old HEAD~2 --copies 4096 --rounds 4 --steps 4
 
-A variant is ``free`` or a friction model (``smooth``, ``projected``, ``lagged``) with the
-scene's slots (each compiled by ``ab_floor_cost.compiled_step``).
+A variant is one of ``experiments/ab_floor_cost.py``'s: ``free`` or a friction model
+(``smooth``, ``projected``, ``lagged``) with the scene's slots, or e.g. ``smooth/0.125`` (the
+roaming slots for an eighth of the copies), each compiled by ``ab_floor_cost.compiled_step``.
 """
 
 from __future__ import annotations
@@ -34,10 +35,9 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from ab_floor_cost import compiled_step
+from ab_floor_cost import _parse, compiled_step
 
 ROOT = Path(__file__).resolve().parents[1]
-MODELS = ("free", "smooth", "projected", "lagged")
 
 
 def extract_old(rev: str, dest: Path) -> str:
@@ -73,9 +73,11 @@ def main(argv=None) -> dict:
     p.add_argument("--rounds", type=int, default=6)
     p.add_argument("--out", type=Path, default=None, help="JSON file for the results")
     a = p.parse_args(argv)
-    bad = [v for v in a.variants if v not in MODELS]
-    if bad:
-        p.error(f"unknown variant {bad[0]!r}; known: {', '.join(MODELS)}")
+    try:
+        for v in a.variants:
+            _parse(v)
+    except ValueError as e:
+        p.error(str(e))  # one line, exit code 2
     if a.copies < 1 or a.steps < 1 or a.rounds < 1:
         p.error("--copies, --steps and --rounds must be >= 1")
     with tempfile.TemporaryDirectory() as tmp:

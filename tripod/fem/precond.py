@@ -225,11 +225,20 @@ class SlotCorrection:
     @jax.named_scope("slot_correction")
     def correction(self, a, R):
         """``P Cᵀ (C P Cᵀ)⁻¹ C a`` for a = P r' (3, N, B) or (3, N, M, B)."""
-        k = self.n_roam
+        q = self.slot_values(self._at_slots(a))
+        f0 = self.idx.shape[0] - self.n_roam
+        z = self._through_candidates(q[:, :f0], a.shape)
+        if self.n_roam:
+            z = z + self.roaming_part(q[:, f0:], a.shape)
+        return el.matvec(R[:, :, :, None, :] if a.ndim == 4 else R, z)
+
+    def slot_values(self, a_s):
+        """``Rᵀ Π W⁻¹ Π a`` at the slots (3, F, B) or (3, F, M, B) from a = P r' there (the
+        same shape): what the P0 columns at the slots multiply."""
         f = self.idx.shape[0]
-        if a.ndim == 4:
-            m = a.shape[2]
-            ca = el.matvec(self.proj[:, :, :, None], self._at_slots(a))  # (3, F, M, B)
+        if a_s.ndim == 4:
+            m = a_s.shape[2]
+            ca = el.matvec(self.proj[:, :, :, None], a_s)  # (3, F, M, B)
             # the two triangular products batch-leading, (B, 3F, M), between one transpose in
             # and one out: under vmap over the M columns the gather, the transpose and the
             # product fused into one loop that read the columns element by element (90 µs
@@ -238,34 +247,33 @@ class SlotCorrection:
             y = jnp.einsum("bkl,blm->bkm", self.l_inv, ct)
             y = jnp.einsum("blk,blm->bkm", self.l_inv, y)  # W⁻¹ C a
             y = materialise(jnp.transpose(y, (1, 2, 0))).reshape(ca.shape)
-            q = el.tmatvec(self.rs[:, :, :, None], el.matvec(self.proj[:, :, :, None], y))
-            z = self._through_candidates(q[:, :f - k], a.shape)
-            q_r = q[:, f - k:]
-            if k:  # all M columns in one product: the roaming columns are read once
-                # into memory copies-minor by a transpose of its own: fused into the sum
-                # below, the batched product's (B, M, 3N) output was read transposed, element
-                # by element (150 µs per copy-step at 1,024 copies)
-                zr = materialise(jnp.einsum("bkn,bkm->nmb", self.cols_r, jnp.moveaxis(
-                    q_r.reshape(3 * k, m, -1), -1, 0)))
-                z = z + zr.reshape(a.shape)
-            return el.matvec(R[:, :, :, None, :], z)
-        ca = el.matvec(self.proj, self._at_slots(a))  # (3, F, B)
+            return el.tmatvec(self.rs[:, :, :, None], el.matvec(self.proj[:, :, :, None], y))
+        ca = el.matvec(self.proj, a_s)  # (3, F, B)
         # A batched matmul, not a broadcast multiply-and-sum: under a vmap over columns (how
         # the M-column case once ran) XLA CPU in jaxlib 0.10.2 miscompiles that sum for
         # batches of a few hundred copies and more (jax-ml/jax#39103; copies stopped being
         # independent at B >= 400; tested in tests/fem/test_contact.py). It was also 3x faster.
         y = jnp.einsum("bkl,lb->kb", self.l_inv, ca.reshape(3 * f, -1))
         y = jnp.einsum("blk,lb->kb", self.l_inv, y).reshape(ca.shape)  # W⁻¹ C a
-        q = el.tmatvec(self.rs, el.matvec(self.proj, y))  # Rᵀ Π y at the slot nodes
-        z = self._through_candidates(q[:, :f - k], a.shape)
-        q_r = q[:, f - k:]
-        if k:  # the roaming slots' own columns, per copy (B, 3K, 3N): a batched mat-vec,
-            # as a sum along the contiguous rows (XLA CPU's batched dot ran it at < 1 GFLOP/s,
-            # 45 µs per copy-step and application at 1,024 copies), transposed on its own
-            qr = q_r.reshape(3 * k, -1)
-            zr = sum(self.cols_r[:, j] * qr[j][:, None] for j in range(3 * k))  # (B, 3N)
-            z = z + materialise(zr.T).reshape(a.shape)
-        return el.matvec(R, z)
+        return el.tmatvec(self.rs, el.matvec(self.proj, y))  # Rᵀ Π y at the slot nodes
+
+    def roaming_part(self, q_r, shape):
+        """``P0 Cᵣᵀ q_r``: the roaming slots' values q_r (3, K, B) or (3, K, M, B) through
+        their own P0 columns, (B, 3K, 3N) per copy, before the node rotations → ``shape``."""
+        k = self.n_roam
+        if q_r.ndim == 4:  # all M columns in one product: the roaming columns are read once
+            # into memory copies-minor by a transpose of its own: fused into the sum with the
+            # static part, the batched product's (B, M, 3N) output was read transposed, element
+            # by element (150 µs per copy-step at 1,024 copies)
+            m = q_r.shape[2]
+            return materialise(jnp.einsum("bkn,bkm->nmb", self.cols_r, jnp.moveaxis(
+                q_r.reshape(3 * k, m, -1), -1, 0))).reshape(shape)
+        # a batched mat-vec as a sum along the contiguous rows (XLA CPU's batched dot ran it
+        # at < 1 GFLOP/s, 45 µs per copy-step and application at 1,024 copies), transposed on
+        # its own
+        qr = q_r.reshape(3 * k, -1)
+        zr = sum(self.cols_r[:, j] * qr[j][:, None] for j in range(3 * k))  # (B, 3N)
+        return materialise(zr.T).reshape(shape)
 
     def _at_slots(self, a):
         """A node field (3, N, B) or (3, N, M, B) at the slot nodes, (3, F, ...)."""
@@ -353,13 +361,21 @@ class RoamingSubset:
     slot set (:func:`roaming_need`).
 
     Every copy gets the static slots (:class:`SlotCorrection` without roaming slots); the C
-    copies are gathered into a batch of their own that gets static and roaming slots, and
-    their corrections replace the static ones. A copy with no contact off the static set has
-    nothing for a roaming slot to correct (its roaming slots would hold D = 0), so as long as
-    at most C copies touch off the set (the step checks this and otherwise builds the roaming
-    slots for every copy: a ``lax.cond`` in :mod:`tripod.fem.pipeline`) the preconditioner is
-    the full one for every copy, and the roaming slots' per-copy columns, (3K × 3N) each, are
-    gathered for C copies instead of B.
+    copies get a factor of their own for static and roaming slots together, and their slot
+    values replace the static ones. A copy with no contact off the static set has nothing
+    for a roaming slot to correct (its roaming slots would hold D = 0), so as long as at most
+    C copies touch off the set (the step checks this and otherwise takes a larger subset or
+    the roaming slots for every copy: ``lax.cond`` in :mod:`tripod.fem.pipeline`) the
+    preconditioner is the full one for every copy, and the roaming slots' per-copy columns,
+    (3K × 3N) each, are gathered for C copies instead of B.
+
+    Only slot values move between the batch and the subset: the C copies' values at their
+    slots are gathered from the batch's field, their static slots' values are written into
+    the batch's (3S, B) before the shared product with P0's slot columns, and their roaming
+    part (3N, C) is added through a one-hot (C, B) product. (Gathering whole fields into the
+    subset and scattering its corrections back along the copies-minor axis ran at
+    0.1 GB/s: 13 µs per copy-step for the cable columns' 9-column field at 128 of 1,024
+    copies.)
     """
 
     def __init__(self, body, cs, R, copies: int):
@@ -372,16 +388,27 @@ class RoamingSubset:
 
         names = [f.name for f in dataclasses.fields(cs) if f.name != "normal"]
         cs_sub = dataclasses.replace(cs, **{k: take(getattr(cs, k)) for k in names})
-        self.r_sub = take(R)  # (3, 3, N, C)
         self.static = SlotCorrection(body.replace(contact_roaming_slots=0), cs, R)
-        self.full = SlotCorrection(body, cs_sub, self.r_sub)
+        self.full = SlotCorrection(body, cs_sub, take(R))
+        self.expand = jax.nn.one_hot(self.sub, R.shape[-1], dtype=R.dtype)  # (C, B)
 
+    @jax.named_scope("slot_correction")
     def correction(self, a, R):
         """``P Cᵀ (C P Cᵀ)⁻¹ C a`` for a = P r' (3, N, B) or (3, N, M, B), R the node frames
         of all B copies (see :meth:`SlotCorrection.correction`)."""
-        z = self.static.correction(a, R)
-        z_sub = self.full.correction(jnp.take(a, self.sub, axis=-1), self.r_sub)
-        return z.at[..., self.sub].set(z_sub)
+        st, full = self.static, self.full
+        f0 = st.idx.shape[0]
+        q = st.slot_values(st._at_slots(a))  # (3, S, [M,] B)
+        if a.ndim == 3:  # the subset's slots, (3, F, C)
+            a_f = a[:, full.idx, self.sub[None, :]]
+        else:  # indexed (F, C, 3, M) → (3, F, M, C)
+            a_f = jnp.transpose(a[:, full.idx, :, self.sub[None, :]], (2, 0, 3, 1))
+        q_f = full.slot_values(a_f)  # (3, F, [M,] C)
+        q = q.at[..., self.sub].set(q_f[:, :f0])
+        z = st._through_candidates(q, a.shape)
+        zr = full.roaming_part(q_f[:, f0:], a.shape[:-1] + (self.sub.shape[0],))
+        z = z + (zr.reshape(-1, zr.shape[-1]) @ self.expand).reshape(a.shape)
+        return el.matvec(R[:, :, :, None, :] if a.ndim == 4 else R, z)
 
 
 def _with_roaming_blocks(body, g, idx, k: int):
