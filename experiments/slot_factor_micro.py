@@ -1,8 +1,9 @@
 r"""Ways to factor the contact slots' matrix W (B, 72, 72), timed alone (issue #18).
 
 The smooth floor's static slots give each copy an SPD W of 3·24 = 72 rows every step; the
-step keeps ``L⁻¹`` (``W = L Lᵀ``) from a Cholesky and :func:`tripod.fem.precond.lower_inverse`,
-which pads 72 to 96. Each variant is jitted and timed on random SPD matrices (median of 9
+step keeps ``L⁻¹`` (``W = L Lᵀ``) from a Cholesky and :func:`tripod.fem.precond.lower_inverse`
+(which padded 72 to 96 until 2026-12-24's evening; now it merges the blocks of 48 and 24
+rows last). Each variant is jitted and timed on random SPD matrices (median of 9
 runs, µs per copy), with its largest error against ``inv(cholesky(W))`` relative to that
 inverse's largest entry::
 
@@ -48,7 +49,7 @@ def variants(n: int):
                                                lower=True)
 
     return {
-        "cholesky + lower_inverse (the step's; 72 padded to 96)":
+        "cholesky + lower_inverse (the step's)":
             (lambda w: lower_inverse(jnp.linalg.cholesky(w)), True),
         "cholesky alone": (jnp.linalg.cholesky, False),
         "lower_inverse alone (of L)": (lower_inverse, True),

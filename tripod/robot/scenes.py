@@ -82,11 +82,12 @@ SLOT_HEIGHT = 30.0
 #: them (:data:`ROAMING_SHARE`) 2–6 % (see experiments/README.md).
 ROAMING_SLOTS = 8
 #: The share of a batch's copies that get them (``make_body(contact_roaming_share=...)``):
-#: the copies touching off the feet, usually none of them; a step in which more touch builds
-#: them for every copy. Random commands from the settled state touched off the feet with 18
-#: of 256 copies in their second step and with at most 1 in the next 38. At 1,024 copies a
-#: share of 1/32 made the step 12 % cheaper, 1/8 9 % (``experiments/ab_floor_cost.py``; the
-#: gathers and scatters of the subset's copies cost the rest).
+#: the copies touching off the feet, usually none of them; a step in which more touch takes
+#: 4× the share (:data:`tripod.fem.precond.ROAMING_SHARE_STEP`), and one with more still
+#: builds them for every copy. Random commands from the settled state touched off the feet
+#: with 18 of 256 and 49 of 1,024 copies in one of their first three steps and with at most
+#: 1 in each of the next 13–38. At 1,024 copies a share of 1/32 made the step 12 % cheaper,
+#: 1/8 9 % (``experiments/ab_floor_cost.py``; the subset's cost grows with its size).
 ROAMING_SHARE = 1 / 32
 
 #: Zero-command steps of the drop-and-settle that produces the reset state (2 s).
