@@ -99,22 +99,35 @@ def compiled_step(variant: str, copies: int, steps: int, seed: int = 0, pkg: str
     return fn, state, controls, (float(jnp.max(res)), float(jnp.median(res)))
 
 
-def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__,
+def ab_parser(doc: str, variants: list) -> argparse.ArgumentParser:
+    """The in-process A/B scripts' shared options (``--copies``, ``--variants`` with these
+    defaults, ``--steps``, ``--rounds``, ``--out``); ``experiments/ab_trees.py`` adds its own."""
+    p = argparse.ArgumentParser(description=doc,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--copies", type=int, default=1024)
-    p.add_argument("--variants", nargs="+", default=["free", "smooth:8", "smooth:0"])
+    p.add_argument("--variants", nargs="+", default=variants)
     p.add_argument("--steps", type=int, default=8)
     p.add_argument("--rounds", type=int, default=6)
     p.add_argument("--out", type=Path, default=None, help="JSON file for the results")
+    return p
+
+
+def parse_ab_args(p: argparse.ArgumentParser, argv):
+    """Parsed :func:`ab_parser` options; a bad variant or count is one line, exit code 2."""
     a = p.parse_args(argv)
     try:
         for v in a.variants:
             _parse(v)
     except ValueError as e:
-        p.error(str(e))  # one line, exit code 2
+        p.error(str(e))
     if a.copies < 1 or a.steps < 1 or a.rounds < 1:
         p.error("--copies, --steps and --rounds must be >= 1")
+    return a
+
+
+def main(argv=None) -> dict:
+    p = ab_parser(__doc__, ["free", "smooth:8", "smooth:0"])
+    a = parse_ab_args(p, argv)
     fns = {v: compiled_step(v, a.copies, a.steps) for v in a.variants}
     times = {v: [] for v in fns}
     for _ in range(a.rounds):

@@ -22,7 +22,6 @@ roaming slots for an eighth of the copies), each compiled by ``ab_floor_cost.com
 
 from __future__ import annotations
 
-import argparse
 import json
 import re
 import subprocess
@@ -35,7 +34,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from ab_floor_cost import _parse, compiled_step
+from ab_floor_cost import ab_parser, compiled_step, parse_ab_args
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -64,22 +63,9 @@ def extract_old(rev: str, dest: Path) -> str:
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ab_parser(__doc__, ["free", "smooth"])
     p.add_argument("--old", default="HEAD", help="the commit to compare against")
-    p.add_argument("--copies", type=int, default=1024)
-    p.add_argument("--variants", nargs="+", default=["free", "smooth"])
-    p.add_argument("--steps", type=int, default=8)
-    p.add_argument("--rounds", type=int, default=6)
-    p.add_argument("--out", type=Path, default=None, help="JSON file for the results")
-    a = p.parse_args(argv)
-    try:
-        for v in a.variants:
-            _parse(v)
-    except ValueError as e:
-        p.error(str(e))  # one line, exit code 2
-    if a.copies < 1 or a.steps < 1 or a.rounds < 1:
-        p.error("--copies, --steps and --rounds must be >= 1")
+    a = parse_ab_args(p, argv)
     with tempfile.TemporaryDirectory() as tmp:
         try:
             sha = extract_old(a.old, Path(tmp))
