@@ -219,8 +219,11 @@ class SlotCorrection:
         w = w.reshape(-1, 3 * f, 3 * f)
         # W = L Lᵀ; keep L⁻¹ (batch-leading (B, 3F, 3F)) and apply W⁻¹ = L⁻ᵀ L⁻¹ as two
         # batched mat-vecs (see ``correction``): one triangular inverse per linearisation
-        # instead of the two triangular solves of a full inverse
-        self.l_inv = lower_inverse(jnp.linalg.cholesky(w))
+        # instead of the two triangular solves of a full inverse. W is symmetric to round-off
+        # (P0's block is) and LAPACK reads one triangle: ``jnp.linalg.cholesky``'s (W + Wᵀ)/2
+        # read W transposed into LAPACK's column-major layout (21 against 14 µs per
+        # copy-step at 64 copies)
+        self.l_inv = lower_inverse(jax.lax.linalg.cholesky(w, symmetrize_input=False))
 
     @jax.named_scope("slot_correction")
     def correction(self, a, R):
@@ -336,9 +339,9 @@ def roaming_shares(body, batch: int) -> tuple:
     share and :data:`ROAMING_SHARE_STEP` times it, each while it leaves out some copies (see
     :func:`roaming_copies`); () when every copy gets the roaming slots. The step takes the
     first whose subset holds every copy that touches off the static slot set, else roaming
-    slots for all. So a burst of such copies costs the larger subset, not the whole batch
-    (the bench's first jump of random commands from the settled state puts the leg sides of
-    5 % of the robots in contact for one step)."""
+    slots for all (and none when no copy touches off the set). So a burst of such copies
+    costs the larger subset, not the whole batch (the bench's first jump of random commands
+    from the settled state puts the leg sides of 5 % of the robots in contact for one step)."""
     out, sizes = [], []
     for share in (body.contact_roaming_share,
                   min(body.contact_roaming_share * ROAMING_SHARE_STEP, 1.0)):
