@@ -283,9 +283,9 @@ def test_roaming_slots_for_a_share_of_the_copies_keep_the_preconditioner_exact()
     get the static slots alone): the corrected preconditioner still inverts ``A0 + D`` on
     every copy, also on many columns at once; with C below the copies that touch off the set
     the one left out is not exact. In a step (64 copies: the subset's batch size), a batch
-    with more copies touching off the set than C takes the subset of 4C, and one with more
-    than 4C falls back to roaming slots for all: all three step like the share of 1 to
-    round-off."""
+    with no copy touching off the set takes the static slots alone, one with more copies
+    touching off it than C takes the subset of 4C, and one with more than 4C falls back to
+    roaming slots for all: all four step like the share of 1 to round-off."""
     from tripod.fem import precond
 
     b = 4  # copy 0: 3 contacts off the set, copy 1: on the set only, copy 2: none, copy 3: 7
@@ -326,12 +326,12 @@ def test_roaming_slots_for_a_share_of_the_copies_keep_the_preconditioner_exact()
         fem.make_body(m, config=fem.SimConfig(), params=p, contact_slots=8,
                       contact_roaming_share=0.5)
 
-    # the step: 64 copies, C = 8 (then 32); 2, 16 and 40 of them touching off the set
+    # the step: 64 copies, C = 8 (then 32); 0, 2, 16 and 40 of them touching off the set
     body = body.replace(contact_roaming_share=1 / 8)
     assert precond.roaming_shares(body, 64) == (1 / 8, 1 / 2)
     assert precond.roaming_shares(body, 32) == ()
     step = jax.jit(fem.step_batch)
-    for touching in (2, 16, 40):
+    for touching in (0, 2, 16, 40):
         xs = np.repeat(m.nodes[None], 64, 0)  # the bottom on the contact surface
         xs[:touching, bottom[8:], 2] -= 1.0  # pressed 1 mm into the contact band
         xs[:, bottom[:8], 2] -= 1.0

@@ -76,20 +76,21 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
     shares = roaming_shares(body, x.shape[-1]) if cs is not None else ()
     if not shares:
         return _implicit_core(body, pb, x, v, tension, u, contact_force, cs)
-    # roaming slots for a subset of the copies (RoamingSubset): the smallest share whose
-    # subset holds every copy touching off the static slot set this step, else for all (the
-    # same preconditioner in every case, at different costs)
+    # no roaming slots when no copy touches off the static slot set this step (their D = 0
+    # would correct nothing), else roaming slots for a subset of the copies (RoamingSubset):
+    # the smallest share whose subset holds every copy touching off the set, else for all
+    # (the same preconditioner in every case, at different costs)
     touching = jnp.sum(roaming_need(body, cs) > 0)
 
-    def core(share):
-        return lambda: _implicit_core(body.replace(contact_roaming_share=share), pb, x, v,
-                                      tension, u, contact_force, cs)
+    def core(b):
+        return lambda: _implicit_core(b, pb, x, v, tension, u, contact_force, cs)
 
-    branch = core(1.0)
+    branch = core(body.replace(contact_roaming_share=1.0))
     for share in reversed(shares):
         subset = roaming_copies(body.replace(contact_roaming_share=share), x.shape[-1])
-        branch = functools.partial(jax.lax.cond, touching <= subset, core(share), branch)
-    return branch()
+        branch = functools.partial(jax.lax.cond, touching <= subset,
+                                   core(body.replace(contact_roaming_share=share)), branch)
+    return jax.lax.cond(touching == 0, core(body.replace(contact_roaming_slots=0)), branch)
 
 
 def _implicit_core(body: Body, pb, x, v, tension, u, contact_force, cs):
