@@ -125,6 +125,14 @@ def parse_ab_args(p: argparse.ArgumentParser, argv):
     return a
 
 
+def write_result(path, res: dict) -> None:
+    """Write an experiment's result as JSON to ``path`` (its folder made), if one is given."""
+    if path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(res, indent=1))
+
+
 def main(argv=None) -> dict:
     p = ab_parser(__doc__, ["free", "smooth:8", "smooth:0"])
     a = parse_ab_args(p, argv)
@@ -150,9 +158,7 @@ def main(argv=None) -> dict:
               + ("" if ratio is None else f"  ÷ free {ratio:.3f}")
               + f"  residual {r_max:.1e} / {r_med:.1e} (largest / median)"
               + f"  (rounds {np.round(times[v]).astype(int).tolist()})", flush=True)
-    if a.out:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps(res, indent=1))
+    write_result(a.out, res)
     return res
 
 

@@ -22,7 +22,6 @@ roaming slots for an eighth of the copies), each compiled by ``ab_floor_cost.com
 
 from __future__ import annotations
 
-import json
 import re
 import subprocess
 import sys
@@ -34,7 +33,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from ab_floor_cost import ab_parser, compiled_step, parse_ab_args
+from ab_floor_cost import ab_parser, compiled_step, parse_ab_args, write_result
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -105,9 +104,7 @@ def main(argv=None) -> dict:
                 out[f"{tag}_over_free_median"] = round(float(np.median(q)), 3)
                 line += f"  {tag} ÷ free {np.median(q):.3f}"
         print(line, flush=True)
-    if a.out:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps(res, indent=1))
+    write_result(a.out, res)
     return res
 
 

@@ -17,12 +17,12 @@ trace, P0ⱼⱼ the nominal inverse's diagonal there)::
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from ab_floor_cost import write_result
 
 from tripod import fem
 from tripod.cli.bench import _scene
@@ -71,9 +71,7 @@ def main(argv=None) -> dict:
           f"{[r['touching'] for r in rows]}; of them D·P0 > 0.1: "
           f"{[r['above_1e1'] for r in rows]}")
     res = dict(copies=a.copies, steps=a.steps, hold=a.hold, subsets=sizes, per_step=rows)
-    if a.out:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps(res, indent=1))
+    write_result(a.out, res)
     return res
 
 
