@@ -58,9 +58,11 @@ def batched_params(params: Params, batch: int, dtype):
 
 
 class Ops:
-    """Operators of one linearisation point, for a batch (all fields (3, N, B))."""
+    """Operators of one linearisation point, for a batch (all fields (3, N, B)). With
+    ``slots=False`` the preconditioner has no contact-slot correction until
+    :meth:`with_slots` adds one (the step picks its roaming-slot tier around the solve only)."""
 
-    def __init__(self, body: Body, pb, x, cable_tension=None, contact=None):
+    def __init__(self, body: Body, pb, x, cable_tension=None, contact=None, slots: bool = True):
         cfg = body.config
         self.contact = contact  # con.ContactSet or None
         self.cable_tension = cable_tension  # (C, B) ≥ 0, for the cables' geometric stiffness
@@ -90,8 +92,18 @@ class Ops:
         self.Rp = el.planes(self.R) if big else self.R
         self.grad = el.grad_planes if big else el.grad_field
         self.slots = None
-        if contact is not None and body.contact_slots:  # (make_body: a shared P0 to slot)
+        if slots and contact is not None and body.contact_slots:  # (make_body: a shared P0)
             self.slots = slot_correction(body, contact, self.R)
+
+    def with_slots(self, body: Body):
+        """The same linearisation with the contact-slot correction of ``body`` (this body
+        with other roaming-slot settings: see :func:`tripod.fem.pipeline._slot_tiers`), for an
+        ``Ops`` made with ``slots=False``."""
+        new = copy.copy(self)
+        new.body = body
+        new.slots = (slot_correction(body, self.contact, self.R)
+                     if self.contact is not None and body.contact_slots else None)
+        return new
 
     def with_contact(self, contact):
         """The same linearisation with another contact active set (rotations and forces are

@@ -73,24 +73,30 @@ def _step_core(body: Body, pb, x, v, tension, u, contact_force):
     if cfg.integrator == "explicit":
         return _explicit_step(body, pb, x, v, u, contact_force)
     x, v, contact_force, cs = _contact_terms(body, pb, x, v, contact_force)
-    shares = roaming_shares(body, x.shape[-1]) if cs is not None else ()
+    return _implicit_core(body, pb, x, v, tension, u, contact_force, cs)
+
+
+def _slot_tiers(body: Body, cs, batch: int, solve):
+    """``solve(b)`` with the contact-slot tier of this step, ``b`` the body with its settings.
+
+    No roaming slots when no copy touches off the static slot set (their D = 0 would
+    correct nothing), else roaming slots for a subset of the copies (:class:`tripod.fem.
+    precond.RoamingSubset`): the smallest share whose subset holds every copy touching off
+    the set, else for all. The preconditioner is the same in every case, at different costs.
+    The ``lax.cond`` wraps the solve alone: around the whole step XLA CPU compiled the
+    branches' element gathers and layouts worse (a cond of two identical branches around
+    the step cost 4–7 % at 256 copies, around the solve 2 %)."""
+    shares = roaming_shares(body, batch) if cs is not None else ()
     if not shares:
-        return _implicit_core(body, pb, x, v, tension, u, contact_force, cs)
-    # no roaming slots when no copy touches off the static slot set this step (their D = 0
-    # would correct nothing), else roaming slots for a subset of the copies (RoamingSubset):
-    # the smallest share whose subset holds every copy touching off the set, else for all
-    # (the same preconditioner in every case, at different costs)
+        return solve(body)
     touching = jnp.sum(roaming_need(body, cs) > 0)
-
-    def core(b):
-        return lambda: _implicit_core(b, pb, x, v, tension, u, contact_force, cs)
-
-    branch = core(body.replace(contact_roaming_share=1.0))
+    branch = functools.partial(solve, body.replace(contact_roaming_share=1.0))
     for share in reversed(shares):
-        subset = roaming_copies(body.replace(contact_roaming_share=share), x.shape[-1])
-        branch = functools.partial(jax.lax.cond, touching <= subset,
-                                   core(body.replace(contact_roaming_share=share)), branch)
-    return jax.lax.cond(touching == 0, core(body.replace(contact_roaming_slots=0)), branch)
+        subset = roaming_copies(body.replace(contact_roaming_share=share), batch)
+        branch = functools.partial(jax.lax.cond, touching <= subset, functools.partial(
+            solve, body.replace(contact_roaming_share=share)), branch)
+    return jax.lax.cond(touching == 0,
+                        functools.partial(solve, body.replace(contact_roaming_slots=0)), branch)
 
 
 def _implicit_core(body: Body, pb, x, v, tension, u, contact_force, cs):
@@ -160,7 +166,7 @@ def _newton_solve(body: Body, pb, k: int, x, v, tension, u, cs, it):
     x_lin = x if k == 0 else x + h * v_k
     # Cable geometric stiffness T ∂²L/∂x², with the latest non-negative tension estimate.
     t_est = jnp.maximum(tension if k == 0 else -mu_acc / h, 0.0) if n_c else None
-    ops = Ops(body, pb, x_lin, t_est, cs)
+    ops = Ops(body, pb, x_lin, t_est, cs, slots=False)  # the slots: per tier, around the solve
     m = ops.m[None]
     fext = m * pb["g"][:, None, :]
     length, grad = cab.lengths_and_tangents(x_lin, body.cable_nodes, body.cable_w,
@@ -192,25 +198,40 @@ def _newton_solve(body: Body, pb, k: int, x, v, tension, u, cs, it):
     cable_force = h * jac_t(u) if (mode == "force" and n_c) else None
     lagged_limit = bool(smooth and cfg.max_cable_tension is not None and n_c
                         and mode != "force")
-    if mode == "force" or n_c == 0:
-        delta, r, n = solver.plain_solve(ops, rhs, delta_c, cable_force, cfg.cg_iters)
-        dmu, c, active = jnp.zeros_like(mu_acc), None, None
-    else:
-        c = (target - length) / h - (cab.jac_apply(grad, body.cable_nodes, body.cable_w, v)
-                                     if k == 0 else 0.0)
-        delta, dmu, r, n, active, held = _cable_solve(ops, k, grad, rhs, c, delta_c, length,
-                                                   target, tension, v_k, mu_acc, lagged_limit,
-                                                   held)
     contact_pass = cs is not None and not smooth and k == 0 and cfg.floor.passes == 2
     clamp_pass = (cfg.max_cable_tension is not None and k == 0 and n_c and mode != "force"
                   and not lagged_limit)
-    if contact_pass:
-        cs, ops, delta, dmu, r, n = _second_pass(body, pb, ops, cs, grad, rhs0, c, active,
-                                                 bool(clamp_pass), (delta, dmu, r, n), x, v,
-                                                 cable_force)
-    elif clamp_pass:
-        delta, dmu, r, n = solver.force_limit_pass(ops, grad, rhs, c, active,
-                                                   (delta, dmu, r, n), delta_c)
+    c = None if (mode == "force" or n_c == 0) else (
+        (target - length) / h - (cab.jac_apply(grad, body.cable_nodes, body.cable_w, v)
+                                 if k == 0 else 0.0))
+
+    def solve(b):
+        """The step's solve with the slot correction of body ``b`` → (δ, Δμ, r, n, active,
+        held), and the refined contact terms and operators of the projected model's second
+        pass (no such pass where ``_slot_tiers`` branches: roaming tiers are the smooth
+        contact's)."""
+        o = ops.with_slots(b)
+        if c is None:
+            delta, r, n = solver.plain_solve(o, rhs, delta_c, cable_force, cfg.cg_iters)
+            dmu, active, hd = jnp.zeros_like(mu_acc), None, held
+        else:
+            delta, dmu, r, n, active, hd = _cable_solve(o, k, grad, rhs, c, delta_c, length,
+                                                        target, tension, v_k, mu_acc,
+                                                        lagged_limit, held)
+        if contact_pass:
+            cs2, o, delta, dmu, r, n = _second_pass(body, pb, o, cs, grad, rhs0, c, active,
+                                                    bool(clamp_pass), (delta, dmu, r, n), x,
+                                                    v, cable_force)
+            return (delta, dmu, r, n, active, hd), (cs2, o)
+        if clamp_pass:
+            delta, dmu, r, n = solver.force_limit_pass(o, grad, rhs, c, active,
+                                                       (delta, dmu, r, n), delta_c)
+        return (delta, dmu, r, n, active, hd), None
+
+    if contact_pass:  # the projected model: one tier (no roaming subsets)
+        (delta, dmu, r, n, active, held), (cs, ops) = solve(body)
+    else:
+        (delta, dmu, r, n, active, held), _ = _slot_tiers(body, cs, x.shape[-1], solve)
     if cfg.rigid_balance and not body.has_fixed:
         delta = solver.rigid_balance(ops, delta, r)
     it = dict(v_k=(v_k + delta) * body.free[:, :, None], mu=mu_acc + dmu,
