@@ -375,10 +375,12 @@ class RoamingSubset:
     Only slot values move between the batch and the subset: the C copies' values at their
     slots are gathered from the batch's field, their static slots' values are written into
     the batch's (3S, B) before the shared product with P0's slot columns, and their roaming
-    part (3N, C) is added through a one-hot (C, B) product. (Gathering whole fields into the
-    subset and scattering its corrections back along the copies-minor axis ran at
+    part (3N, [M,] C) is scatter-added into the C copies' columns. (Gathering whole fields
+    into the subset and scattering its corrections back along the copies-minor axis ran at
     0.1 GB/s: 13 µs per copy-step for the cable columns' 9-column field at 128 of 1,024
-    copies.)
+    copies. The roaming part once went in through a one-hot (C, B) product instead, whose
+    cost grows as C·B: at 512 of 4,096 copies 49 µs per copy-step for the 9 columns against
+    25 for the scatter.)
     """
 
     def __init__(self, body, cs, R, copies: int):
@@ -393,7 +395,6 @@ class RoamingSubset:
         cs_sub = dataclasses.replace(cs, **{k: take(getattr(cs, k)) for k in names})
         self.static = SlotCorrection(body.replace(contact_roaming_slots=0), cs, R)
         self.full = SlotCorrection(body, cs_sub, take(R))
-        self.expand = jax.nn.one_hot(self.sub, R.shape[-1], dtype=R.dtype)  # (C, B)
 
     @jax.named_scope("slot_correction")
     def correction(self, a, R):
@@ -410,7 +411,8 @@ class RoamingSubset:
         q = q.at[..., self.sub].set(q_f[:, :f0])
         z = st._through_candidates(q, a.shape)
         zr = full.roaming_part(q_f[:, f0:], a.shape[:-1] + (self.sub.shape[0],))
-        z = z + (zr.reshape(-1, zr.shape[-1]) @ self.expand).reshape(a.shape)
+        z = z.reshape(-1, z.shape[-1]).at[:, self.sub].add(
+            zr.reshape(-1, zr.shape[-1]), unique_indices=True).reshape(a.shape)
         return el.matvec(R[:, :, :, None, :] if a.ndim == 4 else R, z)
 
 
