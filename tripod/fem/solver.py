@@ -17,6 +17,7 @@ from tripod.fem import cables as cab
 from tripod.fem import contact as con
 from tripod.fem import elements as el
 from tripod.fem.operators import TINY, Ops, dot
+from tripod.fem.xla import materialise
 
 
 @jax.named_scope("cg")
@@ -123,7 +124,9 @@ def cable_columns(ops: Ops, grad, active):
         pcols = ops.precond(cols)  # (3, N, C, B)
     W = cab.jac_apply_columns(grad, body.cable_nodes, body.cable_w, pcols)  # J_i P Jᵀ_j
     W = W * active[:, None] * active[None, :] + eye[:, :, None] * (1.0 - active)[:, None, :]
-    W = jnp.moveaxis(W, -1, 0)  # (B, C, C)
+    # into memory copies-minor (C, C, B) first: fused into the transpose to LAPACK's
+    # batch-leading layout, W's gathers from the columns ran copy by copy (strided reads)
+    W = jnp.moveaxis(materialise(W), -1, 0)  # (B, C, C)
     return pcols, W
 
 
