@@ -368,9 +368,9 @@ class RoamingSubset:
     values replace the static ones. A copy with no contact off the static set has nothing
     for a roaming slot to correct (its roaming slots would hold D = 0), so as long as at most
     C copies touch off the set (the step checks this and otherwise takes a larger subset or
-    the roaming slots for every copy: ``lax.cond`` in :mod:`tripod.fem.pipeline`) the
-    preconditioner is the full one for every copy, and the roaming slots' per-copy columns,
-    (3K × 3N) each, are gathered for C copies instead of B.
+    the roaming slots for every copy: ``lax.cond`` in :func:`tripod.fem.pipeline.
+    _slot_tiers`) the preconditioner is the full one for every copy, and the roaming slots'
+    per-copy columns, (3K × 3N) each, are gathered for C copies instead of B.
 
     Only slot values move between the batch and the subset: the C copies' values at their
     slots are gathered from the batch's field, their static slots' values are written into
