@@ -18,12 +18,10 @@ The branches compute the same, so any difference is the cond's::
 
 from __future__ import annotations
 
-import time
-
 import jax
 import jax.numpy as jnp
 import numpy as np
-from ab_floor_cost import ab_parser, compiled_step, write_result
+from ab_floor_cost import ab_parser, compiled_step, time_rounds, write_result
 
 from tripod.fem import pipeline as pl
 
@@ -62,12 +60,7 @@ def main(argv=None) -> dict:
         p.error("--copies, --steps and --rounds must be >= 1")
     fns = {"plain": compiled_step("smooth:0", a.copies, a.steps)}
     fns.update({w: compiled_with_cond(w, a.copies, a.steps) for w in a.wrap})
-    times = {k: [] for k in fns}
-    for _ in range(a.rounds):
-        for k, (fn, s, c, _) in fns.items():
-            t0 = time.perf_counter()
-            fn(s, c).x.block_until_ready()
-            times[k].append(1e6 * (time.perf_counter() - t0) / a.steps / a.copies)
+    times = time_rounds(fns, a.rounds, a.steps, a.copies)
     res = dict(copies=a.copies, steps=a.steps, rounds=a.rounds,
                device=str(jax.devices()[0].device_kind), variants={})
     base = np.array(times["plain"])

@@ -125,6 +125,18 @@ def parse_ab_args(p: argparse.ArgumentParser, argv):
     return a
 
 
+def time_rounds(fns: dict, rounds: int, steps: int, copies: int) -> dict:
+    """Each compiled ``(fn, state, controls, ...)`` of ``fns`` run once per round, in turn,
+    for ``rounds`` rounds → µs per copy-step of every run, by key."""
+    times = {k: [] for k in fns}
+    for _ in range(rounds):
+        for k, (fn, s, c, *_) in fns.items():
+            t0 = time.perf_counter()
+            fn(s, c).x.block_until_ready()
+            times[k].append(1e6 * (time.perf_counter() - t0) / steps / copies)
+    return times
+
+
 def write_result(path, res: dict) -> None:
     """Write an experiment's result as JSON to ``path`` (its folder made), if one is given."""
     if path:
@@ -137,12 +149,7 @@ def main(argv=None) -> dict:
     p = ab_parser(__doc__, ["free", "smooth:8", "smooth:0"])
     a = parse_ab_args(p, argv)
     fns = {v: compiled_step(v, a.copies, a.steps) for v in a.variants}
-    times = {v: [] for v in fns}
-    for _ in range(a.rounds):
-        for v, (fn, s, c, _) in fns.items():
-            t0 = time.perf_counter()
-            fn(s, c).x.block_until_ready()
-            times[v].append(1e6 * (time.perf_counter() - t0) / a.steps / a.copies)
+    times = time_rounds(fns, a.rounds, a.steps, a.copies)
     med = {v: float(np.median(t)) for v, t in times.items()}
     free = next((med[v] for v in fns if _parse(v)[0] is None), None)  # the first free one
     res = dict(copies=a.copies, steps=a.steps, rounds=a.rounds,

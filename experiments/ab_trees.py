@@ -27,13 +27,12 @@ import subprocess
 import sys
 import tarfile
 import tempfile
-import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from ab_floor_cost import ab_parser, compiled_step, parse_ab_args, write_result
+from ab_floor_cost import ab_parser, compiled_step, parse_ab_args, time_rounds, write_result
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -81,12 +80,7 @@ def main(argv=None) -> dict:
         res["variants"][v] = dict(max_position_difference_mm=dx)
         print(f"{v}: largest final position difference, new against old: {dx:.2e} mm",
               flush=True)
-    times = {k: [] for k in fns}
-    for _ in range(a.rounds):
-        for k, (fn, s, c) in fns.items():
-            t0 = time.perf_counter()
-            fn(s, c).x.block_until_ready()
-            times[k].append(1e6 * (time.perf_counter() - t0) / a.steps / a.copies)
+    times = time_rounds(fns, a.rounds, a.steps, a.copies)
     for v in a.variants:
         old, new = np.asarray(times[v, "tripod_old"]), np.asarray(times[v, "tripod"])
         r = new / old
