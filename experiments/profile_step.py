@@ -40,13 +40,16 @@ def main(argv=None) -> None:
     p.add_argument("--cg-iters", type=int, default=None, help="override the scene's CG iterations")
     p.add_argument("--friction-model", default=None,
                    help="Floor.friction_model (default: the scene's)")
-    p.add_argument("--no-floor", action="store_true", help="the free robot (no floor)")
+    p.add_argument("--no-floor", action="store_true",
+                   help="the free robot (no floor; as the bench's, no actuator force limit "
+                        "unless --max-cable-tension gives one)")
     p.add_argument("--roaming-slots", type=int, default=None,
                    help="preconditioner slots off the feet (default: the scene's)")
     p.add_argument("--roaming-share", type=float, default=None,
                    help="share of the copies that get the roaming slots (default: the scene's)")
     p.add_argument("--max-cable-tension", type=float, default=None,
-                   help="actuator force limit (mN; 0 = none; default: the scene's)")
+                   help="actuator force limit (mN; 0 = none; default: the scene's on the "
+                        "floor, none for --no-floor)")
     a = p.parse_args(argv)
 
     from tripod import fem
@@ -57,6 +60,9 @@ def main(argv=None) -> None:
         cfg = cfg.replace(cg_iters=a.cg_iters)
     if a.max_cable_tension is not None:
         cfg = cfg.replace(max_cable_tension=a.max_cable_tension or None)
+    elif a.no_floor:  # the bench's free robot: with the scene's limit its conditional
+        # re-solve ran a second CG loop in most steps of the same command
+        cfg = cfg.replace(max_cable_tension=None)
     floor = STUDY_FLOOR if a.friction_model is None else study_floor(model=a.friction_model)
     if a.no_floor:
         floor = None
