@@ -91,9 +91,14 @@ class Ops:
         self.Qp = el.planes(self.Q) if big else self.Q
         self.Rp = el.planes(self.R) if big else self.R
         self.grad = el.grad_planes if big else el.grad_field
-        self.slots = None
-        if slots and contact is not None and body.contact_slots:  # (make_body: a shared P0)
-            self.slots = slot_correction(body, contact, self.R)
+        self.slots = self._slots(body, contact) if slots else None
+
+    def _slots(self, body: Body, contact):
+        """The contact-slot correction of ``body`` for ``contact`` at these node frames, or
+        None (no contact, or a body without slots: make_body gives those a shared P0)."""
+        if contact is None or not body.contact_slots:
+            return None
+        return slot_correction(body, contact, self.R)
 
     def with_slots(self, body: Body):
         """The same linearisation with the contact-slot correction of ``body`` (this body
@@ -101,8 +106,7 @@ class Ops:
         ``Ops`` made with ``slots=False``."""
         new = copy.copy(self)
         new.body = body
-        new.slots = (slot_correction(body, self.contact, self.R)
-                     if self.contact is not None and body.contact_slots else None)
+        new.slots = self._slots(body, self.contact)
         return new
 
     def with_contact(self, contact):
@@ -110,8 +114,7 @@ class Ops:
         not recomputed)."""
         new = copy.copy(self)
         new.contact = contact
-        new.slots = (slot_correction(self.body, contact, self.R) if self.slots is not None
-                     else None)
+        new.slots = self._slots(self.body, contact) if self.slots is not None else None
         return new
 
     # forces -------------------------------------------------------------------------------
