@@ -15,7 +15,8 @@ of each variant and its ratio to the free robot's median::
 A variant is ``free`` or ``<friction model>[:<roaming slots>][/<roaming share>]`` (the
 scene's slots and share when omitted; ``smooth/1`` builds the roaming slots for every copy,
 ``smooth/0.125`` for an eighth of them, see ``make_body(contact_roaming_share=...)``),
-optionally ``@<CG iterations>`` (default 4); ``<friction model>:none`` turns the
+optionally ``@<CG iterations>`` (default 4) and ``+<tangent>`` (``SimConfig.tangent``, default
+``element``: ``free+warped``, ``smooth@2+warped``); ``<friction model>:none`` turns the
 preconditioner's contact slots off altogether (the shared P0 alone, from the same settled
 state). The last step's relative residual (largest and median over the copies) is printed
 beside the time: a cheaper variant that leaves the solve unconverged is not a faster one::
@@ -36,11 +37,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tripod.fem.types import TANGENTS
+
 
 def _parse(variant: str):
-    """``free`` → (None, None, 4, None); ``smooth:8/1@6`` → ("smooth", 8, 6, 1.0);
-    ``smooth:none`` → ("smooth", "none", 4, None); ``projected`` → ("projected", None, 4,
-    None)."""
+    """``free`` → (None, None, 4, None, "element"); ``smooth:8/1@6`` → ("smooth", 8, 6, 1.0,
+    "element"); ``smooth:none`` → ("smooth", "none", 4, None, "element"); ``free+warped`` →
+    (None, None, 4, None, "warped")."""
+    variant, plus, tangent = variant.partition("+")
+    if plus and tangent not in TANGENTS:
+        raise ValueError(f"variant {variant + plus + tangent!r}: the tangent must be one of "
+                         f"{list(TANGENTS)}")
+    tangent = tangent or "element"
+    return (*_parse_solver(variant), tangent)
+
+
+def _parse_solver(variant: str):
+    """The variant less its tangent → (model, slots, CG iterations, roaming share)."""
     name, _, cg = variant.partition("@")
     if cg and not (cg.isdigit() and int(cg) >= 1):
         raise ValueError(f"variant {variant!r}: the CG iterations must be a count >= 1")
@@ -76,8 +89,8 @@ def compiled_step(variant: str, copies: int, steps: int, seed: int = 0, pkg: str
     tree's, ``tripod_old``)."""
     fem = importlib.import_module(pkg + ".fem")
     _scene = importlib.import_module(pkg + ".cli.bench")._scene
-    model, slots, cg, share = _parse(variant)
-    cfg = fem.SimConfig(tangent="element", cg_iters=cg, max_cable_speed=500.0)
+    model, slots, cg, share, tangent = _parse(variant)
+    cfg = fem.SimConfig(tangent=tangent, cg_iters=cg, max_cable_speed=500.0)
     if model is None:
         body, params, s0 = _scene("tripod_coarse", cfg)
     else:

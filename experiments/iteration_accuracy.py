@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tripod import fem
+from tripod.fem.types import TANGENTS
 from tripod.robot.gait import gait_commands, model_gait_dir, tuned_gait
 from tripod.robot.scenes import robot_config, study_floor, tripod_scene
 
@@ -35,12 +36,23 @@ POINTS = ("platform", "leg0_tip", "leg1_tip", "leg2_tip")
 SCENES = {"free": None, "projected": "projected", "smooth": "smooth"}
 
 
-def trajectory(model: str | None, cg: int, steps: int, nudge: float = 0.0):
-    """(T + 1, 4, 3) centres of ``POINTS`` (mm), start first, for one scene and CG count, and
-    the steps' relative residuals (T,); ``nudge`` (mm) moves every start node by that much
-    along a fixed random direction (the round-off floor of the comparison)."""
+def parse_solver(spec: str):
+    """``"4"`` → ("element", 4); ``"warped:2"`` → ("warped", 2): a tangent and a CG count."""
+    tangent, _, cg = spec.rpartition(":")
+    tangent = tangent or "element"
+    if tangent not in TANGENTS or not cg.isdigit() or int(cg) < 1:
+        raise ValueError(f"--iters {spec!r}: [<tangent>:]<CG iterations >= 1>, tangent one of "
+                         f"{list(TANGENTS)}")
+    return tangent, int(cg)
+
+
+def trajectory(model: str | None, cg: int, steps: int, nudge: float = 0.0,
+               tangent: str = "element"):
+    """(T + 1, 4, 3) centres of ``POINTS`` (mm), start first, for one scene, tangent and CG
+    count, and the steps' relative residuals (T,); ``nudge`` (mm) moves every start node by
+    that much along a fixed random direction (the round-off floor of the comparison)."""
     friction = model or "projected"
-    cfg = robot_config(friction).replace(cg_iters=cg)
+    cfg = robot_config(friction).replace(cg_iters=cg, tangent=tangent)
     floor = study_floor(model=model) if model else None
     sc = tripod_scene("tripod_coarse", config=cfg, floor=floor, dtype=jnp.float32)
     body = sc.body
@@ -72,28 +84,35 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--steps", type=int, default=1000)
-    p.add_argument("--iters", type=int, nargs="+", default=[4, 8, 40])
+    p.add_argument("--iters", nargs="+", default=["4", "8", "40"],
+                   help="solvers, [<tangent>:]<CG iterations> (e.g. 4, warped:2); the last is "
+                        "the reference")
     p.add_argument("--nudge", type=float, default=1e-4,
                    help="also run the reference from a start nudged by this much (mm; 0: not)")
     p.add_argument("--scenes", nargs="+", default=list(SCENES), choices=list(SCENES))
     p.add_argument("--out", default="runs/iteration_accuracy.json")
     a = p.parse_args(argv)
-    if a.steps < 100 or min(a.iters) < 1:
-        p.error("--steps must be >= 100 and --iters >= 1")
+    if a.steps < 100:
+        p.error("--steps must be >= 100")
+    try:
+        solvers = [parse_solver(s) for s in a.iters]
+    except ValueError as e:
+        p.error(str(e))
     rows = []
     for model in (SCENES[k] for k in a.scenes):
         t0 = time.perf_counter()
         steps = a.steps if model else 100  # the free robot falls: 1 s (4.9 m)
-        last = a.iters[-1]
-        runs = {cg: trajectory(model, cg, steps) for cg in a.iters}
+        last = solvers[-1]
+        runs = {sv: trajectory(model, sv[1], steps, tangent=sv[0]) for sv in solvers}
         ref = runs[last][0]
-        cases = [(cg, 0.0, runs[cg]) for cg in a.iters[:-1]]
+        cases = [(sv, 0.0, runs[sv]) for sv in solvers[:-1]]
         if a.nudge:  # the reference from a nudged start: what no CG count can do better than
-            cases.append((last, a.nudge, trajectory(model, last, steps, a.nudge)))
-        for cg, nudge, (traj, res) in cases:
+            cases.append((last, a.nudge, trajectory(model, last[1], steps, a.nudge, last[0])))
+        for (tangent, cg), nudge, (traj, res) in cases:
             walked = np.linalg.norm(traj[-1, 0, :2] - traj[0, 0, :2])
             row = {"scene": "free robot" if model is None else f"floor, {model} contact",
-                   "cg_iters": cg, "start_nudge_mm": nudge, "reference_cg_iters": last,
+                   "tangent": tangent, "cg_iters": cg, "start_nudge_mm": nudge,
+                   "reference_tangent": last[0], "reference_cg_iters": last[1],
                    "first_second": compare(traj, ref, 100),
                    "whole_run": compare(traj, ref, steps), "steps": steps,
                    "residual_median": float(np.median(res)), "residual_max": float(res.max()),
@@ -102,7 +121,8 @@ def main(argv=None):
                        ref[-1, 0, :2] - ref[0, 0, :2])), 2)}
             rows.append(row)
             worst = max(v["share_pct"] for v in row["first_second"].values())
-            label = f"{cg:3d} it" + (f", start nudged {nudge:g} mm" if nudge else "")
+            label = (f"{tangent} {cg:3d} it" + (f", start nudged {nudge:g} mm" if nudge else "")
+                     + f" (against {last[0]} {last[1]})")
             print(f"{row['scene']:26s} {label}: first second worst {worst:.3f} % of travel; "
                   f"residual median {row['residual_median']:.1e} max {row['residual_max']:.1e}"
                   f"; moved {row['platform_moved_mm']} mm (reference "

@@ -50,6 +50,9 @@ def main(argv=None) -> None:
     p.add_argument("--max-cable-tension", type=float, default=None,
                    help="actuator force limit (mN; 0 = none; default: the scene's on the "
                         "floor, none for --no-floor)")
+    p.add_argument("--random-commands", action="store_true",
+                   help="new uniform 0..25 mm commands every step, as the bench's (default: "
+                        "one command held, which the cables reach and keep)")
     a = p.parse_args(argv)
 
     from tripod import fem
@@ -70,19 +73,22 @@ def main(argv=None) -> None:
                       roaming_slots=a.roaming_slots, roaming_share=a.roaming_share)
     b = a.copies
     state = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), sc.settled)
-    u = jnp.asarray(np.random.default_rng(0).uniform(0, 25, (b, sc.body.n_cables)), jnp.float32)
+    rng = np.random.default_rng(0)
+    us = jnp.asarray(rng.uniform(0, 25, (2 * a.steps + 1 if a.random_commands else 1, b,
+                                         sc.body.n_cables)), jnp.float32)
+    u = us[0]
     step = jax.jit(lambda s, u: fem.step_batch(sc.body, sc.params, s, u))
     out = step(state, u)
     jax.block_until_ready(out)
     t0 = time.perf_counter()
-    for _ in range(a.steps):
-        out = step(out, u)
+    for i in range(a.steps):
+        out = step(out, us[(1 + i) % len(us)])
     jax.block_until_ready(out)
     wall = (time.perf_counter() - t0) / a.steps
     with tempfile.TemporaryDirectory() as tmp:
         jax.profiler.start_trace(tmp, create_perfetto_trace=True)
-        for _ in range(a.steps):
-            out = step(out, u)
+        for i in range(a.steps):
+            out = step(out, us[(1 + a.steps + i) % len(us)])
         jax.block_until_ready(out)
         jax.profiler.stop_trace()
         trace = next(Path(tmp).rglob("*.trace.json.gz"))

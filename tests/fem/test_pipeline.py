@@ -168,6 +168,30 @@ def test_momentum_conserved_without_gravity(free_block):
         np.testing.assert_allclose(mom1, mom0, atol=1e-6 * np.abs(mom0).max())
 
 
+@pytest.mark.compile_bound
+def test_warped_tangent_conserves_linear_and_angular_momentum(free_block):
+    """The warped matrix R K0 Rᵀ of a free body, projected off its rigid modes, leaves the
+    linearised step's momenta to the forces: with polar rotations (torque-free corotational
+    forces) a spinning, stretched block keeps Σ m v and Σ m x × v over 30 steps (to 1e-13).
+    Unprojected, it changed them by 4e-5 and 8e-5 here (with the default Gram–Schmidt frames
+    by 17 % and 32 %)."""
+    body = fem.make_body(free_block, config=fem.SimConfig(tangent="warped", rotation="polar",
+                                                          cg_iters=8))
+    p = fem.Params.create(mass=0.05, gravity=(0, 0, 0))
+    s0 = fem.init_state(body, v=_spin(free_block))
+    fin, _ = fem.rollout(body, p, s0, jnp.zeros((30, 0)))
+    m = np.asarray(body.mass_w)[:, None]
+
+    def momenta(s):
+        x, v = np.asarray(s.x), np.asarray(s.v)
+        return (m * v).sum(0), (m * np.cross(x, v)).sum(0)
+
+    (lin0, ang0), (lin1, ang1) = momenta(s0), momenta(fin)
+    np.testing.assert_allclose(lin1, lin0, atol=1e-9 * np.abs(lin0).max())
+    np.testing.assert_allclose(ang1, ang0, atol=1e-9 * np.abs(ang0).max())
+    assert np.abs(np.asarray(fin.x) - np.asarray(s0.x)).max() > 10.0  # it moved
+
+
 def test_explicit_conserves_energy_implicit_dissipates(free_block):
     p = fem.Params.create(mass=0.05, gravity=(0, 0, 0))
     v0 = _spin(free_block)

@@ -178,6 +178,12 @@ def det3(a):
             + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]))
 
 
+def inverse3(a):
+    """Inverses of (3, 3, ...) fields (adjugate over determinant; the fields must be
+    invertible)."""
+    return jnp.swapaxes(_cofactor(a), 0, 1) / det3(a)
+
+
 def _cofactor(a):
     """Cofactor matrix (= det · a⁻ᵀ) of (3, 3, ...) fields."""
     rows = []

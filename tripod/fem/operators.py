@@ -80,6 +80,15 @@ class Ops:
         xe = el.gather_elements(x, body.tets)
         F = el.grad_field(xe, body.grad_n)
         self.x = x
+        # the warped matrix of a free body is made rigid-invariant (see ``_no_rigid``): the
+        # shape about its centroid and the inverse of its inertia-like second moment
+        self.rigid = None
+        if cfg.tangent == "warped" and not body.has_fixed:
+            y = x - jnp.mean(x, axis=1, keepdims=True)
+            yy = jnp.sum(y * y, axis=(0, 1))
+            J = (yy * jnp.eye(3, dtype=x.dtype)[:, :, None]
+                 - jnp.sum(y[:, None] * y[None, :], axis=2))  # (3, 3, B)
+            self.rigid = (y, el.inverse3(J))
         self.Q = el.rotations(F, xe, body.rest_frame, cfg.rotation)
         self.F = F
         self.R = node_rotations(body, self.Q)
@@ -149,15 +158,31 @@ class Ops:
         """T p with T = −∂f/∂x (positive semi-definite), p (3, N, B)."""
         b, pb, cfg = self.body, self.pb, self.cfg
         if cfg.tangent == "warped":
-            q = el.tmatvec(self.Rp, p).reshape(3 * self.n, -1)
+            q = el.tmatvec(self.Rp, self._no_rigid(p)).reshape(3 * self.n, -1)
             kq = pb["lam"] * sparse_matmul(b.k_lam, q) + pb["mu"] * sparse_matmul(b.k_mu, q)
-            return el.matvec(self.Rp, kq.reshape(3, self.n, -1))
+            return self._no_rigid(el.matvec(self.Rp, kq.reshape(3, self.n, -1)))
         if cfg.material == "corotational":
             G = self.grad(el.gather_elements(p, b.tets), b.grad_n)
             fe = el.corotational_stress_product(G, self.Qp, pb["lam"], pb["mu"], b.vol, b.grad_n,
                                                 subtract_identity=False)
             return el.scatter_nodes(fe, b.tets, self.n)
         return jax.jvp(jax.grad(self._nh_energy), (self.x,), (p,))[1]
+
+    def _no_rigid(self, p):
+        """p (3, N, B) less its Euclidean projection Z (ZᵀZ)⁻¹ Zᵀ p on the rigid modes Z of
+        the current shape (translations, rotations about the centroid), for a free body's
+        warped tangent (p unchanged otherwise). ``Π R K0 Rᵀ Π`` with this projector Π is
+        exactly translation and rotation invariant, so the linearised step conserves linear
+        and angular momentum: ``R K0 Rᵀ`` alone is neither once node rotations differ (in
+        free flight its step turned the walking robot by tens of degrees within a second,
+        ``experiments/README.md``). With the centroid as origin ZᵀZ is block-diagonal: N I
+        for the translations, J = Σ (|y|² I − y yᵀ) for the rotations."""
+        if self.rigid is None:
+            return p
+        y, j_inv = self.rigid
+        torque = jnp.sum(jnp.cross(y, p, axis=0), axis=1)  # Σ y × p (3, B)
+        w = el.matvec(j_inv, torque)  # the rotation's angular coefficient (3, B)
+        return p - jnp.mean(p, axis=1, keepdims=True) - jnp.cross(w[:, None], y, axis=0)
 
     def system(self, p):
         """A p = (1 + hα) M p + h (h + β) T p (+ the cables' geometric stiffness and the

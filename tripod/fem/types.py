@@ -211,9 +211,11 @@ class SimConfig:
         per-element corotational tangent ``Σ Q K0 Qᵀ``; ``"warped"`` rotates one shared sparse
         rest stiffness by per-node rotations ``R K0 Rᵀ`` (Müller et al. 2002), cheaper per CG
         iteration. Forces are always the exact per-element corotational (or neo-Hookean)
-        forces, so equilibria are identical; but the warped matrix is not translation invariant
-        once node rotations differ, so a linearised step does not conserve momentum (3 % lost
-        over 30 steps of a fast-spinning block in ``tests``; Newton iterations remove it).
+        forces, so equilibria are identical. ``R K0 Rᵀ`` is not translation or rotation
+        invariant once node rotations differ; for a body with no fixed nodes the matrix is
+        projected off the rigid modes of the current shape, so a linearised step conserves
+        linear and angular momentum. Its transients still differ from the element tangent's
+        (6–8 % of the travel within a second for the robot, ``experiments/README.md``).
       preconditioner: ``"dense"`` (shared exact inverse of the rest matrix, rotated per node),
         ``"two_level"`` (3×3 node blocks plus the rest matrix's ``coarse_modes`` lowest
         eigenmodes solved exactly, rotated per node; see
