@@ -236,6 +236,9 @@ def test_registry_and_bad_config():
     with pytest.raises(ValueError, match="friction_model must be one of"):
         envs.make_config("TripodWalk", {"friction_model": "sticky"})
     assert envs.make_config("TripodWalk", {"friction_model": "smooth"}).friction_model == "smooth"
+    with pytest.raises(ValueError, match="tangent must be one of"):
+        envs.make_config("TripodWalk", {"tangent": "secant"})
+    assert envs.make_config("TripodWalk", {"tangent": "warped"}).tangent == "warped"
     cfg = envs.make_config("TripodWalk", {"success_bonus": "1000", "obs_velocity": "true"})
     assert cfg.success_bonus == 1000.0 and cfg.obs_velocity is True
 

@@ -331,13 +331,24 @@ def test_eval_cli_runs_on_the_shipped_policy(tmp_path, capsys):
     assert e.value.code == 2 and "no run or checkpoint" in capsys.readouterr().err
 
 
+def _as_recorded(recorded: dict, cfg) -> dict:
+    """A resolved config as JSON, less the fields a recorded run predates, which must then
+    hold their defaults (the run used them: e.g. ``WalkConfig.tangent``, added later)."""
+    now = json.loads(json.dumps(dataclasses.asdict(cfg)))
+    default = json.loads(json.dumps(dataclasses.asdict(type(cfg)())))
+    for k in set(now) - set(recorded):
+        assert now[k] == default[k], f"{k}: {now[k]!r}, not the default the recording used"
+        del now[k]
+    return now
+
+
 def test_the_raw_policy_is_the_raw_preset_and_is_evaluated_on_the_studys_goals():
     """``policies/tripod_walk_raw`` is what ``--preset raw --seed 1`` trains (its env and PPO
     settings, the goal curriculum included), and evaluation gives it the study's uniform
     goals."""
     rc = json.loads((ev.SHIPPED.parent / "tripod_walk_raw" / "config.json").read_text())
     _, env_cfg, ppo_cfg = config.resolve("raw", ppo_overrides={"seed": 1})
-    assert rc["env_config"] == json.loads(json.dumps(dataclasses.asdict(env_cfg)))
+    assert rc["env_config"] == _as_recorded(rc["env_config"], env_cfg)
     assert rc["ppo"] == json.loads(json.dumps(dataclasses.asdict(ppo_cfg)))
     assert tuple(rc["env_config"]["goal_quadrant_weights"]) == (1.0, 1.0, 1.0, 2.0)
     cfg = ev.protocol_env_config("TripodWalk", rc["env_config"])
@@ -359,7 +370,7 @@ def test_the_residual_smooth_preset_is_the_recorded_smooth_run():
                       / "residual-smooth" / "residual-smooth-zi-warm100k-lr1e-4-config.json")
                      .read_text())
     _, env_cfg, ppo_cfg = config.resolve("residual-smooth", ppo_overrides={"seed": 0})
-    assert rec["env_config"] == json.loads(json.dumps(dataclasses.asdict(env_cfg)))
+    assert rec["env_config"] == _as_recorded(rec["env_config"], env_cfg)
     assert rec["ppo"] == json.loads(json.dumps(dataclasses.asdict(ppo_cfg)))
     assert env_cfg.friction_model == "smooth" and env_cfg.action_mode == "residual"
     _, env_d, ppo_d = config.resolve("residual", ppo_overrides={"seed": 0})
