@@ -80,8 +80,8 @@ class Ops:
         xe = el.gather_elements(x, body.tets)
         F = el.grad_field(xe, body.grad_n)
         self.x = x
-        # the warped matrix of a free body is made rigid-invariant (see ``_no_rigid``): the
-        # shape about its centroid and the inverse of its inertia-like second moment
+        # the warped matrix of a body with no fixed nodes is made rigid-invariant (see
+        # ``_no_rigid``): the shape about its centroid and the inverse of its second moment
         self.rigid = None
         if cfg.tangent == "warped" and not body.has_fixed:
             y = x - jnp.mean(x, axis=1, keepdims=True)
@@ -170,13 +170,13 @@ class Ops:
 
     def _no_rigid(self, p):
         """p (3, N, B) less its Euclidean projection Z (ZᵀZ)⁻¹ Zᵀ p on the rigid modes Z of
-        the current shape (translations, rotations about the centroid), for a free body's
-        warped tangent (p unchanged otherwise). ``Π R K0 Rᵀ Π`` with this projector Π is
-        exactly translation and rotation invariant, so the linearised step conserves linear
-        and angular momentum: ``R K0 Rᵀ`` alone is neither once node rotations differ (in
-        free flight its step turned the walking robot by tens of degrees within a second,
-        ``experiments/README.md``). With the centroid as origin ZᵀZ is block-diagonal: N I
-        for the translations, J = Σ (|y|² I − y yᵀ) for the rotations."""
+        the current shape (translations, rotations about the centroid), for the warped
+        tangent of a body with no fixed nodes (p unchanged otherwise). ``Π R K0 Rᵀ Π`` with
+        this projector Π is exactly translation and rotation invariant, so the linearised step
+        conserves linear and angular momentum: ``R K0 Rᵀ`` alone is neither once node
+        rotations differ (in free flight its step turned the walking robot by tens of degrees
+        within a second, ``experiments/README.md``). With the centroid as origin ZᵀZ is
+        block-diagonal: N I for the translations, J = Σ (|y|² I − y yᵀ) for the rotations."""
         if self.rigid is None:
             return p
         y, j_inv = self.rigid
