@@ -178,6 +178,18 @@ def det3(a):
             + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]))
 
 
+def second_moment(d, w=None):
+    """Σ_n w_n (|d_n|² I − d_n d_nᵀ) of node offsets d (3, N, B) with weights w (N, B) (None:
+    1): the inertia tensor about d's origin for masses w, (3, 3, B). The component products
+    are written out and summed over the nodes (see :mod:`tripod.fem.xla`: as a reduction
+    over the components and an einsum, 8–13 µs per copy at 1,024–4,096 copies)."""
+    dw = d if w is None else d * w[None]
+    sec = {(a, c): jnp.sum(dw[a] * d[c], 0) for a in range(3) for c in range(a, 3)}  # (B,)
+    trace = sec[0, 0] + sec[1, 1] + sec[2, 2]
+    return jnp.stack([jnp.stack([(trace if a == c else 0.0) - sec[min(a, c), max(a, c)]
+                                 for c in range(3)]) for a in range(3)])
+
+
 def inverse3(a):
     """Inverses of (3, 3, ...) fields (adjugate over determinant; the fields must be
     invertible)."""

@@ -85,10 +85,7 @@ class Ops:
         self.rigid = None
         if cfg.tangent == "warped" and not body.has_fixed:
             y = x - jnp.mean(x, axis=1, keepdims=True)
-            yy = jnp.sum(y * y, axis=(0, 1))
-            J = (yy * jnp.eye(3, dtype=x.dtype)[:, :, None]
-                 - jnp.sum(y[:, None] * y[None, :], axis=2))  # (3, 3, B)
-            self.rigid = (y, el.inverse3(J))
+            self.rigid = (y, el.inverse3(el.second_moment(y)))
         self.Q = el.rotations(F, xe, body.rest_frame, cfg.rotation)
         self.F = F
         self.R = node_rotations(body, self.Q)

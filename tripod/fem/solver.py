@@ -260,13 +260,7 @@ def rigid_balance(ops: Ops, delta, r):
     d = x - com[:, None, :]
     force = jnp.sum(rk, 1)  # (3, B)
     torque = jnp.sum(jnp.cross(d, rk, axis=0), 1)
-    # the component products written out, summed over the nodes (see tripod.fem.xla: as a
-    # reduction over the components and an einsum, 8–13 µs per copy at 1,024–4,096 copies)
-    dm = d * m[None]
-    sec = {(a, c): jnp.sum(dm[a] * d[c], 0) for a in range(3) for c in range(a, 3)}  # (B,)
-    trace = sec[0, 0] + sec[1, 1] + sec[2, 2]
-    inertia = jnp.stack([jnp.stack([(trace if a == c else 0.0) - sec[min(a, c), max(a, c)]
-                                    for c in range(3)]) for a in range(3)])  # (3, 3, B)
+    inertia = el.second_moment(d, m)  # (3, 3, B)
     dv = -force / mt
     dw = -jnp.linalg.solve(jnp.moveaxis(inertia, -1, 0), torque.T[..., None])[..., 0].T
     corr = dv[:, None, :] + jnp.cross(dw[:, None, :], d, axis=0)
