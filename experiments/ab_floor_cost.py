@@ -16,7 +16,9 @@ A variant is ``free`` or ``<friction model>[:<roaming slots>][/<roaming share>]`
 scene's slots and share when omitted; ``smooth/1`` builds the roaming slots for every copy,
 ``smooth/0.125`` for an eighth of them, see ``make_body(contact_roaming_share=...)``),
 optionally ``@<CG iterations>`` (default 4) and ``+<tangent>`` (``SimConfig.tangent``, default
-``element``: ``free+warped``, ``smooth@2+warped``); ``<friction model>:none`` turns the
+``element``: ``free+warped``, ``smooth@2+warped``), and last ``%<bits>``, XLA CPU's preferred
+vector width for that program alone (``compiler_options``, ``xla_cpu_prefer_vector_width``:
+``free%512``); ``<friction model>:none`` turns the
 preconditioner's contact slots off altogether (the shared P0 alone, from the same settled
 state). The last step's relative residual (largest and median over the copies) is printed
 beside the time: a cheaper variant that leaves the solve unconverged is not a faster one::
@@ -40,10 +42,20 @@ import numpy as np
 from tripod.fem.types import TANGENTS
 
 
+def _vector_width(variant: str):
+    """``free%512`` → ("free", 512); ``free`` → ("free", None)."""
+    variant, pct, bits = variant.partition("%")
+    if pct and bits not in ("128", "256", "512"):
+        raise ValueError(f"variant {variant + pct + bits!r}: the vector width must be 128, 256 "
+                         "or 512")
+    return variant, int(bits) if pct else None
+
+
 def _parse(variant: str):
     """``free`` → (None, None, 4, None, "element"); ``smooth:8/1@6`` → ("smooth", 8, 6, 1.0,
     "element"); ``smooth:none`` → ("smooth", "none", 4, None, "element"); ``free+warped`` →
-    (None, None, 4, None, "warped")."""
+    (None, None, 4, None, "warped"). A ``%<bits>`` suffix is checked and left out."""
+    variant = _vector_width(variant)[0]
     variant, plus, tangent = variant.partition("+")
     if plus and tangent not in TANGENTS:
         raise ValueError(f"variant {variant + plus + tangent!r}: the tangent must be one of "
@@ -107,7 +119,9 @@ def compiled_step(variant: str, copies: int, steps: int, seed: int = 0, pkg: str
     def run(s, c):
         return jax.lax.scan(lambda st, u: (fem.step_batch(body, params, st, u), None), s, c)[0]
 
-    fn = jax.jit(run).lower(state, controls).compile()
+    bits = _vector_width(variant)[1]
+    opts = None if bits is None else {"xla_cpu_prefer_vector_width": bits}
+    fn = jax.jit(run, compiler_options=opts).lower(state, controls).compile()
     res = fn(state, controls).diag.residual
     return fn, state, controls, (float(jnp.max(res)), float(jnp.median(res)))
 

@@ -25,6 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tripod.fem.types import TANGENTS
+
 #: ``jax.named_scope`` names in the solver (tripod.fem)
 SCOPES = ("layout", "rotations", "node_frames", "forces", "cable_geometry", "contact",
           "slot_factor", "slot_correction", "cable_columns", "cg", "rigid_balance")
@@ -50,6 +52,8 @@ def main(argv=None) -> None:
     p.add_argument("--max-cable-tension", type=float, default=None,
                    help="actuator force limit (mN; 0 = none; default: the scene's on the "
                         "floor, none for --no-floor)")
+    p.add_argument("--tangent", default=None, choices=list(TANGENTS),
+                   help="SimConfig.tangent (default: the scene's, element)")
     p.add_argument("--random-commands", action="store_true",
                    help="new uniform 0..25 mm commands every step, as the bench's (default: "
                         "one command held, which the cables reach and keep)")
@@ -61,6 +65,8 @@ def main(argv=None) -> None:
     cfg = robot_config(a.friction_model)
     if a.cg_iters is not None:
         cfg = cfg.replace(cg_iters=a.cg_iters)
+    if a.tangent is not None:
+        cfg = cfg.replace(tangent=a.tangent)
     if a.max_cable_tension is not None:
         cfg = cfg.replace(max_cable_tension=a.max_cable_tension or None)
     elif a.no_floor:  # the bench's free robot: with the scene's limit its conditional
