@@ -139,12 +139,13 @@ def ab_parser(doc: str, variants: list) -> argparse.ArgumentParser:
     return p
 
 
-def parse_ab_args(p: argparse.ArgumentParser, argv):
-    """Parsed :func:`ab_parser` options; a bad variant or count is one line, exit code 2."""
+def parse_ab_args(p: argparse.ArgumentParser, argv, check=None):
+    """Parsed :func:`ab_parser` options; a bad variant or count is one line, exit code 2.
+    ``check(variant)`` raises ValueError for a bad variant (default: this script's grammar)."""
     a = p.parse_args(argv)
     try:
         for v in a.variants:
-            _parse(v)
+            (check or _parse)(v)
     except ValueError as e:
         p.error(str(e))
     if a.copies < 1 or a.steps < 1 or a.rounds < 1:

@@ -2,10 +2,10 @@
 alternately in one process against the library's (issue #17).
 
 Each variant computes ``Σ_e Q_e K0_e Q_eᵀ p`` for ``tripod_coarse`` at ``--copies`` copies
-(random rotations from a perturbed rest shape, random directions), inside a jitted loop of 8
-products (each normalised, so no product can be hoisted). Printed and written: the median µs
-per copy and product over ``--rounds`` alternating rounds, and the largest difference from
-the library's product relative to its largest entry::
+(random rotations from a perturbed rest shape, random directions), inside a jitted loop of
+``--steps`` products (default 8; each normalised, so no product can be hoisted). Printed and
+written: the median µs per copy and product over ``--rounds`` alternating rounds, and the
+largest difference from the library's product relative to its largest entry::
 
     python experiments/kernel_variants.py --copies 1024 --rounds 8 \\
         --variants lib chunk-loop:32 chunk-map:64 q:float16 mat:L+sig gather:component
@@ -28,13 +28,12 @@ A variant is one of
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from ab_floor_cost import write_result
+from ab_floor_cost import ab_parser, parse_ab_args, write_result
 
 from tripod import fem
 from tripod.cli.bench import _scene
@@ -200,20 +199,8 @@ def product(variant: str, body, Q, lam, mu):
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--copies", type=int, default=1024)
-    p.add_argument("--rounds", type=int, default=8)
-    p.add_argument("--variants", nargs="+", default=["lib", "chunk-loop:32", "mat:L+sig"])
-    p.add_argument("--out", default=None, help="JSON file for the results")
-    a = p.parse_args(argv)
-    try:
-        for v in a.variants:
-            parse(v)
-    except ValueError as e:
-        p.error(str(e))
-    if a.copies < 1 or a.rounds < 1:
-        p.error("--copies and --rounds must be >= 1")
+    p = ab_parser(__doc__, ["lib", "chunk-loop:32", "mat:L+sig"])
+    a = parse_ab_args(p, argv, check=parse)
     body, Q, p0, fe0, lam, mu = problem(a.copies)
     ref = jax.jit(product("lib", body, Q, lam, mu)[0])(p0)
     runs, errors = {}, {}
@@ -225,7 +212,7 @@ def main(argv=None) -> dict:
             def one(_, x):
                 y = f(x)
                 return y / jnp.max(jnp.abs(y)) if node_out else x + 1e-9 * jnp.max(y)
-            return jax.lax.fori_loop(0, 8, one, x)
+            return jax.lax.fori_loop(0, a.steps, one, x)
 
         fn = jax.jit(loop).lower(arg).compile()
         fn(arg).block_until_ready()
@@ -238,10 +225,10 @@ def main(argv=None) -> dict:
         for v, (fn, arg) in runs.items():
             t0 = time.perf_counter()
             fn(arg).block_until_ready()
-            times[v].append(1e6 * (time.perf_counter() - t0) / 8 / a.copies)
+            times[v].append(1e6 * (time.perf_counter() - t0) / a.steps / a.copies)
     base = np.median(times[a.variants[0]])
-    res = dict(copies=a.copies, rounds=a.rounds, device=str(jax.devices()[0].device_kind),
-               variants={})
+    res = dict(copies=a.copies, products=a.steps, rounds=a.rounds,
+               device=str(jax.devices()[0].device_kind), variants={})
     for v in a.variants:
         med = float(np.median(times[v]))
         res["variants"][v] = dict(us_per_copy_product_median=round(med, 2),
