@@ -270,6 +270,27 @@ def corotational_stress_product(G, Q, lam, mu, vol, grad_n, subtract_identity: b
                                  for i in range(4)]) for c in range(3)])
 
 
+def element_product(p, Q, lam, mu, tets, grad_n, vol, *, n_nodes: int, planes_: bool,
+                    subtract_identity: bool):
+    """The corotational element's product summed into nodes, (3, N, B): gather, gradient,
+    :func:`corotational_stress_product`, scatter. ``Σ_e Q_e K0_e Q_eᵀ p_e`` for directions p,
+    or the elastic gradient ``Σ_e Q_e K0_e (Q_eᵀ p_e − X_e)`` for positions p
+    (``subtract_identity``).
+
+    Args:
+      p: (3, N, B). Q: (3, 3, E, B) rotations, or their :func:`planes`. lam, mu: (B,) (kPa).
+      tets: (E, 4). grad_n: (E, 4, 3) (1/mm). vol: (E,) (mm³).
+      planes_: the fast form for big batches (gradient and rotation planes, see
+        :data:`tripod.fem.xla.PLANES_MIN_BATCH`), else stacked arrays.
+    """
+    if planes_ and not isinstance(Q, (list, tuple)):
+        Q = planes(Q)
+    grad = grad_planes if planes_ else grad_field
+    fe = corotational_stress_product(grad(gather_elements(p, tets), grad_n), Q, lam, mu, vol,
+                                     grad_n, subtract_identity)
+    return scatter_nodes(fe, tets, n_nodes)
+
+
 def segment_sum_planes(flat, ids, n_segments: int):
     """Sum rows of (K, M, B) planes into (K, n_segments, B) by segment ids (M,)."""
     return jax.vmap(lambda f: jax.ops.segment_sum(f, ids, num_segments=n_segments))(flat)

@@ -8,6 +8,7 @@ Layout: internally every field is (3, N, B), copies last (see :mod:`tripod.fem.e
 from __future__ import annotations
 
 import copy
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -15,6 +16,7 @@ import jax.numpy as jnp
 from tripod.fem import cables as cab
 from tripod.fem import contact as con
 from tripod.fem import elements as el
+from tripod.fem import fused
 from tripod.fem.body import Body
 from tripod.fem.precond import node_rotations, slot_correction, two_level_apply
 from tripod.fem.types import Params
@@ -137,12 +139,21 @@ class Ops:
         """f(x) − T w (3, N, B). For the corotational element with its own tangent this is one
         kernel call, ``−Q K0 (Qᵀ(x + w) − X)``, instead of a force and a stiffness product."""
         if self.cfg.material == "corotational" and self.cfg.tangent == "element":
-            b, pb = self.body, self.pb
-            Fw = self.grad(el.gather_elements(self.x + w, b.tets), b.grad_n)
-            fe = el.corotational_stress_product(Fw, self.Qp, pb["lam"], pb["mu"], b.vol,
-                                                b.grad_n, subtract_identity=True)
-            return -el.scatter_nodes(fe, b.tets, self.n)
+            return -self._element_product(self.x + w, subtract_identity=True)
         return self.elastic_force() - self.tangent(w)
+
+    def _element_product(self, p, subtract_identity: bool):
+        """``Σ_e Q_e K0_e (Q_eᵀ p_e − X_e)`` (positions p, ``subtract_identity``) or
+        ``Σ_e Q_e K0_e Q_eᵀ p_e`` (directions p) summed into nodes, (3, N, B): XLA's element
+        kernel, or with ``SimConfig.element_kernel="fused"`` one C++ pass (same values)."""
+        b, pb = self.body, self.pb
+        xla = functools.partial(el.element_product, n_nodes=self.n,
+                                planes_=self.grad is el.grad_planes,
+                                subtract_identity=subtract_identity)
+        if self.cfg.element_kernel == "fused":
+            return fused.corot_product(xla, p, self.Q, pb["lam"], pb["mu"], b.tets, b.grad_n,
+                                       b.vol, 1.0 if subtract_identity else 0.0)
+        return xla(p, self.Qp, pb["lam"], pb["mu"], b.tets, b.grad_n, b.vol)
 
     def _nh_energy(self, x):
         b = self.body
@@ -159,10 +170,7 @@ class Ops:
             kq = pb["lam"] * sparse_matmul(b.k_lam, q) + pb["mu"] * sparse_matmul(b.k_mu, q)
             return self._no_rigid(el.matvec(self.Rp, kq.reshape(3, self.n, -1)))
         if cfg.material == "corotational":
-            G = self.grad(el.gather_elements(p, b.tets), b.grad_n)
-            fe = el.corotational_stress_product(G, self.Qp, pb["lam"], pb["mu"], b.vol, b.grad_n,
-                                                subtract_identity=False)
-            return el.scatter_nodes(fe, b.tets, self.n)
+            return self._element_product(p, subtract_identity=False)
         return jax.jvp(jax.grad(self._nh_energy), (self.x,), (p,))[1]
 
     def _no_rigid(self, p):

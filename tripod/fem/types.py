@@ -31,6 +31,7 @@ MATERIALS = ("corotational", "neo_hookean")
 CABLE_MODES = ("two_sided", "pull_only", "force")
 MASS_MODES = ("uniform", "lumped")
 ELEMENT_LAYOUTS = ("auto", "stacked", "planes")
+ELEMENT_KERNELS = ("xla", "fused")
 
 
 @struct.dataclass
@@ -260,6 +261,13 @@ class SimConfig:
         the JVP of the planes kernel 13× slower than the stacked one (the leg's stiffness
         product at 24 copies: 253 against 20 µs per copy and CG iteration; tripod_coarse at
         256: 830 against 113), while their plain costs are alike (9 against 6; 37 against 38).
+      element_kernel: how the corotational element's products (the CG's stiffness product
+        and the step's elastic force, element tangent) are computed: ``"xla"`` (default) as
+        JAX array code, or ``"fused"`` as one C++ pass per product on CPU
+        (:mod:`tripod.fem.fused`: compiled on first use with the host's C++ compiler; the same
+        values to float32 round-off, derivatives from the XLA kernel; float64 and other
+        backends run the XLA kernel). The fused kernel makes the robot's step 1.3–1.6× faster
+        on the 2-core CPU (``experiments/README.md``).
     """
 
     dt: float = 0.01
@@ -282,11 +290,13 @@ class SimConfig:
     rigid_balance: bool = True
     max_cable_tension: float | None = None
     element_layout: str = "auto"
+    element_kernel: str = "xla"
 
     def __post_init__(self):
         checks = dict(integrator=INTEGRATORS, tangent=TANGENTS, preconditioner=PRECONDITIONERS,
                       rotation=ROTATIONS, material=MATERIALS, cable_mode=CABLE_MODES,
-                      mass_mode=MASS_MODES, element_layout=ELEMENT_LAYOUTS)
+                      mass_mode=MASS_MODES, element_layout=ELEMENT_LAYOUTS,
+                      element_kernel=ELEMENT_KERNELS)
         for k, allowed in checks.items():
             if getattr(self, k) not in allowed:
                 raise ValueError(f"SimConfig.{k}={getattr(self, k)!r}; choose one of {allowed}")

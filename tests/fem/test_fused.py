@@ -1,0 +1,110 @@
+"""The fused element kernel (``SimConfig(element_kernel="fused")``, a C++ custom call on CPU)
+against the XLA kernel it replaces: the same products and elastic gradients to float32
+round-off, the same steps, the same gradients, and used where it is asked for."""
+
+import functools
+import os
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tripod import fem
+from tripod.fem import elements as el
+from tripod.fem import fused
+from tripod.robot.scenes import leg_scene
+
+pytestmark = pytest.mark.skipif(
+    shutil.which(os.environ.get("CXX") or "g++") is None, reason="no C++ compiler")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _kernel_dir(tmp_path_factory):
+    """Builds into a temporary folder (the default is the user's cache)."""
+    old = os.environ.get("TRIPOD_KERNEL_DIR")
+    os.environ["TRIPOD_KERNEL_DIR"] = str(tmp_path_factory.mktemp("kernels"))
+    yield
+    if old is None:
+        os.environ.pop("TRIPOD_KERNEL_DIR")
+    else:
+        os.environ["TRIPOD_KERNEL_DIR"] = old
+
+
+def _deformed(body, copies, seed=0):
+    """Positions, rotations, directions and Lamé parameters for ``copies`` deformed copies."""
+    rng = np.random.default_rng(seed)
+    n = body.n_nodes
+    rest = np.asarray(body.rest_x, np.float64).T[:, :, None]
+    x = jnp.asarray(rest + rng.normal(0.0, 2.0, (3, n, copies)), jnp.float32)
+    xe = el.gather_elements(x, body.tets)
+    Q = el.rotations(el.grad_field(xe, body.grad_n), xe, body.rest_frame, "large")
+    p = jnp.asarray(rng.normal(0.0, 1.0, (3, n, copies)), jnp.float32)
+    lam, mu = el.lame(jnp.asarray(rng.uniform(1e4, 2e4, copies), jnp.float32),
+                      jnp.float32(0.3))
+    return x, Q, p, lam, mu
+
+
+def _xla(body, subtract_identity):
+    return functools.partial(el.element_product, n_nodes=body.n_nodes, planes_=False,
+                             subtract_identity=subtract_identity)
+
+
+@pytest.mark.parametrize("copies", [3, 70])
+def test_fused_products_equal_the_xla_kernel(copies):
+    body = leg_scene(dtype=jnp.float32).body
+    x, Q, p, lam, mu = _deformed(body, copies)
+    geom = (body.tets, body.grad_n, body.vol)
+    for arg, shift in ((p, 0.0), (x, 1.0)):
+        xla = _xla(body, shift == 1.0)
+        want = np.asarray(jax.jit(xla)(arg, Q, lam, mu, *geom))
+        got = np.asarray(jax.jit(lambda a, Q, lam, mu, xla=xla, shift=shift: fused.corot_product(
+            xla, a, Q, lam, mu, *geom, shift))(arg, Q, lam, mu))
+        scale = np.abs(want).max()
+        assert scale > 0
+        np.testing.assert_allclose(got, want, atol=2e-6 * scale)
+
+
+def _scene(kernel):
+    return leg_scene(config=fem.SimConfig(cg_iters=3, element_kernel=kernel),
+                     dtype=jnp.float32)
+
+
+def test_fused_step_follows_the_xla_step_and_has_its_gradient():
+    ref, fus = _scene("xla"), _scene("fused")
+    controls = jnp.asarray(np.random.default_rng(1).uniform(0, 4, (8, 3)), jnp.float32)
+
+    def tip(sc, E):
+        s = fem.init_state(sc.body)
+        final, _ = fem.rollout(sc.body, sc.params.replace(E=E), s, controls)
+        return jnp.sum(sc.tip(final.x))
+
+    E = jnp.float32(15997.6)
+    (v_ref, g_ref), (v_fus, g_fus) = (jax.jit(jax.value_and_grad(lambda e, sc=sc: tip(sc, e)))(E)
+                                      for sc in (ref, fus))
+    assert abs(float(v_fus) - float(v_ref)) <= 1e-5 * abs(float(v_ref))
+    assert float(g_ref) != 0.0
+    assert abs(float(g_fus) - float(g_ref)) <= 1e-4 * abs(float(g_ref))
+
+
+def test_the_custom_call_is_in_the_step_only_where_asked_for():
+    def hlo(sc, dtype=jnp.float32):
+        s = fem.init_state(sc.body)
+        u = jnp.zeros((3,), dtype)
+        return jax.jit(fem.step).lower(sc.body, sc.params, s, u).as_text()
+
+    assert fused.TARGET in hlo(_scene("fused"))
+    assert fused.TARGET not in hlo(_scene("xla"))
+    f64 = leg_scene(config=fem.SimConfig(cg_iters=3, element_kernel="fused"))  # float64
+    assert f64.body.rest_x.dtype == jnp.float64
+    assert fused.TARGET not in hlo(f64, jnp.float64)
+
+
+def test_a_missing_compiler_and_a_bad_setting_are_named(monkeypatch):
+    monkeypatch.delenv("CXX", raising=False)
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    with pytest.raises(fused.FusedKernelError, match="C\\+\\+ compiler"):
+        fused._compiler()
+    with pytest.raises(ValueError, match="element_kernel"):
+        fem.SimConfig(element_kernel="cuda")

@@ -1,0 +1,122 @@
+"""The corotational element's products as one C++ pass per product on CPU
+(``SimConfig(element_kernel="fused")``).
+
+XLA CPU emits each of an element's 12 nodal outputs as a loop of its own, and each loop
+re-reads the rotations and the gathered nodes and recomputes the stress chain
+(``experiments/README.md``: no reordering of the XLA kernel changed that). ``kernels/corot.cc``
+is an XLA FFI custom call that computes an element's outputs in one pass and adds them into
+the nodes, for blocks of 64 copies, one block per thread. It computes what
+:func:`tripod.fem.elements.corotational_stress_product` and a scatter compute, to float32
+round-off.
+
+* **Build.** :func:`load` compiles the source with the host's C++ compiler (``$CXX``, else
+  ``g++``) against jaxlib's FFI headers, into ``$TRIPOD_KERNEL_DIR`` (default
+  ``~/.cache/tripod/kernels``) under a name made from the source, the jaxlib version and the
+  compiler, and registers it with XLA, once per process, on the first program that uses it.
+  Without a compiler the step raises :class:`FusedKernelError` naming the problem.
+* **Where.** float32 arrays on CPU. Float64 programs and other backends run the XLA kernel
+  (``jax.lax.platform_dependent``).
+* **Derivatives.** The forward value comes from the custom call; JVPs (and so gradients) are
+  those of the XLA kernel, exact, at the cost of computing its tangent in XLA.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import jaxlib
+
+SOURCE = Path(__file__).with_name("kernels") / "corot.cc"
+TARGET = "tripod_corot_product"
+
+
+class FusedKernelError(ValueError):
+    """The fused element kernel cannot be built here (no compiler, a failed compile): a
+    setting this machine cannot run, so the command-line tools report it in one line."""
+
+
+def kernel_dir() -> Path:
+    """Where compiled kernels are kept: ``$TRIPOD_KERNEL_DIR`` or ``~/.cache/tripod/kernels``."""
+    env = os.environ.get("TRIPOD_KERNEL_DIR")
+    return Path(env) if env else Path.home() / ".cache" / "tripod" / "kernels"
+
+
+def _compiler() -> str:
+    cxx = os.environ.get("CXX") or shutil.which("g++")
+    if not cxx:
+        raise FusedKernelError("SimConfig.element_kernel='fused' needs a C++ compiler: none "
+                               "found (set CXX or install g++), or use element_kernel='xla'")
+    return cxx
+
+
+@functools.cache
+def load() -> Path:
+    """Compile (unless a build of this source, jaxlib and compiler exists) and register the
+    custom call; the shared library's path. Raises :class:`FusedKernelError`."""
+    cxx = _compiler()
+    src = SOURCE.read_bytes()
+    key = hashlib.sha256(src + jaxlib.__version__.encode() + cxx.encode()).hexdigest()[:16]
+    so = kernel_dir() / f"corot-{key}.so"
+    if not so.exists():
+        so.parent.mkdir(parents=True, exist_ok=True)
+        cmd = [cxx, "-O3", "-march=native", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC",
+               "-w", f"-I{jax.ffi.include_dir()}", str(SOURCE), "-lpthread"]
+        with tempfile.TemporaryDirectory(dir=so.parent) as tmp:  # atomic: concurrent builds
+            out = Path(tmp) / so.name
+            done = subprocess.run(cmd + ["-o", str(out)], capture_output=True, text=True)
+            if done.returncode:
+                raise FusedKernelError(f"compiling {SOURCE.name} with {cxx} failed: "
+                                       f"{done.stderr.strip()[-400:]}")
+            os.replace(out, so)
+    lib = ctypes.cdll.LoadLibrary(str(so))
+    jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.CorotProduct), platform="cpu")
+    return so
+
+
+def _call(p, Q, lam, mu, tets, grad_n, vol, shift: float):
+    f32 = jnp.float32
+    call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct(p.shape, f32),
+                            vmap_method="sequential")
+    batch = p.shape[-1:]
+    return call(p, Q, jnp.broadcast_to(lam, batch), jnp.broadcast_to(mu, batch),
+                tets.astype(jnp.int32), grad_n.astype(f32), vol.astype(f32),
+                jnp.full((1,), shift, f32))
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 8))
+def _product(xla_product, p, Q, lam, mu, tets, grad_n, vol, shift):
+    return jax.lax.platform_dependent(
+        p, Q, lam, mu, tets, grad_n, vol, cpu=lambda *a: _call(*a, shift), default=xla_product)
+
+
+@_product.defjvp
+def _product_jvp(xla_product, shift, primals, tangents):
+    return _product(xla_product, *primals, shift), jax.jvp(xla_product, primals, tangents)[1]
+
+
+def corot_product(xla_product, p, Q, lam, mu, tets, grad_n, vol, shift: float):
+    """``Σ_e Q_e K0_e (Q_eᵀ p_e − shift · X_e)`` summed into nodes, (3, N, B).
+
+    Args:
+      xla_product: the same product in XLA, ``(p, Q, lam, mu, tets, grad_n, vol) → (3, N,
+        B)`` (:func:`tripod.fem.elements.element_product` with its static options bound): run
+        on other backends and in float64, and differentiated for the JVP.
+      p: (3, N, B) directions (``shift=0``: the stiffness product) or positions (``shift=1``:
+        the elastic gradient, the identity subtracted from ``Qᵀ G``) (mm).
+      Q: (3, 3, E, B) element rotations. lam, mu: (B,) Lamé parameters (kPa).
+      tets: (E, 4) connectivity. grad_n: (E, 4, 3) shape-function gradients (1/mm). vol: (E,)
+        rest volumes (mm³).
+    """
+    if p.dtype != jnp.float32 or Q.dtype != jnp.float32:
+        return xla_product(p, Q, lam, mu, tets, grad_n, vol)
+    load()
+    return _product(xla_product, p, Q, lam, mu, tets, grad_n, vol, float(shift))
