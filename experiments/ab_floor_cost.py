@@ -94,15 +94,17 @@ def _parse_solver(variant: str):
     return model, (slots if slots == "none" else int(slots)) if slots else None, cg, share
 
 
-def compiled_step(variant: str, copies: int, steps: int, seed: int = 0, pkg: str = "tripod"):
+def compiled_step(variant: str, copies: int, steps: int, seed: int = 0, pkg: str = "tripod",
+                  **config):
     """The jitted ``steps``-step scan of ``variant`` for ``copies`` copies, compiled, with
     its inputs and the last step's residuals: ``(fn, state, controls, (largest, median))``.
     ``pkg`` names the package whose step it is (``experiments/ab_trees.py`` passes an old
-    tree's, ``tripod_old``)."""
+    tree's, ``tripod_old``); ``config`` sets further ``SimConfig`` fields
+    (``experiments/fused_step.py``: ``element_kernel="fused"``)."""
     fem = importlib.import_module(pkg + ".fem")
     _scene = importlib.import_module(pkg + ".cli.bench")._scene
     model, slots, cg, share, tangent = _parse(variant)
-    cfg = fem.SimConfig(tangent=tangent, cg_iters=cg, max_cable_speed=500.0)
+    cfg = fem.SimConfig(tangent=tangent, cg_iters=cg, max_cable_speed=500.0, **config)
     if model is None:
         body, params, s0 = _scene("tripod_coarse", cfg)
     else:

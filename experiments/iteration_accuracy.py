@@ -47,12 +47,14 @@ def parse_solver(spec: str):
 
 
 def trajectory(model: str | None, cg: int, steps: int, nudge: float = 0.0,
-               tangent: str = "element"):
+               tangent: str = "element", element_kernel: str = "xla"):
     """(T + 1, 4, 3) centres of ``POINTS`` (mm), start first, for one scene, tangent and CG
     count, and the steps' relative residuals (T,); ``nudge`` (mm) moves every start node by
-    that much along a fixed random direction (the round-off floor of the comparison)."""
+    that much along a fixed random direction (the round-off floor of the comparison);
+    ``element_kernel`` is ``SimConfig.element_kernel``."""
     friction = model or "projected"
-    cfg = robot_config(friction).replace(cg_iters=cg, tangent=tangent)
+    cfg = robot_config(friction).replace(cg_iters=cg, tangent=tangent,
+                                         element_kernel=element_kernel)
     floor = study_floor(model=model) if model else None
     sc = tripod_scene("tripod_coarse", config=cfg, floor=floor, dtype=jnp.float32)
     body = sc.body

@@ -11,7 +11,9 @@ largest difference from the library's product relative to its largest entry::
         --variants lib chunk-loop:32 chunk-map:64 q:float16 mat:L+sig gather:component
 
 A variant is one of
-  ``lib``                 the library: gather, gradient planes, stress, scatter;
+  ``lib``                 the library's XLA kernel: gather, gradient planes, stress, scatter;
+  ``fused``               ``SimConfig(element_kernel="fused")``: one C++ pass per product
+                          (:mod:`tripod.fem.fused`);
   ``chunk-loop:<E>``      a ``fori_loop`` over chunks of E elements, each chunk's nodal
                           vectors scatter-added into the loop's node field;
   ``chunk-map:<E>``       ``lax.map`` over the chunks, one scatter after;
@@ -38,6 +40,7 @@ from ab_floor_cost import ab_parser, parse_ab_args, write_result
 from tripod import fem
 from tripod.cli.bench import _scene
 from tripod.fem import elements as el
+from tripod.fem import fused
 from tripod.fem.elements import _entry
 from tripod.fem.xla import materialise
 
@@ -88,7 +91,7 @@ def _grad(xe, grad_n):
 def parse(variant: str):
     """``"chunk-loop:32"`` → ("chunk-loop", "32"); a bad variant raises ValueError."""
     kind, _, arg = variant.partition(":")
-    ok = {"lib": lambda a: not a,
+    ok = {"lib": lambda a: not a, "fused": lambda a: not a,
           "chunk-loop": lambda a: a.isdigit() and int(a) >= 1,
           "chunk-map": lambda a: a.isdigit() and int(a) >= 1,
           "q": lambda a: a in ("float16", "bfloat16"),
@@ -130,6 +133,8 @@ def product(variant: str, body, Q, lam, mu):
 
     if kind == "lib":
         return lib, True
+    if kind == "fused":
+        return (lambda p: fused.corot_product(lib, p, Q, lam, mu, tets, grad_n, vol, 0.0)), True
     if kind == "part":
         if arg == "scatter":
             return (lambda fe: el.scatter_nodes(fe, tets, n)), False
