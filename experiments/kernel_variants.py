@@ -30,6 +30,7 @@ A variant is one of
 
 from __future__ import annotations
 
+import functools
 import time
 
 import jax
@@ -134,7 +135,9 @@ def product(variant: str, body, Q, lam, mu):
     if kind == "lib":
         return lib, True
     if kind == "fused":
-        return (lambda p: fused.corot_product(lib, p, Q, lam, mu, tets, grad_n, vol, 0.0)), True
+        xla = functools.partial(el.element_product, n_nodes=n, planes_=True,
+                                subtract_identity=False)
+        return (lambda p: fused.corot_product(xla, p, Q, lam, mu, tets, grad_n, vol, 0.0)), True
     if kind == "part":
         if arg == "scatter":
             return (lambda fe: el.scatter_nodes(fe, tets, n)), False
