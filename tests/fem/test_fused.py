@@ -22,14 +22,21 @@ pytestmark = pytest.mark.skipif(
 
 @pytest.fixture(scope="module", autouse=True)
 def _kernel_dir(tmp_path_factory):
-    """Builds into a temporary folder (the default is the user's cache)."""
+    """Builds into a temporary folder (the default is the user's cache); a host whose
+    compiler cannot build it (too old for C++17, say) skips with the compiler's message."""
     old = os.environ.get("TRIPOD_KERNEL_DIR")
     os.environ["TRIPOD_KERNEL_DIR"] = str(tmp_path_factory.mktemp("kernels"))
-    yield
-    if old is None:
-        os.environ.pop("TRIPOD_KERNEL_DIR")
-    else:
-        os.environ["TRIPOD_KERNEL_DIR"] = old
+    try:
+        try:
+            fused.load()
+        except fused.FusedKernelError as e:
+            pytest.skip(f"the fused kernel does not build here: {e}")
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("TRIPOD_KERNEL_DIR")
+        else:
+            os.environ["TRIPOD_KERNEL_DIR"] = old
 
 
 def _deformed(body, copies, seed=0):
