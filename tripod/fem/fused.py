@@ -11,9 +11,10 @@ round-off.
 
 * **Build.** :func:`load` compiles the source with the host's C++ compiler (``$CXX``, else
   ``g++``) against jaxlib's FFI headers, into ``$TRIPOD_KERNEL_DIR`` (default
-  ``~/.cache/tripod/kernels``) under a name made from the source, the jaxlib version and the
-  compiler, and registers it with XLA, once per process, on the first program that uses it.
-  Without a compiler the step raises :class:`FusedKernelError` naming the problem.
+  ``~/.cache/tripod/kernels``) under a name made from the source, the jaxlib version, the
+  compiler and the CPU, and registers it with XLA, once per process, on the first program
+  that uses it. Without a compiler the step raises :class:`FusedKernelError` naming the
+  problem.
 * **Where.** float32 arrays on CPU. Float64 programs and other backends run the XLA kernel
   (``jax.lax.platform_dependent``).
 * **Derivatives.** The forward value comes from the custom call; JVPs (and so gradients) are
@@ -26,6 +27,7 @@ import ctypes
 import functools
 import hashlib
 import os
+import platform
 import shutil
 import subprocess
 import tempfile
@@ -58,13 +60,24 @@ def _compiler() -> str:
     return cxx
 
 
+def _host() -> bytes:
+    """The CPU the build is for (it is compiled with ``-march=native``, so a cache shared by
+    two kinds of host must keep one build each): its model and flags where Linux tells them."""
+    try:
+        info = Path("/proc/cpuinfo").read_text().split("\n\n")[0]
+    except OSError:
+        info = ""
+    return (platform.machine() + platform.processor() + info).encode()
+
+
 @functools.cache
 def load() -> Path:
-    """Compile (unless a build of this source, jaxlib and compiler exists) and register the
-    custom call; the shared library's path. Raises :class:`FusedKernelError`."""
+    """Compile (unless a build of this source, jaxlib, compiler and host exists) and register
+    the custom call; the shared library's path. Raises :class:`FusedKernelError`."""
     cxx = _compiler()
     src = SOURCE.read_bytes()
-    key = hashlib.sha256(src + jaxlib.__version__.encode() + cxx.encode()).hexdigest()[:16]
+    key = hashlib.sha256(src + jaxlib.__version__.encode() + cxx.encode()
+                         + _host()).hexdigest()[:16]
     so = kernel_dir() / f"corot-{key}.so"
     if not so.exists():
         so.parent.mkdir(parents=True, exist_ok=True)
