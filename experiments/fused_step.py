@@ -1,6 +1,6 @@
 """The robot's step with ``SimConfig(element_kernel="fused")`` (the corotational element's
-products as one C++ pass, :mod:`tripod.fem.fused`) against the XLA kernel, timed alternately
-in one process (issue #17).
+products as one C++ pass, :mod:`tripod.fem.fused`; the default ``"auto"`` where it builds)
+against ``element_kernel="xla"``, timed alternately in one process (issue #17).
 
 Variants are ``ab_floor_cost.py``'s (``free``, ``smooth``, ...), each also run as
 ``<variant>+fused``. Prints and writes the median µs per copy-step, each variant's ratio to
@@ -28,14 +28,14 @@ from tripod.fem import fused
 
 
 def accuracy(steps: int = 1000) -> dict:
-    """The fused step's trajectories against the library's (4 and 40 CG iterations): the
-    worst first-second deviation of the platform and the leg tips as a share of their
-    travel, per scene (``iteration_accuracy.compare``)."""
+    """The fused step's trajectories against the XLA kernel's ("library", 4 and 40 CG
+    iterations): the worst first-second deviation of the platform and the leg tips as a
+    share of their travel, per scene (``iteration_accuracy.compare``)."""
     res = {}
     for scene in ("free", "smooth"):
         model = ia.SCENES[scene]
         n = steps if model else 100
-        lib4, lib40 = (ia.trajectory(model, cg, n)[0] for cg in (4, 40))
+        lib4, lib40 = (ia.trajectory(model, cg, n, element_kernel="xla")[0] for cg in (4, 40))
         fused4, residual = ia.trajectory(model, 4, n, element_kernel="fused")
         res[scene] = {}
         for name, (traj, ref) in {"fused 4 vs library 4": (fused4, lib4),
@@ -66,7 +66,7 @@ def main(argv=None) -> dict:
         return res
     fns = {}
     for v in a.variants:
-        fns[v] = compiled_step(v, a.copies, a.steps)
+        fns[v] = compiled_step(v, a.copies, a.steps, element_kernel="xla")
         fns[v + "+fused"] = compiled_step(v, a.copies, a.steps, element_kernel="fused")
     diffs = {}
     for v in a.variants:

@@ -47,7 +47,7 @@ def parse_solver(spec: str):
 
 
 def trajectory(model: str | None, cg: int, steps: int, nudge: float = 0.0,
-               tangent: str = "element", element_kernel: str = "xla"):
+               tangent: str = "element", element_kernel: str = "auto"):
     """(T + 1, 4, 3) centres of ``POINTS`` (mm), start first, for one scene, tangent and CG
     count, and the steps' relative residuals (T,); ``nudge`` (mm) moves every start node by
     that much along a fixed random direction (the round-off floor of the comparison);

@@ -115,3 +115,29 @@ def test_a_missing_compiler_and_a_bad_setting_are_named(monkeypatch):
         fused._compiler()
     with pytest.raises(ValueError, match="element_kernel"):
         fem.SimConfig(element_kernel="cuda")
+
+
+def test_auto_runs_the_fused_kernel_where_it_builds_and_xla_where_not(monkeypatch, tmp_path):
+    def hlo():
+        sc = leg_scene(config=fem.SimConfig(cg_iters=3), dtype=jnp.float32)  # "auto"
+        s = fem.init_state(sc.body)
+        # a new function each time: the kernel is chosen when the step is traced
+        return jax.jit(lambda *a: fem.step(*a)).lower(
+            sc.body, sc.params, s, jnp.zeros((3,), jnp.float32)).as_text()
+
+    assert fem.SimConfig().element_kernel == "auto"
+    assert fused.resolve("auto") == "fused" and fused.TARGET in hlo()
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-c++"))
+    monkeypatch.setenv("TRIPOD_KERNEL_DIR", str(tmp_path / "kernels"))
+    fused.load.cache_clear()
+    fused.available.cache_clear()
+    try:
+        with pytest.warns(RuntimeWarning, match="XLA element kernel.*no-such-c"):
+            assert fused.resolve("auto") == "xla"
+        assert fused.TARGET not in hlo()
+        assert fused.resolve("xla") == "xla" and fused.resolve("fused") == "fused"
+        with pytest.raises(fused.FusedKernelError, match="no-such-c"):
+            fused.load()
+    finally:
+        fused.load.cache_clear()
+        fused.available.cache_clear()

@@ -43,6 +43,7 @@ from tqdm.auto import tqdm
 
 from tripod import fem
 from tripod.cli.common import ArgumentParser, add_common, guard
+from tripod.fem import fused
 from tripod.fem.contact import FRICTION_MODELS
 from tripod.fem.types import ELEMENT_KERNELS
 from tripod.robot.scenes import ANCHOR_RADIUS, LEG_MASS, robot_config, study_floor, tripod_scene
@@ -97,7 +98,7 @@ def bench_one(mesh_name: str, copies: int, tangent: str, cg_iters: int, steps: i
               floor: bool = False, floor_passes: int = 2,
               max_cable_tension: float | None | str = "scene",
               friction_model: str | None = None, roaming_slots: int | None = None,
-              roaming_share: float | None = None, element_kernel: str = "xla") -> dict:
+              roaming_share: float | None = None, element_kernel: str = "auto") -> dict:
     """Time ``steps`` jitted steps (one ``lax.scan``) for ``copies`` copies; best of repeats.
 
     ``floor_passes`` (contact solves per step: 2 = projected friction, the scene default; 1 =
@@ -105,7 +106,8 @@ def bench_one(mesh_name: str, copies: int, tangent: str, cg_iters: int, steps: i
     passes) and ``max_cable_tension`` (mN, None = no limit and no clamp re-solve, ``"scene"``
     = the scene's for the friction model), ``roaming_slots`` and ``roaming_share`` (None: the
     scene's) set the floor scene's solver variant; they are ignored without ``floor``.
-    ``element_kernel`` is ``SimConfig.element_kernel``.
+    ``element_kernel`` is ``SimConfig.element_kernel`` (the record names the kernel it ran:
+    ``"auto"`` resolved).
     """
     cfg = fem.SimConfig(tangent=tangent, cg_iters=cg_iters, max_cable_speed=max_cable_speed,
                         element_kernel=element_kernel)
@@ -145,7 +147,8 @@ def bench_one(mesh_name: str, copies: int, tangent: str, cg_iters: int, steps: i
         "friction_model": (body.config.floor.friction_model if body.config.floor is not None
                            else None),
         "max_cable_tension_mN": body.config.max_cable_tension,
-        "copies": copies, "tangent": tangent, "element_kernel": element_kernel,
+        "copies": copies, "tangent": tangent,
+        "element_kernel": fused.resolve(element_kernel),
         "cg_iters": cg_iters,
         "max_cable_speed_mm_s": max_cable_speed,
         "preconditioner": ("dense" if body.dense_precond else "two_level"
@@ -169,9 +172,10 @@ def parser() -> ArgumentParser:
     p.add_argument("--copies", nargs="+", type=int, default=[1, 64, 256, 1024])
     p.add_argument("--tangents", nargs="+", default=["element", "warped"])
     p.add_argument("--cg-iters", type=int, default=4)
-    p.add_argument("--element-kernel", choices=ELEMENT_KERNELS, default="xla",
+    p.add_argument("--element-kernel", choices=ELEMENT_KERNELS, default="auto",
                    help="SimConfig.element_kernel: 'fused' runs the corotational element's "
-                        "products as one C++ pass (CPU; needs a C++ compiler)")
+                        "products as one C++ pass (CPU; needs a C++ compiler), 'xla' as JAX "
+                        "code, 'auto' (default) fused where it builds")
     p.add_argument("--steps", type=int, default=10, help="steps per timed run")
     p.add_argument("--max-cable-speed", type=float, default=500.0,
                    help="actuator speed limit (mm/s) for the random commands; 0 = none")

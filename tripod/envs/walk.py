@@ -40,7 +40,7 @@ from brax.envs.base import Env, State
 from tripod.envs.base import check_spreads, hyper_values, randomize_params
 from tripod.fem import pipeline
 from tripod.fem.contact import FRICTION_MODELS
-from tripod.fem.types import TANGENTS, Params, load_params
+from tripod.fem.types import ELEMENT_KERNELS, TANGENTS, Params, load_params
 from tripod.robot.gait import GaitController, model_gait_dir
 from tripod.robot.scenes import robot_config, study_floor, tripod_scene
 
@@ -54,6 +54,9 @@ class WalkConfig:
       tangent: the implicit matrix's stiffness (``SimConfig.tangent``): ``element`` (SOFA's,
         the default) or ``warped`` (a cheaper step whose transients depart from the element
         tangent's by a few per cent of the travel; ``experiments/README.md``).
+      element_kernel: ``SimConfig.element_kernel``: ``auto`` (the fused C++ element kernel
+        where the host builds it, else XLA), ``fused`` or ``xla``; the same physics to
+        float32 round-off.
       friction_model: the floor's friction model (``Floor.friction_model``): ``projected``
         (the scene default: Coulomb cones per friction patch, two contact solves per step),
         ``lagged`` (stick or slide per node from the previous step) or ``smooth`` (penalty
@@ -83,6 +86,7 @@ class WalkConfig:
     mesh: str = "tripod_coarse"
     cg_iters: int = 4
     tangent: str = "element"
+    element_kernel: str = "auto"
     friction_model: str = "projected"
     control_steps: int = 1
     action_mode: str = "absolute"
@@ -120,6 +124,9 @@ class WalkConfig:
                              f"{self.friction_model!r}")
         if self.tangent not in TANGENTS:
             raise ValueError(f"tangent must be one of {TANGENTS}, got {self.tangent!r}")
+        if self.element_kernel not in ELEMENT_KERNELS:
+            raise ValueError(f"element_kernel must be one of {ELEMENT_KERNELS}, got "
+                             f"{self.element_kernel!r}")
         if self.action_mode not in ("absolute", "delta", "residual"):
             raise ValueError(f"action_mode must be 'absolute', 'delta' or 'residual', got "
                              f"{self.action_mode!r}")
@@ -144,9 +151,10 @@ class WalkConfig:
                 raise ValueError(f"{k} must be positive, got {getattr(self, k)}")
 
 
-def _scene(mesh: str, cg_iters: int, friction_model: str, tangent: str):
-    return tripod_scene(mesh, config=robot_config(friction_model).replace(cg_iters=cg_iters,
-                                                                          tangent=tangent),
+def _scene(mesh: str, cg_iters: int, friction_model: str, tangent: str, element_kernel: str):
+    config = robot_config(friction_model).replace(cg_iters=cg_iters, tangent=tangent,
+                                                  element_kernel=element_kernel)
+    return tripod_scene(mesh, config=config,
                         floor=study_floor(model=friction_model),
                         dtype=jnp.float32)
 
@@ -168,14 +176,16 @@ class TripodWalk(Env):
     def __init__(self, config: WalkConfig | None = None, scene=None):
         self.config = config = config or WalkConfig()
         self.scene = scene or _scene(config.mesh, config.cg_iters, config.friction_model,
-                                     config.tangent)
+                                     config.tangent, config.element_kernel)
         floor = self.scene.body.config.floor
         have = (self.scene.mesh.name, self.scene.body.config.cg_iters,
                 floor.friction_model if floor is not None else None,
-                self.scene.body.config.tangent)
-        want = (config.mesh, config.cg_iters, config.friction_model, config.tangent)
+                self.scene.body.config.tangent, self.scene.body.config.element_kernel)
+        want = (config.mesh, config.cg_iters, config.friction_model, config.tangent,
+                config.element_kernel)
         if have != want:
-            raise ValueError(f"the scene given is (mesh, cg_iters, friction_model, tangent) = "
+            raise ValueError("the scene given is (mesh, cg_iters, friction_model, tangent, "
+                             f"element_kernel) = "
                              f"{have}; the config asks for {want}")
         p = self.scene.params
         if config.params_file:

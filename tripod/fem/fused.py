@@ -1,5 +1,5 @@
 """The corotational element's products as one C++ pass per product on CPU
-(``SimConfig(element_kernel="fused")``).
+(``SimConfig.element_kernel``: ``"fused"``, or ``"auto"``, the default, where it builds).
 
 XLA CPU emits each of an element's 12 nodal outputs as a loop of its own, and each loop
 re-reads the rotations and the gathered nodes and recomputes the stress chain
@@ -13,8 +13,9 @@ round-off.
   ``g++``) against jaxlib's FFI headers, into ``$TRIPOD_KERNEL_DIR`` (default
   ``~/.cache/tripod/kernels``) under a name made from the source, the jaxlib version, the
   compiler and the CPU, and registers it with XLA, once per process, on the first program
-  that uses it. Without a compiler the step raises :class:`FusedKernelError` naming the
-  problem.
+  that uses it. Without a compiler (or with one that fails) ``"fused"`` raises
+  :class:`FusedKernelError` naming the problem, and ``"auto"`` runs the XLA kernel after
+  one warning (:func:`resolve`).
 * **Where.** float32 arrays on CPU. Float64 programs and other backends run the XLA kernel
   (``jax.lax.platform_dependent``).
 * **Derivatives.** The forward value comes from the custom call; JVPs (and so gradients) are
@@ -31,6 +32,7 @@ import platform
 import shutil
 import subprocess
 import tempfile
+import warnings
 from pathlib import Path
 
 import jax
@@ -70,6 +72,19 @@ def _host() -> bytes:
     return (platform.machine() + platform.processor() + info).encode()
 
 
+def _build(cxx: str, so: Path):
+    so.parent.mkdir(parents=True, exist_ok=True)
+    cmd = [cxx, "-O3", "-march=native", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC",
+           "-w", f"-I{jax.ffi.include_dir()}", str(SOURCE), "-lpthread"]
+    with tempfile.TemporaryDirectory(dir=so.parent) as tmp:  # atomic: concurrent builds
+        out = Path(tmp) / so.name
+        done = subprocess.run(cmd + ["-o", str(out)], capture_output=True, text=True)
+        if done.returncode:
+            raise FusedKernelError(f"compiling {SOURCE.name} with {cxx} failed: "
+                                   f"{done.stderr.strip()[-400:]}")
+        os.replace(out, so)
+
+
 @functools.cache
 def load() -> Path:
     """Compile (unless a build of this source, jaxlib, compiler and host exists) and register
@@ -79,20 +94,37 @@ def load() -> Path:
     key = hashlib.sha256(src + jaxlib.__version__.encode() + cxx.encode()
                          + _host()).hexdigest()[:16]
     so = kernel_dir() / f"corot-{key}.so"
-    if not so.exists():
-        so.parent.mkdir(parents=True, exist_ok=True)
-        cmd = [cxx, "-O3", "-march=native", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC",
-               "-w", f"-I{jax.ffi.include_dir()}", str(SOURCE), "-lpthread"]
-        with tempfile.TemporaryDirectory(dir=so.parent) as tmp:  # atomic: concurrent builds
-            out = Path(tmp) / so.name
-            done = subprocess.run(cmd + ["-o", str(out)], capture_output=True, text=True)
-            if done.returncode:
-                raise FusedKernelError(f"compiling {SOURCE.name} with {cxx} failed: "
-                                       f"{done.stderr.strip()[-400:]}")
-            os.replace(out, so)
-    lib = ctypes.cdll.LoadLibrary(str(so))
+    try:
+        if not so.exists():
+            _build(cxx, so)
+        lib = ctypes.cdll.LoadLibrary(str(so))
+    except OSError as e:  # an unwritable cache, a compiler that does not run, a bad build
+        raise FusedKernelError(f"building or loading {so} failed: {e}") from None
     jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.CorotProduct), platform="cpu")
     return so
+
+
+@functools.cache
+def available() -> bool:
+    """Whether the kernel builds and loads on this host (tried once per process); when it does
+    not, warns once with the reason."""
+    try:
+        load()
+    except FusedKernelError as e:
+        warnings.warn(f"SimConfig.element_kernel='auto' runs the XLA element kernel (slower): "
+                      f"{e}", RuntimeWarning, stacklevel=3)
+        return False
+    return True
+
+
+def resolve(kernel: str) -> str:
+    """The kernel ``SimConfig.element_kernel`` runs on this host: ``"fused"`` or ``"xla"``
+    as asked, and for ``"auto"`` ``"fused"`` where it builds (:func:`available`), else
+    ``"xla"``; ``"auto"`` is ``"xla"`` where JAX's default backend is not the CPU. (Float64
+    and non-CPU programs take the XLA kernel inside the fused path too.)"""
+    if kernel == "auto":
+        return "fused" if jax.default_backend() == "cpu" and available() else "xla"
+    return kernel
 
 
 def _call(p, Q, lam, mu, tets, grad_n, vol, shift: float):

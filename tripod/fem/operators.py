@@ -145,12 +145,13 @@ class Ops:
     def _element_product(self, p, subtract_identity: bool):
         """``Σ_e Q_e K0_e (Q_eᵀ p_e − X_e)`` (positions p, ``subtract_identity``) or
         ``Σ_e Q_e K0_e Q_eᵀ p_e`` (directions p) summed into nodes, (3, N, B): XLA's element
-        kernel, or with ``SimConfig.element_kernel="fused"`` one C++ pass (same values)."""
+        kernel, or the fused C++ pass where ``SimConfig.element_kernel`` resolves to it (same
+        values, :func:`tripod.fem.fused.resolve`)."""
         b, pb = self.body, self.pb
         xla = functools.partial(el.element_product, n_nodes=self.n,
                                 planes_=self.grad is el.grad_planes,
                                 subtract_identity=subtract_identity)
-        if self.cfg.element_kernel == "fused":
+        if fused.resolve(self.cfg.element_kernel) == "fused":
             return fused.corot_product(xla, p, self.Q, pb["lam"], pb["mu"], b.tets, b.grad_n,
                                        b.vol, 1.0 if subtract_identity else 0.0)
         return xla(p, self.Qp, pb["lam"], pb["mu"], b.tets, b.grad_n, b.vol)

@@ -31,7 +31,7 @@ MATERIALS = ("corotational", "neo_hookean")
 CABLE_MODES = ("two_sided", "pull_only", "force")
 MASS_MODES = ("uniform", "lumped")
 ELEMENT_LAYOUTS = ("auto", "stacked", "planes")
-ELEMENT_KERNELS = ("xla", "fused")
+ELEMENT_KERNELS = ("auto", "xla", "fused")
 
 
 @struct.dataclass
@@ -262,12 +262,13 @@ class SimConfig:
         product at 24 copies: 253 against 20 µs per copy and CG iteration; tripod_coarse at
         256: 830 against 113), while their plain costs are alike (9 against 6; 37 against 38).
       element_kernel: how the corotational element's products (the CG's stiffness product
-        and the step's elastic force, element tangent) are computed: ``"xla"`` (default) as
-        JAX array code, or ``"fused"`` as one C++ pass per product on CPU
-        (:mod:`tripod.fem.fused`: compiled on first use with the host's C++ compiler; the same
-        values to float32 round-off, derivatives from the XLA kernel; float64 and other
-        backends run the XLA kernel). The fused kernel makes the robot's step 1.3–1.6× faster
-        on the 2-core CPU (``experiments/README.md``).
+        and the step's elastic force, element tangent) are computed: ``"fused"`` as one C++
+        pass per product on CPU (:mod:`tripod.fem.fused`: compiled on first use with the
+        host's C++ compiler; the same values to float32 round-off, derivatives from the XLA
+        kernel; float64 and other backends run the XLA kernel), ``"xla"`` as JAX array code,
+        or ``"auto"`` (default): fused where the host can build it, else XLA with a warning.
+        The fused kernel makes the robot's step 1.2–2.0× faster on the 2-core CPU
+        (``experiments/README.md``).
     """
 
     dt: float = 0.01
@@ -290,7 +291,7 @@ class SimConfig:
     rigid_balance: bool = True
     max_cable_tension: float | None = None
     element_layout: str = "auto"
-    element_kernel: str = "xla"
+    element_kernel: str = "auto"
 
     def __post_init__(self):
         checks = dict(integrator=INTEGRATORS, tangent=TANGENTS, preconditioner=PRECONDITIONERS,
