@@ -116,3 +116,24 @@ def test_bad_input_exits_2_with_one_line(tmp_path, capsys, monkeypatch, cmd, arg
     made = {p for p in set(tmp_path.rglob("*")) - before if p.is_file()}
     assert not [p for p in made if p.name in ("eval.json", "summary.json", "fit.json",
                                               "results.csv")], made
+
+
+def test_a_command_that_succeeds_exits_0(tmp_path, capsys):
+    """The installed scripts run ``sys.exit(main())``: ``main`` must return None (0) after a
+    job that worked, whatever ``run`` returns (a run folder or a JSON path would exit 1)."""
+    from importlib.metadata import entry_points
+
+    from tripod.cli.common import guard
+
+    assert guard("x")(lambda argv: tmp_path)([]) is None
+    spec = tmp_path / "s.json"
+    spec.write_text(json.dumps({"name": "tiny", "env": "TripodLeg", "preset": "smoke",
+                                "grid": {"learning_rate": [3e-4, 1e-3]}}))
+    scripts = {e.name: e for e in entry_points(group="console_scripts")
+               if e.name.startswith("tripod-")}
+    assert set(scripts) >= {"tripod-train", "tripod-eval", "tripod-sim", "tripod-bench",
+                            "tripod-sweep", "tripod-sysid", "tripod-mesh"}
+    with pytest.raises(SystemExit) as e:  # what the generated script does
+        raise SystemExit(scripts["tripod-sweep"].load()([str(spec), "--dry-run"]))
+    out = capsys.readouterr()
+    assert e.value.code is None and "learning_rate" in out.out + out.err, out

@@ -2,8 +2,10 @@
 
 Every command's ``main(argv=None)`` runs its ``run(argv)`` under :func:`guard`: a bad argument
 or a bad input file ends the process with exit code 2 and one line ``<prog>: error: <what>``
-on stderr, never a traceback (``TRIPOD_TRACEBACK=1`` shows it, for debugging). ``run`` is the
-same job for scripts and tests: it raises instead of exiting.
+on stderr, never a traceback (``TRIPOD_TRACEBACK=1`` shows it, for debugging); a job that
+finishes returns ``None`` (exit code 0: the console scripts call ``sys.exit(main())``, which
+would print any other value and exit 1). ``run`` is the same job for scripts and tests: it
+raises instead of exiting and returns its result (a run folder, a JSON path, …).
 """
 
 from __future__ import annotations
@@ -85,16 +87,19 @@ def _one_line(err: BaseException) -> str:
 
 
 def guard(prog: str):
-    """Decorator for a command's ``main``: user errors → exit 2 with one line; a simulation
-    that diverged → exit 1 with one line; Ctrl-C → exit 130."""
+    """Decorator for a command's ``main``: success → ``None`` (exit 0; ``run``'s result is
+    dropped); user errors → exit 2 with one line; a simulation that diverged → exit 1 with one
+    line; Ctrl-C → exit 130."""
 
     def deco(run):
         @functools.wraps(run)
         def main(argv=None):
             if os.environ.get("TRIPOD_TRACEBACK"):
-                return run(argv)
+                run(argv)
+                return None
             try:
-                return run(argv)
+                run(argv)
+                return None
             except (UsageError, *USER_ERRORS) as err:
                 print(f"{prog}: error: {_one_line(err)}", file=sys.stderr)
                 raise SystemExit(2) from None
