@@ -73,6 +73,34 @@ def test_fused_products_equal_the_xla_kernel(copies):
         np.testing.assert_allclose(got, want, atol=2e-6 * scale)
 
 
+def test_a_vmap_folds_into_one_call_and_equals_the_loop():
+    """A vmap over S of B copies runs one call of S·B copies (not S calls) with each copy's
+    own product; nested vmaps and unmapped arguments fold the same way."""
+    body = leg_scene(dtype=jnp.float32).body
+    geom = (body.tets, body.grad_n, body.vol)
+    xla = _xla(body, False)
+    sets = [_deformed(body, 2, seed) for seed in range(6)]
+    Q = jnp.stack([d[1] for d in sets]).reshape((2, 3) + sets[0][1].shape)
+    p = jnp.stack([d[2] for d in sets]).reshape((2, 3) + sets[0][2].shape)
+    mu = jnp.stack([d[4] for d in sets]).reshape(2, 3, 2)
+    lam = sets[0][3]  # shared by all: unmapped
+
+    def f(p, Q, mu):
+        return fused.corot_product(xla, p, Q, lam, mu, *geom, 0.0)
+
+    one = jax.jit(f)
+    want = np.stack([np.stack([np.asarray(one(p[i, j], Q[i, j], mu[i, j])) for j in range(3)])
+                     for i in range(2)])
+    scale = np.abs(want).max()
+    batched = jax.jit(jax.vmap(jax.vmap(f)))
+    np.testing.assert_allclose(np.asarray(batched(p, Q, mu)), want, atol=1e-6 * scale)
+    hlo = batched.lower(p, Q, mu).as_text()
+    assert hlo.count(fused.TARGET) == 1 and "while" not in hlo
+    shared_p = jax.jit(jax.vmap(f, in_axes=(None, 0, 0)))(p[0, 0], Q[0], mu[0])
+    np.testing.assert_allclose(np.asarray(shared_p[2]),
+                               np.asarray(one(p[0, 0], Q[0, 2], mu[0, 2])), atol=1e-6 * scale)
+
+
 def _scene(kernel):
     return leg_scene(config=fem.SimConfig(cg_iters=3, element_kernel=kernel),
                      dtype=jnp.float32)

@@ -127,14 +127,48 @@ def resolve(kernel: str) -> str:
     return kernel
 
 
+def _ffi(p, Q, lam, mu, tets, grad_n, vol, shift):
+    # (3, N, B), (3, 3, E, B), (B,), (B,), (E, 4) int32, (E, 4, 3), (E,), (1,) → (3, N, B)
+    call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct(p.shape, jnp.float32),
+                            vmap_method="sequential")
+    return call(p, Q, lam, mu, tets, grad_n, vol, shift)
+
+
+@jax.custom_batching.custom_vmap
+def _batched_call(p, Q, lam, mu, tets, grad_n, vol, shift):
+    return _ffi(p, Q, lam, mu, tets, grad_n, vol, shift)
+
+
+@_batched_call.def_vmap
+def _fold_rule(axis_size, in_batched, p, Q, lam, mu, tets, grad_n, vol, shift):
+    """A ``vmap`` over S (of the step, a fit's starts, a Jacobian's columns) puts S in front
+    of the copy axis B. The call takes copies last, so the S·B copies go into one call (index
+    s·B + b) instead of S calls of B copies (``vmap_method="sequential"``, which runs a
+    vmapped step of one copy as S calls of one copy). A mapped mesh or shift (never in the
+    library) keeps the sequential calls."""
+    if any(in_batched[4:]):
+        out = jax.vmap(_ffi, in_axes=tuple(0 if b else None for b in in_batched))(
+            p, Q, lam, mu, tets, grad_n, vol, shift)
+        return out, True
+
+    def fold(a, batched):
+        a = a if batched else jnp.broadcast_to(a, (axis_size,) + a.shape)
+        a = jnp.moveaxis(a, 0, -2)  # (…, S, B)
+        return a.reshape(a.shape[:-2] + (-1,))
+
+    b = p.shape[-1]
+    args = [fold(a, m) for a, m in zip((p, Q, lam, mu), in_batched[:4], strict=True)]
+    out = _batched_call(*args, tets, grad_n, vol, shift)  # (3, N, S·B); nested vmaps fold on
+    out = out.reshape(out.shape[:-1] + (axis_size, b))
+    return jnp.moveaxis(out, -2, 0), True
+
+
 def _call(p, Q, lam, mu, tets, grad_n, vol, shift: float):
     f32 = jnp.float32
-    call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct(p.shape, f32),
-                            vmap_method="sequential")
     batch = p.shape[-1:]
-    return call(p, Q, jnp.broadcast_to(lam, batch), jnp.broadcast_to(mu, batch),
-                tets.astype(jnp.int32), grad_n.astype(f32), vol.astype(f32),
-                jnp.full((1,), shift, f32))
+    return _batched_call(p, Q, jnp.broadcast_to(lam, batch), jnp.broadcast_to(mu, batch),
+                         tets.astype(jnp.int32), grad_n.astype(f32), vol.astype(f32),
+                         jnp.full((1,), shift, f32))
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 8))
