@@ -20,6 +20,9 @@ round-off.
   (``jax.lax.platform_dependent``).
 * **Derivatives.** The forward value comes from the custom call; JVPs (and so gradients) are
   those of the XLA kernel, exact, at the cost of computing its tangent in XLA.
+* **Batching.** The call takes the copies as its last axis; a ``vmap`` over it (a plain
+  ``vmap`` of :func:`tripod.fem.step`, a fit's starts) folds the mapped axis into that one,
+  so S mapped batches of B copies are one call of S·B copies.
 """
 
 from __future__ import annotations
