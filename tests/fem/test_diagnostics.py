@@ -78,13 +78,18 @@ def test_friction_excess_is_the_friction_outside_coulombs_cone(smooth_robot):
     push the friction out of the cone (the projected contact's 0: test_contact)."""
     sc = smooth_robot
     u = jnp.zeros((10, 9), jnp.float32).at[::2, :3].set(25.0).at[1::2, 3:6].set(25.0)
-    _, traj = jax.jit(fem.rollout)(sc.body, sc.params, sc.settled, u)
+    # a program of its own, at the library's optimisation level: jit(fem.rollout) may hold
+    # the LLVM -O0 program of the compile_bound test above for these shapes, and at -O0 the
+    # fused element kernel's rollout reports an excess up to 1e-4 off its own forces (an
+    # open finding: experiments/fused_o0_excess.py)
+    roll = jax.jit(lambda *a: fem.rollout(*a))
+    _, traj = roll(sc.body, sc.params, sc.settled, u)
     got = np.asarray(traj.diag.friction_excess)
     want = _beyond_cone(traj.contact, float(sc.params.friction))
     np.testing.assert_allclose(got, want, atol=1e-4)
     assert 0.01 < got.max() < 1.0
     # standing still (the same compiled rollout): the small friction that holds it is inside
-    _, rest = jax.jit(fem.rollout)(sc.body, sc.params, sc.settled, jnp.zeros_like(u))
+    _, rest = roll(sc.body, sc.params, sc.settled, jnp.zeros_like(u))
     assert float(np.max(np.asarray(rest.diag.friction_excess))) < 1e-4
 
 
