@@ -11,10 +11,12 @@ One process, variants one after another per round (JSON)::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import tempfile
 import time
 from pathlib import Path
+from unittest import mock
 
 import jax
 import jax.numpy as jnp
@@ -28,23 +30,28 @@ from tripod.robot.scenes import tripod_scene
 VARIANTS = ("xla", "fused-sequential", "fused")
 
 
+@contextlib.contextmanager
 def _use(variant):
-    """Set the kernel a newly traced program takes (module state of this script only)."""
-    fused._batched_call_lib = getattr(fused, "_batched_call_lib", fused._batched_call)
-    fused._resolve_lib = getattr(fused, "_resolve_lib", fused.resolve)
-    fused._batched_call = fused._ffi if variant == "fused-sequential" else fused._batched_call_lib
-    fused.resolve = (lambda k: "xla") if variant == "xla" else fused._resolve_lib
+    """Within the block, newly traced programs take ``variant``'s kernel: ``xla`` (resolve
+    answers "xla"), ``fused-sequential`` (the bare call, ``vmap_method="sequential"``) or
+    ``fused`` (the library's)."""
+    with contextlib.ExitStack() as stack:
+        if variant == "xla":
+            stack.enter_context(mock.patch.object(fused, "resolve", lambda kernel: "xla"))
+        elif variant == "fused-sequential":
+            stack.enter_context(mock.patch.object(fused, "_batched_call", fused._ffi))
+        yield
 
 
 def plain_vmap_step(copies: int, steps: int, variant: str):
     """µs per copy-step of ``jit(vmap(step))`` of the robot, and its final positions."""
-    _use(variant)
     sc = tripod_scene("tripod_coarse", config=fem.SimConfig(cg_iters=4), dtype=jnp.float32)
     s0 = fem.init_state(sc.body)
     s = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (copies,) + a.shape), s0)
     u = jnp.asarray(np.random.default_rng(0).uniform(0, 10, (copies, 9)), jnp.float32)
     f = jax.jit(jax.vmap(lambda st, uu: fem.step(sc.body, sc.params, st, uu)))
-    jax.block_until_ready(f(s, u))
+    with _use(variant):  # traced and compiled here
+        jax.block_until_ready(f(s, u))
     t = time.perf_counter()
     for _ in range(steps):
         s = f(s, u)
@@ -54,10 +61,10 @@ def plain_vmap_step(copies: int, steps: int, variant: str):
 
 def fit(data: Path, out: Path, iters: int, variant: str):
     """Wall and compile seconds of a 4-start leg fit of E and ν capped at ``iters``."""
-    _use(variant)
     cfg = sysid.FitConfig(fit=("E", "nu"), init=dict(E=24000.0, nu=0.0822), starts=4,
                           max_iters=iters, check_every=iters)
-    run = run_fit(data, cfg, out=out, name=f"fit-{variant}", progress=False)
+    with _use(variant):
+        run = run_fit(data, cfg, out=out, name=f"fit-{variant}", progress=False)
     s = json.loads((run / "fit.json").read_text())
     return s["seconds"], s["compile_seconds"], s["values"]["E"]
 
