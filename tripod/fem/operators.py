@@ -20,7 +20,7 @@ from tripod.fem import fused
 from tripod.fem.body import Body
 from tripod.fem.precond import node_rotations, slot_correction, two_level_apply
 from tripod.fem.types import Params
-from tripod.fem.xla import PLANES_MIN_BATCH, sparse_matmul
+from tripod.fem.xla import PLANES_MIN_BATCH, materialise, sparse_matmul
 
 TINY = 1e-30
 
@@ -67,10 +67,14 @@ class Ops:
     def __init__(self, body: Body, pb, x, cable_tension=None, contact=None, slots: bool = True):
         cfg = body.config
         self.contact = contact  # con.ContactSet or None
-        self.cable_tension = cable_tension  # (C, B) ≥ 0, for the cables' geometric stiffness
-        # segment geometry for that stiffness depends on x only: once per linearisation
-        self.cable_segments = (None if cable_tension is None else cab.segment_frames(
-            x, body.cable_nodes, body.cable_w, body.cable_seg))
+        # (C, B) ≥ 0 tensions for the cables' geometric stiffness, and its segment geometry
+        # (x only): once per linearisation, into memory (the products outside the CG loop
+        # recomputed both, tensions transposed, for each of their 3 × 990 outputs: 46 against
+        # 4 µs per copy-step at 1,024 copies)
+        self.cable_tension, self.cable_segments = cable_tension, None
+        if cable_tension is not None:
+            segments = cab.segment_frames(x, body.cable_nodes, body.cable_w, body.cable_seg)
+            self.cable_tension, self.cable_segments = materialise((cable_tension, segments))
         self.body, self.pb, self.cfg = body, pb, cfg
         self.cg_tol = (None if cfg.cg_tol is None or (cfg.cg_tol == "auto" and body.dense_precond)
                        else 1e-4 if cfg.cg_tol == "auto" else float(cfg.cg_tol))

@@ -21,15 +21,18 @@ from tripod.fem.xla import materialise
 
 
 @jax.named_scope("cg")
-def pcg(ops: Ops, rhs, x0, split, iters: int, y0):
+def pcg(ops: Ops, rhs, x0, split, iters: int, y0, split_last=None):
     """(Projected) preconditioned CG on ``A x = rhs`` from x0 with a fixed iteration count.
 
     ``split(r) → (r̃, z, y)`` returns the residual to keep, the search-direction residual and
     the multipliers removed from r (plain CG: ``(r, P r, None)``; see :func:`kkt_solve`).
-    Returns ``(x, Σ y, r, n)`` with r the final (reduced) residual and n (B,) the iterations
-    each copy used: those that moved it (a copy whose preconditioned residual is at round-off
-    stops), and in the tolerance mode only those it needed, the batch running on to its
-    slowest copy.
+    ``split_last(r) → (r̃, y)``, if given, is the same without z, for the last iteration of
+    the fixed count: no search direction follows it, so its preconditioner application (a
+    fifth of a 4-iteration solve's, the dense one's ≈ 1.4 M multiply-adds per copy) is
+    skipped. Returns ``(x, Σ y, r, n)`` with r the final (reduced) residual and n (B,) the
+    iterations each copy used: those that moved it (a copy whose preconditioned residual is
+    at round-off stops), and in the tolerance mode only those it needed, the batch running
+    on to its slowest copy.
     """
     r, z, y = split(ops.system(x0) - rhs)
     ysum = None if y0 is None else y0 + y
@@ -47,15 +50,19 @@ def pcg(ops: Ops, rhs, x0, split, iters: int, y0):
         rk = ops.keep(r) * ops.free
         return dot(rk, rk) > bound
 
-    def body_fn(i, carry):
-        x, r, d, rz, ys, n, open_ = carry  # open_: unconverged(r), once per iteration
+    def advance(carry):  # the step along d: (x, the unreduced residual, ok)
+        x, r, d, rz = carry[:4]
         ad = ops.system(d)
         dad = dot(d, ad)
         ok = (dad > TINY) & (rz > floor)
-        used = ok if tol is None else ok & ((i < iters) | open_)
         alpha = jnp.where(ok, rz / jnp.where(ok, dad, 1.0), 0.0)
-        x = x + alpha * d
-        r, z, y = split(r + alpha * ad)
+        return x + alpha * d, r + alpha * ad, ok
+
+    def body_fn(i, carry):
+        x, r, d, rz, ys, n, open_ = carry  # open_: unconverged(r), once per iteration
+        x, r, ok = advance(carry)
+        used = ok if tol is None else ok & ((i < iters) | open_)
+        r, z, y = split(r)
         if ys is not None:
             ys = ys + y
         rz_new = dot(r, z)
@@ -65,8 +72,14 @@ def pcg(ops: Ops, rhs, x0, split, iters: int, y0):
 
     init = (x0, r, d, rz, ysum, jnp.zeros_like(rz), unconverged(r))
     if tol is None:
-        x, r, _, _, ysum, n, _ = jax.lax.fori_loop(0, iters, body_fn, init)
-        return x, ysum, r, n
+        if split_last is None:
+            x, r, _, _, ysum, n, _ = jax.lax.fori_loop(0, iters, body_fn, init)
+            return x, ysum, r, n
+        carry = jax.lax.fori_loop(0, iters - 1, body_fn, init)
+        x, r, ok = advance(carry)
+        r, y = split_last(r)
+        ysum = None if y is None else carry[4] + y
+        return x, ysum, r, carry[5] + ok.astype(rhs.dtype)
     # tolerance mode: at least ``iters``, then until every copy's relative residual is ≤ tol
     # or at round-off (a tolerance below float precision stops there, not at the cap)
     cap = max(iters, ops.cfg.cg_max_iters)
@@ -84,13 +97,17 @@ def _plain_split(ops: Ops):
     return lambda r: (r, ops.precond(r), None)
 
 
+def _no_split(r):  # plain CG's last iteration: nothing to reduce, no direction to make
+    return r, None
+
+
 def plain_solve(ops: Ops, rhs, delta_c, cable_force, iters: int):
     """PCG without cable constraints (no cables, or commanded tensions ``cable_force`` = h Jᵀu
     on the right-hand side); constrained components start at ``delta_c``. → (δ, r)."""
     if cable_force is not None:
         rhs = rhs - cable_force * ops.free
     x0 = jnp.zeros_like(rhs) if delta_c is None else delta_c
-    delta, _, r, n = pcg(ops, rhs, x0, _plain_split(ops), iters, None)
+    delta, _, r, n = pcg(ops, rhs, x0, _plain_split(ops), iters, None, _no_split)
     return delta, r, n
 
 
@@ -152,7 +169,7 @@ def kkt_solve(ops: Ops, grad, rhs, c, active, iters: int, delta_c=None):
                               n_nodes=body.n_nodes)
     x0 = jnp.zeros_like(rhs) if delta_c is None else delta_c
     if n_c == 0:
-        delta, _, r, n = pcg(ops, rhs, x0, _plain_split(ops), iters, None)
+        delta, _, r, n = pcg(ops, rhs, x0, _plain_split(ops), iters, None, _no_split)
         return delta, jnp.zeros_like(c), r, n
     pcols, W = cable_columns(ops, grad, active)
 
@@ -173,8 +190,13 @@ def kkt_solve(ops: Ops, grad, rhs, c, active, iters: int, delta_c=None):
         y = w_solve(jac(pr) * active) * active
         return r - jac_t(y) * ops.free, pr - combine(y), y
 
+    def split_last(r):
+        """``split`` without P r: J P r = (P Jᵀ)ᵀ r (P is symmetric), from the columns held."""
+        y = w_solve(jnp.sum(pcols * r[:, :, None, :], axis=(0, 1)) * active) * active
+        return r - jac_t(y) * ops.free, y
+
     delta0 = x0 + combine(w_solve((c - (jac(x0) if delta_c is not None else 0.0)) * active))
-    delta, mu, r, n = pcg(ops, rhs, delta0, split, iters, jnp.zeros_like(c))
+    delta, mu, r, n = pcg(ops, rhs, delta0, split, iters, jnp.zeros_like(c), split_last)
     # Remove round-off drift off the constraint manifold (exact for the linearised constraint).
     delta = delta + combine(w_solve((c - jac(delta)) * active))
     return delta, mu * active, r, n
