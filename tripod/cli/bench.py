@@ -54,7 +54,9 @@ PROG = "python -m tripod.bench"
 def _machine() -> dict:
     dev = jax.devices()[0]
     info = {"platform": dev.platform, "device": dev.device_kind, "jax": jax.__version__,
-            "host": platform.node(), "cpu": platform.processor() or platform.machine()}
+            "host": platform.node(), "cpu": platform.processor() or platform.machine(),
+            # malloc on huge pages or not (tripod.launch): up to 1.5x on the robot's step
+            "glibc_tunables": os.environ.get("GLIBC_TUNABLES", "")}
     try:
         info["cpu_count"] = os.cpu_count()
         with open("/proc/cpuinfo") as f:
