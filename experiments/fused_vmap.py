@@ -21,6 +21,7 @@ from unittest import mock
 import jax
 import jax.numpy as jnp
 import numpy as np
+from ab_floor_cost import write_result
 
 from tripod import fem, sysid
 from tripod.cli.sysid import run_fit
@@ -101,10 +102,8 @@ def main(argv=None):
                 res["fit"][v] = {"seconds": wall, "compile_seconds": comp, "E": E}
                 print(f"fit {v:17s} {wall:7.1f} s (compile {comp:.1f} s), E {E:.1f}",
                       flush=True)
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(res, indent=1))
-    print(f"wrote {out}")
+    write_result(a.out, res)
+    print(f"wrote {a.out}")
 
 
 if __name__ == "__main__":

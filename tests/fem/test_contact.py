@@ -497,8 +497,7 @@ def test_cable_columns_from_per_cable_blocks_match_the_full_preconditioner(tripo
 
 
 @pytest.mark.compile_bound
-def test_the_last_cg_iteration_takes_its_multipliers_from_the_held_columns(tripod32,
-                                                                            monkeypatch):
+def test_the_last_cg_iteration_takes_its_multipliers_from_the_held_columns(monkeypatch):
     """The fixed-count projected CG skips its last preconditioner application: the last
     multipliers come from the preconditioned cable columns held, J P r = (P Jᵀ)ᵀ r, which
     needs P symmetric (filter, node frames, shared P0, contact-slot correction). In float64,
@@ -508,31 +507,45 @@ def test_the_last_cg_iteration_takes_its_multipliers_from_the_held_columns(tripo
     from tripod.fem import cables as cab
     from tripod.fem import contact as con
 
-    body = tripod_scene("tripod_coarse").body  # float64
-    s = tripod32.settled
+    sc = tripod_scene("tripod_coarse")  # float64; no settling needed
+    body = sc.body
     c, si = np.cos(np.pi / 6), np.sin(np.pi / 6)
     rot = np.asarray([[c, -si, 0.0], [si, c, 0.0], [0.0, 0.0, 1.0]])
-    sx, sf = np.asarray(s.x, np.float64), np.asarray(s.contact, np.float64)
+    sx = np.asarray(body.rest_x)
     rng = np.random.default_rng(3)
     # deformed (node noise of 2 mm), so that P is far from A⁻¹ and CG takes all 4 iterations
     x = jnp.asarray(np.stack([sx.T, (sx @ rot.T).T], -1)
                     + rng.normal(0.0, 2.0, (3, sx.shape[0], 2)))  # (3, N, 2)
-    f = jnp.asarray(np.stack([sf.T, (sf @ rot.T).T], -1))
-    pb = operators.batched_params(tripod32.params, 2, jnp.float64)
-    cs = con.candidates(body.config.floor, body.contact_mask, x, jnp.zeros_like(x), f,
-                        pb["friction"], body.config.dt)
-    assert int(np.asarray(cs.act).sum()) >= 12
-    ops = operators.Ops(body, pb, x, None, cs)
-    assert ops.slots is not None
-    _, grad = cab.lengths_and_tangents(x, body.cable_nodes, body.cable_w, body.cable_seg)
-    rhs = ops.keep(jnp.asarray(rng.normal(0.0, 1.0, (3, body.n_nodes, 2))))
+    # last step's compressive force on the 30 lowest surface nodes: contacts on the feet
+    mask = np.asarray(body.contact_mask) > 0
+    low = np.flatnonzero(mask)[np.argsort(sx[mask, 2])[:30]]
+    f = np.zeros((3, sx.shape[0], 2))
+    f[2, low] = 1.0
+    f = jnp.asarray(f)
+    pb = operators.batched_params(sc.params, 2, jnp.float64)
+    noise = jnp.asarray(rng.normal(0.0, 1.0, (3, body.n_nodes, 2)))
     cc = jnp.asarray(rng.normal(0.0, 0.1, (body.n_cables, 2)))
     active = jnp.asarray((rng.uniform(size=(body.n_cables, 2)) < 0.7).astype(np.float64))
-    new = solver.kkt_solve(ops, grad, rhs, cc, active, 4)
+
     full_pcg = solver.pcg
-    monkeypatch.setattr(solver, "pcg", lambda *a: full_pcg(*a[:6]))  # no split_last
-    old = solver.kkt_solve(ops, grad, rhs, cc, active, 4)
-    short = solver.kkt_solve(ops, grad, rhs, cc, active, 3)
+
+    @jax.jit  # one program (eagerly the three solves took 20 s)
+    def solve(x, f, noise, cc, active):
+        cs = con.candidates(body.config.floor, body.contact_mask, x, jnp.zeros_like(x), f,
+                            pb["friction"], body.config.dt)
+        ops = operators.Ops(body, pb, x, None, cs)
+        assert ops.slots is not None
+        _, grad = cab.lengths_and_tangents(x, body.cable_nodes, body.cable_w, body.cable_seg)
+        rhs = ops.keep(noise)
+        new = solver.kkt_solve(ops, grad, rhs, cc, active, 4)
+        with monkeypatch.context() as m:
+            m.setattr(solver, "pcg", lambda *a: full_pcg(*a[:6]))  # no split_last
+            old = solver.kkt_solve(ops, grad, rhs, cc, active, 4)
+            short = solver.kkt_solve(ops, grad, rhs, cc, active, 3)
+        return new, old, short, cs.act
+
+    new, old, short, act = solve(x, f, noise, cc, active)
+    assert int(np.asarray(act).sum()) >= 12
     for a, b, sh in zip(new[:3], old[:3], short[:3], strict=True):
         scale = float(jnp.abs(b).max())
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-10 * scale)
