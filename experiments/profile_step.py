@@ -5,7 +5,9 @@ profiler and sums the duration of every XLA op (fusion, dot, Cholesky, …) over
 with its output shape, from the compiled HLO. This is how the contact step was taken from
 2,455 to ~1,370 µs per copy-step at 256 copies on the 2-core CPU (see README, Performance).
 Ops of the two CG loops appear once per iteration (``n``); XLA CPU runs some ops concurrently,
-so the op times add up to more than the wall time.
+so the op times add up to more than the wall time. One step per call: each call maps XLA's
+large buffers afresh, so the op that first writes a buffer carries its page faults (≈ 60,000
+per step at 1,024 copies; a scan of steps, as the bench runs, amortises them).
 
     python experiments/profile_step.py --copies 256 --top 40
 """

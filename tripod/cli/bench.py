@@ -55,7 +55,8 @@ def _machine() -> dict:
     dev = jax.devices()[0]
     info = {"platform": dev.platform, "device": dev.device_kind, "jax": jax.__version__,
             "host": platform.node(), "cpu": platform.processor() or platform.machine(),
-            # malloc on huge pages or not (tripod.launch): up to 1.5x on the robot's step
+            # malloc on huge pages or not: no change in the bench's scans of steps, 1.2x in
+            # a loop of one jitted step per call (experiments/README.md, page faults)
             "glibc_tunables": os.environ.get("GLIBC_TUNABLES", "")}
     try:
         info["cpu_count"] = os.cpu_count()
