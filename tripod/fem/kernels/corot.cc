@@ -8,7 +8,8 @@
 //   the product with a direction p, 1 for the elastic gradient Q K0 (Q^T x - X) of positions
 //   x (the identity subtracted from Q^T G, as tripod.fem.elements.corotational_stress_product
 //   does with subtract_identity=True).
-// Each thread takes whole blocks of copies, so no two threads write the same output.
+// Each thread takes whole blocks of copies (each with its own scratch), so no two threads
+// write the same output.
 #include <algorithm>
 #include <cstdint>
 #include <thread>
@@ -20,14 +21,22 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-constexpr int64_t kBlock = 64;  // copies per block: a block of p and of out stay in L2
+constexpr int64_t kBlock = 64;    // copies per block
+constexpr int64_t kPrefetch = 6;  // elements ahead whose rotations are prefetched
 
+// One block of copies [b0, b0 + nb). The block's p and out are gathered into contiguous
+// scratch rows (3 N, kBlock): in the (3, N, B) layout a node row of a block is 256 bytes on
+// a page of its own, so the elements' scattered node reads and writes would touch ~2,400
+// pages per block, more than the TLB holds (3x slower at 1,024 copies than in scratch). The
+// rotations are read once each, as they come, with the next elements' prefetched.
 void Block(const float* p, const float* q, const float* lam, const float* mu,
            const int32_t* tets, const float* grad, const float* vol, float shift, float* out,
-           int64_t n,
-           int64_t e_count, int64_t b_count, int64_t b0, int64_t nb) {
-  for (int64_t c = 0; c < 3; ++c)
-    for (int64_t k = 0; k < n; ++k) std::fill_n(out + (c * n + k) * b_count + b0, nb, 0.0f);
+           int64_t n, int64_t e_count, int64_t b_count, int64_t b0, int64_t nb, float* sp,
+           float* so) {
+  for (int64_t r = 0; r < 3 * n; ++r) {
+    std::copy_n(p + r * b_count + b0, nb, sp + r * kBlock);
+    std::fill_n(so + r * kBlock, kBlock, 0.0f);
+  }
   for (int64_t e = 0; e < e_count; ++e) {
     const int32_t* t = tets + 4 * e;
     const float* g = grad + 12 * e;  // g[3 i + j]
@@ -36,12 +45,16 @@ void Block(const float* p, const float* q, const float* lam, const float* mu,
     float* on[3][4];
     for (int c = 0; c < 3; ++c)
       for (int i = 0; i < 4; ++i) {
-        pn[c][i] = p + (c * n + t[i]) * b_count + b0;
-        on[c][i] = out + (c * n + t[i]) * b_count + b0;
+        pn[c][i] = sp + (c * n + t[i]) * kBlock;
+        on[c][i] = so + (c * n + t[i]) * kBlock;
       }
     const float* qe[3][3];
     for (int c = 0; c < 3; ++c)
-      for (int a = 0; a < 3; ++a) qe[c][a] = q + ((c * 3 + a) * e_count + e) * b_count + b0;
+      for (int a = 0; a < 3; ++a) {
+        qe[c][a] = q + ((c * 3 + a) * e_count + e) * b_count + b0;
+        if (e + kPrefetch < e_count)
+          for (int64_t o = 0; o < nb; o += 16) __builtin_prefetch(qe[c][a] + kPrefetch * b_count + o);
+      }
 #pragma omp simd
     for (int64_t b = 0; b < nb; ++b) {
       float G[3][3], L[3][3], S[3][3], Q[3][3];
@@ -68,6 +81,7 @@ void Block(const float* p, const float* q, const float* lam, const float* mu,
           on[c][i][b] += S[c][0] * g[3 * i] + S[c][1] * g[3 * i + 1] + S[c][2] * g[3 * i + 2];
     }
   }
+  for (int64_t r = 0; r < 3 * n; ++r) std::copy_n(so + r * kBlock, nb, out + r * b_count + b0);
 }
 
 ffi::Error Impl(ffi::Buffer<ffi::F32> p, ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> lam,
@@ -81,12 +95,12 @@ ffi::Error Impl(ffi::Buffer<ffi::F32> p, ffi::Buffer<ffi::F32> q, ffi::Buffer<ff
   const int64_t workers = std::max<int64_t>(
       1, std::min<int64_t>(blocks, std::thread::hardware_concurrency()));
   auto work = [&](int64_t w) {
+    std::vector<float> sp(3 * n * kBlock), so(3 * n * kBlock);
     for (int64_t k = w; k < blocks; k += workers) {
       const int64_t b0 = k * kBlock, nb = std::min(kBlock, b_count - b0);
       Block(p.typed_data(), q.typed_data(), lam.typed_data(), mu.typed_data(),
             tets.typed_data(), grad.typed_data(), vol.typed_data(), shift.typed_data()[0],
-            out->typed_data(), n,
-            e_count, b_count, b0, nb);
+            out->typed_data(), n, e_count, b_count, b0, nb, sp.data(), so.data());
     }
   };
   std::vector<std::thread> pool;
