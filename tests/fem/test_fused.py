@@ -13,7 +13,7 @@ import pytest
 
 from tripod import fem
 from tripod.fem import elements as el
-from tripod.fem import fused
+from tripod.fem import fused, precond
 from tripod.robot.scenes import leg_scene
 
 pytestmark = pytest.mark.skipif(
@@ -101,6 +101,49 @@ def test_a_vmap_folds_into_one_call_and_equals_the_loop():
                                np.asarray(one(p[0, 0], Q[0, 2], mu[0, 2])), atol=1e-6 * scale)
 
 
+def _rotation_args(body, x):
+    return x, body.tets, body.rest_frame, body.vol / 4.0, body.node_vol_inv
+
+
+@pytest.mark.parametrize("copies", [3, 70, 72])
+def test_fused_rotations_and_frames_equal_the_xla_pass(copies):
+    """Blocks of 64 copies, a tail block, and the aligned (non-temporal) and unaligned
+    stores of the rotations."""
+    body = leg_scene(dtype=jnp.float32).body
+    x = _deformed(body, copies)[0]
+    args = _rotation_args(body, x)
+    want = jax.jit(precond.large_rotations_and_frames)(*args)
+    got = jax.jit(lambda *a: fused.rotations_and_frames(
+        precond.large_rotations_and_frames, *a))(*args)
+    for g, w in zip(got, want, strict=True):
+        assert g.shape == w.shape
+        np.testing.assert_allclose(np.asarray(g), np.asarray(w), atol=2e-6)
+    Q = np.asarray(got[0])  # rotations: QᵀQ = I
+    np.testing.assert_allclose(np.einsum("cae,cbe->abe", Q[..., 0], Q[..., 0]),
+                               np.broadcast_to(np.eye(3)[..., None], (3, 3, Q.shape[2])),
+                               atol=2e-6)
+
+
+def test_a_vmap_of_the_rotations_folds_into_one_call_and_equals_the_loop():
+    body = leg_scene(dtype=jnp.float32).body
+    x = jnp.stack([_deformed(body, 2, seed)[0] for seed in range(6)]).reshape(
+        (2, 3, 3, body.n_nodes, 2))
+
+    def f(x):
+        return fused.rotations_and_frames(precond.large_rotations_and_frames,
+                                          *_rotation_args(body, x))
+
+    one = jax.jit(f)
+    batched = jax.jit(jax.vmap(jax.vmap(f)))
+    got = batched(x)
+    for i in range(2):
+        for j in range(3):
+            for g, w in zip(got, one(x[i, j]), strict=True):
+                np.testing.assert_allclose(np.asarray(g[i, j]), np.asarray(w), atol=1e-6)
+    hlo = batched.lower(x).as_text()
+    assert hlo.count(fused.ROTATIONS_TARGET) == 1 and "while" not in hlo
+
+
 def _scene(kernel):
     return leg_scene(config=fem.SimConfig(cg_iters=3, element_kernel=kernel),
                      dtype=jnp.float32)
@@ -130,10 +173,13 @@ def test_the_custom_call_is_in_the_step_only_where_asked_for():
         return jax.jit(fem.step).lower(sc.body, sc.params, s, u).as_text()
 
     assert fused.TARGET in hlo(_scene("fused"))
+    assert fused.ROTATIONS_TARGET in hlo(_scene("fused"))
     assert fused.TARGET not in hlo(_scene("xla"))
+    assert fused.ROTATIONS_TARGET not in hlo(_scene("xla"))
     f64 = leg_scene(config=fem.SimConfig(cg_iters=3, element_kernel="fused"))  # float64
     assert f64.body.rest_x.dtype == jnp.float64
     assert fused.TARGET not in hlo(f64, jnp.float64)
+    assert fused.ROTATIONS_TARGET not in hlo(f64, jnp.float64)
 
 
 def test_a_missing_compiler_and_a_bad_setting_are_named(monkeypatch):

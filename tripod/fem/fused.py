@@ -44,6 +44,9 @@ import jaxlib
 
 SOURCE = Path(__file__).with_name("kernels") / "corot.cc"
 TARGET = "tripod_corot_product"
+ROTATIONS_TARGET = "tripod_corot_rotations"
+#: g++ flags (with errno semantics g++ does not vectorise the rotations' square roots)
+FLAGS = ("-O3", "-march=native", "-fopenmp-simd", "-fno-math-errno", "-std=c++17")
 
 
 class FusedKernelError(ValueError):
@@ -77,8 +80,8 @@ def _host() -> bytes:
 
 def _build(cxx: str, so: Path):
     so.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [cxx, "-O3", "-march=native", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC",
-           "-w", f"-I{jax.ffi.include_dir()}", str(SOURCE), "-lpthread"]
+    cmd = [cxx, *FLAGS, "-shared", "-fPIC", "-w", f"-I{jax.ffi.include_dir()}", str(SOURCE),
+           "-lpthread"]
     with tempfile.TemporaryDirectory(dir=so.parent) as tmp:  # atomic: concurrent builds
         out = Path(tmp) / so.name
         done = subprocess.run(cmd + ["-o", str(out)], capture_output=True, text=True)
@@ -95,7 +98,7 @@ def load() -> Path:
     cxx = _compiler()
     src = SOURCE.read_bytes()
     key = hashlib.sha256(src + jaxlib.__version__.encode() + cxx.encode()
-                         + _host()).hexdigest()[:16]
+                         + " ".join(FLAGS).encode() + _host()).hexdigest()[:16]
     so = kernel_dir() / f"corot-{key}.so"
     try:
         if not so.exists():
@@ -104,6 +107,8 @@ def load() -> Path:
     except OSError as e:  # an unwritable cache, a compiler that does not run, a bad build
         raise FusedKernelError(f"building or loading {so} failed: {e}") from None
     jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.CorotProduct), platform="cpu")
+    jax.ffi.register_ffi_target(ROTATIONS_TARGET, jax.ffi.pycapsule(lib.CorotRotations),
+                                platform="cpu")
     return so
 
 
@@ -137,33 +142,57 @@ def _ffi(p, Q, lam, mu, tets, grad_n, vol, shift):
     return call(p, Q, lam, mu, tets, grad_n, vol, shift)
 
 
-@jax.custom_batching.custom_vmap
-def _batched_call(p, Q, lam, mu, tets, grad_n, vol, shift):
-    return _ffi(p, Q, lam, mu, tets, grad_n, vol, shift)
+def _rotations_ffi(x, tets, rest_frame, w, nvi):
+    # (3, N, B), (E, 4) int32, (3, 3, E), (E,), (N,) → (3, 3, E, B), (3, 3, N, B)
+    n, b = x.shape[1:]
+    out = (jax.ShapeDtypeStruct((3, 3, tets.shape[0], b), jnp.float32),
+           jax.ShapeDtypeStruct((3, 3, n, b), jnp.float32))
+    return jax.ffi.ffi_call(ROTATIONS_TARGET, out, vmap_method="sequential")(
+        x, tets, rest_frame, w, nvi)
 
 
-@_batched_call.def_vmap
-def _fold_rule(axis_size, in_batched, p, Q, lam, mu, tets, grad_n, vol, shift):
-    """A ``vmap`` over S (of the step, a fit's starts, a Jacobian's columns) puts S in front
-    of the copy axis B. The call takes copies last, so the S·B copies go into one call (index
+def _folding(ffi, n_batched: int):
+    """``ffi`` (its first ``n_batched`` arguments and all its outputs with the copies as
+    their last axis, the rest mesh data) with a ``vmap`` rule that folds the mapped axis into
+    the copy axis.
+
+    A ``vmap`` over S (of the step, a fit's starts, a Jacobian's columns) puts S in front of
+    the copy axis B. The call takes copies last, so the S·B copies go into one call (index
     s·B + b) instead of S calls of B copies (``vmap_method="sequential"``, which runs a
-    vmapped step of one copy as S calls of one copy). A mapped mesh or shift (never in the
+    vmapped step of one copy as S calls of one copy). A mapped mesh argument (never in the
     library) keeps the sequential calls."""
-    if any(in_batched[4:]):
-        out = jax.vmap(_ffi, in_axes=tuple(0 if b else None for b in in_batched))(
-            p, Q, lam, mu, tets, grad_n, vol, shift)
-        return out, True
 
-    def fold(a, batched):
-        a = a if batched else jnp.broadcast_to(a, (axis_size,) + a.shape)
-        a = jnp.moveaxis(a, 0, -2)  # (…, S, B)
-        return a.reshape(a.shape[:-2] + (-1,))
+    @jax.custom_batching.custom_vmap
+    def call(*args):
+        return ffi(*args)
 
-    b = p.shape[-1]
-    args = [fold(a, m) for a, m in zip((p, Q, lam, mu), in_batched[:4], strict=True)]
-    out = _batched_call(*args, tets, grad_n, vol, shift)  # (3, N, S·B); nested vmaps fold on
-    out = out.reshape(out.shape[:-1] + (axis_size, b))
-    return jnp.moveaxis(out, -2, 0), True
+    @call.def_vmap
+    def rule(axis_size, in_batched, *args):
+        if any(in_batched[n_batched:]):
+            out = jax.vmap(ffi, in_axes=tuple(0 if b else None for b in in_batched))(*args)
+            return out, jax.tree.map(lambda _: True, out)
+
+        def fold(a, batched):
+            a = a if batched else jnp.broadcast_to(a, (axis_size,) + a.shape)
+            a = jnp.moveaxis(a, 0, -2)  # (…, S, B)
+            return a.reshape(a.shape[:-2] + (-1,))
+
+        b = args[0].shape[-1]
+        folded = [fold(a, m) for a, m in zip(args[:n_batched], in_batched[:n_batched],
+                                             strict=True)]
+        out = call(*folded, *args[n_batched:])  # copies S·B; nested vmaps fold on
+
+        def unfold(o):
+            return jnp.moveaxis(o.reshape(o.shape[:-1] + (axis_size, b)), -2, 0)
+
+        out = jax.tree.map(unfold, out)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return call
+
+
+_batched_call = _folding(_ffi, 4)  # p, Q, lam, mu
+_batched_rotations = _folding(_rotations_ffi, 1)  # x
 
 
 def _call(p, Q, lam, mu, tets, grad_n, vol, shift: float):
@@ -202,3 +231,35 @@ def corot_product(xla_product, p, Q, lam, mu, tets, grad_n, vol, shift: float):
         return xla_product(p, Q, lam, mu, tets, grad_n, vol)
     load()
     return _product(xla_product, p, Q, lam, mu, tets, grad_n, vol, float(shift))
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _rotations(xla_rotations, x, tets, rest_frame, w, nvi):
+    return jax.lax.platform_dependent(
+        x, tets, rest_frame, w, nvi, default=xla_rotations,
+        cpu=lambda x, tets, rest_frame, w, nvi: _batched_rotations(
+            x, tets.astype(jnp.int32), rest_frame.astype(jnp.float32), w.astype(jnp.float32),
+            nvi.astype(jnp.float32)))
+
+
+@_rotations.defjvp
+def _rotations_jvp(xla_rotations, primals, tangents):
+    return _rotations(xla_rotations, *primals), jax.jvp(xla_rotations, primals, tangents)[1]
+
+
+def rotations_and_frames(xla_rotations, x, tets, rest_frame, w, nvi):
+    """Element rotations (3, 3, E, B) of ``SimConfig(rotation="large")`` and the
+    preconditioner's node frames (3, 3, N, B) in one C++ pass (float32 on CPU).
+
+    Args:
+      xla_rotations: the same in XLA, ``(x, tets, rest_frame, w, nvi) → (Q, R)``
+        (:func:`tripod.fem.precond.large_rotations_and_frames`): run on other backends and in
+        float64, and differentiated for the JVP.
+      x: (3, N, B) positions (mm). tets: (E, 4) connectivity. rest_frame: (3, 3, E) rest
+        Gram–Schmidt frames, rows first. w: (E,) an element's weight in its nodes' frames
+        (V_e / 4, mm³). nvi: (N,) 1 / the sum of the weights at a node (1/mm³).
+    """
+    if x.dtype != jnp.float32:
+        return xla_rotations(x, tets, rest_frame, w, nvi)
+    load()
+    return _rotations(xla_rotations, x, tets, rest_frame, w, nvi)

@@ -18,7 +18,12 @@ from tripod.fem import contact as con
 from tripod.fem import elements as el
 from tripod.fem import fused
 from tripod.fem.body import Body
-from tripod.fem.precond import node_rotations, slot_correction, two_level_apply
+from tripod.fem.precond import (
+    large_rotations_and_frames,
+    node_rotations,
+    slot_correction,
+    two_level_apply,
+)
 from tripod.fem.types import Params
 from tripod.fem.xla import PLANES_MIN_BATCH, materialise, sparse_matmul
 
@@ -92,9 +97,15 @@ class Ops:
         if cfg.tangent == "warped" and not body.has_fixed:
             y = x - jnp.mean(x, axis=1, keepdims=True)
             self.rigid = (y, el.inverse3(el.second_moment(y)))
-        self.Q = el.rotations(F, xe, body.rest_frame, cfg.rotation)
         self.F = F
-        self.R = node_rotations(body, self.Q)
+        if cfg.rotation == "large" and fused.resolve(cfg.element_kernel) == "fused":
+            # one C++ pass (the XLA form gathers, transposes and scatters in separate passes)
+            self.Q, self.R = fused.rotations_and_frames(
+                large_rotations_and_frames, x, body.tets, body.rest_frame, body.vol / 4.0,
+                body.node_vol_inv)
+        else:
+            self.Q = el.rotations(F, xe, body.rest_frame, cfg.rotation)
+            self.R = node_rotations(body, self.Q)
         # sliced once per linearisation, not per CG iteration (for a few copies the stacked
         # arrays are faster: 1 copy of the leg ran 35 % slower on planes; SimConfig.
         # element_layout says why forward-mode programs choose "stacked")

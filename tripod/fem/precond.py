@@ -525,8 +525,22 @@ def node_rotations(body, Q):
     adjacent element rotations. Not re-orthonormalised: ``R P0 Rᵀ`` stays symmetric positive
     definite for any non-singular R, and for smooth motion the mean is within O(strain) of a
     rotation, so the extra polar iterations bought no CG iterations."""
-    w = body.vol / 4.0
+    return _node_frames(Q, body.tets, body.vol / 4.0, body.node_vol_inv)
+
+
+def _node_frames(Q, tets, w, nvi):
+    """``nvi_n Σ_{e∋n} w_e Q_e``: (3, 3, E, B), (E, 4), (E,), (N,) → (3, 3, N, B)."""
+    n = nvi.shape[0]
     flat = (Q * w[:, None]).reshape(9, Q.shape[2], Q.shape[3])  # (9, E, B)
-    s = el.segment_sum_planes(jnp.tile(flat, (1, 4, 1)), body.tets.T.reshape(-1),
-                              body.n_nodes)
-    return s.reshape(3, 3, body.n_nodes, Q.shape[-1]) * body.node_vol_inv[:, None]
+    s = el.segment_sum_planes(jnp.tile(flat, (1, 4, 1)), tets.T.reshape(-1), n)
+    return s.reshape(3, 3, n, Q.shape[-1]) * nvi[:, None]
+
+
+def large_rotations_and_frames(x, tets, rest_frame, w, nvi):
+    """The element rotations of ``SimConfig(rotation="large")`` (3, 3, E, B) and their node
+    frames (3, 3, N, B) (:func:`node_rotations` with ``w = V_e / 4``, ``nvi`` its
+    node sums' inverses) of positions x (3, N, B): the XLA form of the fused C++ pass
+    (:func:`tripod.fem.fused.rotations_and_frames`)."""
+    Q = el.rotations(None, el.gather_elements(x, tets), rest_frame, "large")
+    with jax.named_scope("node_frames"):
+        return Q, _node_frames(Q, tets, w, nvi)
