@@ -5,9 +5,10 @@ profiler and sums the duration of every XLA op (fusion, dot, Cholesky, …) over
 with its output shape, from the compiled HLO. This is how the contact step was taken from
 2,455 to ~1,370 µs per copy-step at 256 copies on the 2-core CPU (see README, Performance).
 Ops of the two CG loops appear once per iteration (``n``); XLA CPU runs some ops concurrently,
-so the op times add up to more than the wall time. One step per call: each call maps XLA's
-large buffers afresh, so the op that first writes a buffer carries its page faults (≈ 60,000
-per step at 1,024 copies; a scan of steps, as the bench runs, amortises them).
+so the op times add up to more than the wall time. With one step per call (``--scan 1``, the
+default) each call maps XLA's large buffers afresh, so the op that first writes a buffer
+carries its page faults (≈ 60,000 per step at 1,024 copies); ``--scan 10`` runs ten steps
+per call as one ``lax.scan``, as the bench does, which amortises them.
 
     python experiments/profile_step.py --copies 256 --top 40
 """
@@ -59,6 +60,9 @@ def main(argv=None) -> None:
     p.add_argument("--random-commands", action="store_true",
                    help="new uniform 0..25 mm commands every step, as the bench's (default: "
                         "one command held, which the cables reach and keep)")
+    p.add_argument("--scan", type=int, default=1,
+                   help="steps per call, as one lax.scan (the bench runs 50): the per-call "
+                        "page faults of the buffers spread over them (default 1)")
     a = p.parse_args(argv)
 
     from tripod import fem
@@ -82,17 +86,23 @@ def main(argv=None) -> None:
     b = a.copies
     state = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), sc.settled)
     rng = np.random.default_rng(0)
-    us = jnp.asarray(rng.uniform(0, 25, (2 * a.steps + 1 if a.random_commands else 1, b,
+    k = a.scan
+    us = jnp.asarray(rng.uniform(0, 25, (2 * a.steps + 1 if a.random_commands else 1, k, b,
                                          sc.body.n_cables)), jnp.float32)
     u = us[0]
-    step = jax.jit(lambda s, u: fem.step_batch(sc.body, sc.params, s, u))
+
+    def run(s, u):  # u (k, B, C)
+        return jax.lax.scan(lambda s, u: (fem.step_batch(sc.body, sc.params, s, u), None),
+                            s, u)[0]
+
+    step = jax.jit(run)
     out = step(state, u)
     jax.block_until_ready(out)
     t0 = time.perf_counter()
     for i in range(a.steps):
         out = step(out, us[(1 + i) % len(us)])
     jax.block_until_ready(out)
-    wall = (time.perf_counter() - t0) / a.steps
+    wall = (time.perf_counter() - t0) / (a.steps * k)
     with tempfile.TemporaryDirectory() as tmp:
         jax.profiler.start_trace(tmp, create_perfetto_trace=True)
         for i in range(a.steps):
@@ -111,7 +121,7 @@ def main(argv=None) -> None:
         if e.get("ph") == "X" and e["name"] in shapes:
             dur[e["name"]] += e["dur"]
             count[e["name"]] += 1
-    scale = 1.0 / (a.steps * b)  # µs per copy-step
+    scale = 1.0 / (a.steps * k * b)  # µs per copy-step
     print(f"{a.mesh}, {b} copies: wall {1e6 * wall / b:.0f} µs per copy-step; op time "
           f"{sum(dur.values()) * scale:.0f} µs (ops overlap)")
     by_scope = collections.Counter()
@@ -123,7 +133,7 @@ def main(argv=None) -> None:
         print(f"{d * scale:8.1f} µs  {part}")
     print("top ops:")
     for name, d in dur.most_common(a.top):
-        print(f"{d * scale:8.1f} µs  n={count[name] // a.steps:2d}  {name:34s} {shapes[name]}  "
+        print(f"{d * scale:8.1f} µs  n={count[name] // (a.steps * k):2d}  {name:34s} {shapes[name]}  "
               f"{'/'.join(p for p in names.get(name, '').split('/') if p in SCOPES)}")
 
 

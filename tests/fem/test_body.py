@@ -71,6 +71,51 @@ def test_preconditioner_inverts_the_nominal_rest_matrix(kind):
                                    atol=1e-9)
 
 
+@pytest.mark.parametrize("mesh", ["beam", "tripod_coarse"])
+def test_the_compressed_preconditioner_is_close_to_the_exact_inverse_and_applies_as_its_dense_form(
+        mesh):
+    """``SimConfig.precond_compression``: the node-cluster factors apply as the dense matrix
+    the body keeps (which the slots and cable columns use), and that matrix's spectrum against
+    the exact inverse of A0 lies within 1 ± 0.02; its product costs at most half the dense
+    one. On a clamped beam cut into segments the coupling of two segments passes through a
+    cross-section of 3 × 3 nodes, so the inverse's off-diagonal blocks have rank ≤ 27 per
+    interface and the compression is exact; the robot's clusters touch along wider surfaces
+    and its compression is not."""
+    from tripod.fem.mesh import load_mesh
+
+    m, fixed = ((box_mesh(size=(240.0, 20.0, 20.0), cells=(24, 2, 2)), "x0") if mesh == "beam"
+                else (load_mesh(mesh), None))
+    body = fem.make_body(m, fixed=fixed, dtype=jnp.float64)
+    cp = body.precond_blocks
+    assert cp.active and len(cp.blocks) >= 2
+    n = body.n_nodes
+    sizes = [u.shape for u in cp.bases]
+    cost = (sum(a * a for a, _ in sizes) + 2 * sum(a * k for a, k in sizes)
+            + sum(k for _, k in sizes) ** 2)
+    assert cost <= 0.5 * (3 * n) ** 2
+    pb = operators.batched_params(fem.Params.create(), 3 * n, jnp.float64)
+    ops = operators.Ops(body, pb, jnp.broadcast_to(body.rest_x.T[:, :, None], (3, n, 3 * n)))
+    eye = jnp.eye(3 * n).reshape(3, n, 3 * n)
+    free = np.asarray(body.free).reshape(-1) > 0
+    applied = np.asarray(ops.precond(eye)).reshape(3 * n, 3 * n)[np.ix_(free, free)]
+    dense = np.asarray(body.precond)[np.ix_(free, free)]
+    np.testing.assert_allclose(applied, dense, atol=1e-12 * np.abs(dense).max())
+    a0 = np.asarray(ops.system(eye)).reshape(3 * n, 3 * n)[np.ix_(free, free)]
+    chol = np.linalg.cholesky(a0)  # eig(P A0) = eig(Lᵀ P L)
+    eig = np.linalg.eigvalsh(chol.T @ dense @ chol)
+    assert 0.98 <= eig.min() and eig.max() <= 1.02
+    if mesh == "beam":
+        assert max(k for _, k in sizes) <= 2 * 27
+        np.testing.assert_allclose(eig, 1.0, atol=1e-8)
+    else:
+        assert eig.max() - eig.min() > 1e-6  # compressed, not the exact inverse
+    exact = fem.make_body(m, fixed=fixed, dtype=jnp.float64,
+                          config=fem.SimConfig(precond_compression=None))
+    assert not exact.precond_blocks.active
+    np.testing.assert_allclose(np.asarray(exact.precond)[np.ix_(free, free)] @ a0,
+                               np.eye(free.sum()), atol=1e-8)
+
+
 def test_bad_specifications_raise():
     with pytest.raises(KeyError, match="unknown cable"):
         fem.make_body(BOX, cables=["nope"])
@@ -78,5 +123,7 @@ def test_bad_specifications_raise():
         fem.make_body(BOX, fixed_axes=[("x0", "w")])
     with pytest.raises(ValueError, match="contact_slots"):
         fem.make_body(BOX, contact_slots=-1)
+    with pytest.raises(ValueError, match="precond_compression"):
+        fem.SimConfig(precond_compression=2.0)
     with pytest.raises((KeyError, ValueError)):
         fem.make_body(BOX, fixed="no_such_set")

@@ -29,7 +29,14 @@ from jax.experimental import sparse as jsparse
 from tripod.fem import cables as cab
 from tripod.fem import elements as el
 from tripod.fem.mesh import Mesh, surface_nodes
-from tripod.fem.precond import coarse_space, nominal_inverse, slot_columns, two_level_columns
+from tripod.fem.precond import (
+    Compressed,
+    coarse_space,
+    compress,
+    nominal_inverse,
+    slot_columns,
+    two_level_columns,
+)
 from tripod.fem.types import Params, SimConfig
 
 
@@ -50,6 +57,8 @@ class Body:
       k_lam, k_mu: (3N, 3N) sparse BCSR rest-stiffness parts (mm), component-major dofs.
       precond: (3N, 3N) dense inverse of the nominal rest matrix (1/kg), or (3, 3, N) block
         inverses.
+      precond_blocks: the dense ``precond`` as node-cluster blocks with low-rank coupling
+        (:class:`tripod.fem.precond.Compressed`; empty where the dense product is used).
       precond_coarse: (3N, k) the two-level preconditioner's coarse modes (orthonormal
         eigenvectors of the nominal rest matrix, component-major dofs; see
         :func:`tripod.fem.precond.coarse_space`) and precond_coarse_inv: (k,) their inverse
@@ -94,6 +103,7 @@ class Body:
     k_lam: jsparse.BCSR
     k_mu: jsparse.BCSR
     precond: jnp.ndarray
+    precond_blocks: Compressed
     precond_coarse: jnp.ndarray
     precond_coarse_inv: jnp.ndarray
     cable_nodes: jnp.ndarray
@@ -285,6 +295,9 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
     k0 = (lam * kl + mu * km).tocsr()
     precond = nominal_inverse(k0, mass_w * float(params.mass), free3, config.dt,
                               float(params.alpha), float(params.beta), use_dense)
+    blocks = None
+    if use_dense:
+        precond, blocks = compress(precond, nodes, config.precond_compression)
     if config.coarse_for(3 * n):
         coarse, coarse_inv = coarse_space(k0, mass_w * float(params.mass), free3, config.dt,
                                           float(params.alpha), float(params.beta),
@@ -332,6 +345,7 @@ def make_body(mesh: Mesh, *, fixed=None, fixed_axes=None, cables: Sequence[str] 
         node_vol_inv=arr(1.0 / node_vol),
         free=arr(free3),
         k_lam=bcsr(kl), k_mu=bcsr(km), precond=arr(precond),
+        precond_blocks=Compressed.cast(blocks, dtype),
         precond_coarse=arr(coarse), precond_coarse_inv=arr(coarse_inv),
         cable_nodes=jnp.asarray(packed["nodes"], jnp.int32), cable_w=arr(packed["weights"]),
         cable_seg=arr(packed["seg_mask"]), cable_rest=arr(packed["rest_length"]),

@@ -19,6 +19,7 @@ from tripod.fem import elements as el
 from tripod.fem import fused
 from tripod.fem.body import Body
 from tripod.fem.precond import (
+    compressed_apply,
     large_rotations_and_frames,
     node_rotations,
     slot_correction,
@@ -237,8 +238,10 @@ class Ops:
         R = self.Rp if r.ndim == 3 else self.R[:, :, :, None, :]
         q = el.tmatvec(R, self.keep(r))
         if b.dense_precond:
-            return self.finish_precond(el.matvec(
-                R, (b.precond @ q.reshape(3 * self.n, -1)).reshape(q.shape)))
+            q2 = q.reshape(3 * self.n, -1)
+            z = (compressed_apply(b.precond_blocks, q2) if b.precond_blocks.active
+                 else b.precond @ q2)
+            return self.finish_precond(el.matvec(R, z.reshape(q.shape)))
         pc = b.precond[..., None] if r.ndim == 3 else b.precond[..., None, None]
         if b.precond_coarse.shape[1]:  # two-level: node blocks plus the coarse space
             z = two_level_apply(

@@ -19,6 +19,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.linalg
 import scipy.sparse
 import scipy.sparse.linalg
 
@@ -60,6 +61,126 @@ def nominal_inverse(k0, mass_node, free3, h: float, alpha: float, beta: float, d
     fr = free3.T  # (N, 3)
     a0 = a0 * fr[:, :, None] * fr[:, None, :] + np.eye(3) * (1.0 - fr)[:, :, None]
     return np.linalg.inv(a0).transpose(1, 2, 0)  # (3, 3, N)
+
+
+@jax.tree_util.register_pytree_node_class
+@dataclasses.dataclass(frozen=True)
+class Compressed:
+    """The dense preconditioner as blocks of node clusters: ``P = Πᵀ (D + U S Uᵀ) Π`` with Π
+    the permutation that makes each cluster's dofs contiguous, D the clusters' diagonal blocks,
+    U = diag(U_i) each cluster's basis of its coupling to the others and S (K, K) the coupling
+    in those bases (zero diagonal blocks). Built by :func:`compress`; applied by
+    :func:`compressed_apply`. Empty (no blocks) where the dense product is used.
+
+    Fields: perm, iperm (3N,) int32; blocks: per cluster (n_i, n_i); bases: (n_i, k_i);
+    coupling: (K, K), K = Σ k_i (1/kg)."""
+
+    perm: jnp.ndarray
+    iperm: jnp.ndarray
+    blocks: tuple
+    bases: tuple
+    coupling: jnp.ndarray
+
+    def tree_flatten(self):
+        return (self.perm, self.iperm, self.blocks, self.bases, self.coupling), None
+
+    @classmethod
+    def tree_unflatten(cls, _, leaves):
+        return cls(*leaves)
+
+    @property
+    def active(self) -> bool:
+        return len(self.blocks) > 0
+
+    @classmethod
+    def cast(cls, c: Compressed | None, dtype) -> Compressed:
+        """As device arrays of ``dtype`` (indices int32); None → empty."""
+        if c is None:
+            return cls(jnp.zeros(0, jnp.int32), jnp.zeros(0, jnp.int32), (), (),
+                       jnp.zeros((0, 0), dtype))
+
+        def f(a):
+            return jnp.asarray(a, dtype)
+
+        return cls(jnp.asarray(c.perm, jnp.int32), jnp.asarray(c.iperm, jnp.int32),
+                   tuple(map(f, c.blocks)), tuple(map(f, c.bases)), f(c.coupling))
+
+
+def compress(p0, nodes, tol: float | None, nodes_per_cluster: int = 64,
+             max_cost: float = 0.5, spectrum: float = 0.02):
+    """Compress the dense preconditioner ``p0`` (3N, 3N) by node clusters (k-means of the rest
+    ``nodes`` (N, 3), about ``nodes_per_cluster`` each). A cluster's coupling to the rest of
+    the body ``p0[d_i, ¬d_i]`` is kept in its left singular vectors above ``tol · ‖p0‖₂``:
+    the inverse of an elastic body is a smooth Green's function, and the robot's legs meet the
+    platform through narrow joints, so the coupling has low rank (tripod_coarse: 23–62 of a
+    cluster's 150–255 dofs at 5e-7, 0.30 of the dense product's multiply-adds).
+
+    Returns ``(p, compressed)``: ``p`` the dense form of the compressed matrix (symmetric; the
+    contact slots and the cable columns take their columns from it, so that every part of the
+    solve uses one preconditioner) and its :class:`Compressed` factors; or ``(p0, empty)``
+    where compression is off (``tol`` None), saves less than ``1 − max_cost`` of the dense
+    product, or moves an eigenvalue of ``p0⁻¹ p`` more than ``spectrum`` from 1.
+    """
+    import scipy.cluster.vq
+
+    n3 = p0.shape[0]
+    n = n3 // 3
+    empty = (p0, None)
+    c = int(round(n / nodes_per_cluster))
+    if tol is None or c < 2:
+        return empty
+    _, label = scipy.cluster.vq.kmeans2(np.asarray(nodes, np.float64), c, minit="++", seed=0)
+    groups = [np.flatnonzero(label == i) for i in range(c)]
+    groups = [g for g in groups if len(g)]
+    dofs = [np.concatenate([k * n + g for k in range(3)]) for g in groups]
+    scale = np.linalg.norm(p0, 2)
+    bases = []
+    for i, d in enumerate(dofs):
+        rest = np.concatenate([e for j, e in enumerate(dofs) if j != i])
+        u, sv, _ = np.linalg.svd(p0[np.ix_(d, rest)], full_matrices=False)
+        bases.append(u[:, sv > tol * scale])
+    sizes, ranks = [len(d) for d in dofs], [b.shape[1] for b in bases]
+    cost = (sum(m * m for m in sizes) + 2 * sum(m * k for m, k in zip(sizes, ranks, strict=True))
+            + sum(ranks) ** 2) / n3 ** 2
+    if cost > max_cost:
+        return empty
+    perm = np.concatenate(dofs)
+    big_u = scipy.linalg.block_diag(*bases)  # (3N, K) in the permuted order
+    pp = p0[np.ix_(perm, perm)]
+    coupling = big_u.T @ pp @ big_u
+    ko = np.cumsum([0] + ranks)
+    for i in range(len(dofs)):
+        coupling[ko[i]:ko[i + 1], ko[i]:ko[i + 1]] = 0.0
+    coupling = 0.5 * (coupling + coupling.T)
+    dense = big_u @ coupling @ big_u.T
+    off = np.cumsum([0] + sizes)
+    blocks = []
+    for i in range(len(dofs)):
+        blk = pp[off[i]:off[i + 1], off[i]:off[i + 1]]
+        dense[off[i]:off[i + 1], off[i]:off[i + 1]] = blk
+        blocks.append(blk)
+    iperm = np.argsort(perm)
+    p = dense[np.ix_(iperm, iperm)]
+    chol = np.linalg.cholesky(np.linalg.inv(p0))  # p0⁻¹ = L Lᵀ: eig(p0⁻¹ p) = eig(Lᵀ p L)
+    eig = np.linalg.eigvalsh(chol.T @ p @ chol)
+    if eig.min() < 1.0 - spectrum or eig.max() > 1.0 + spectrum:
+        return empty
+    return p, Compressed(perm.astype(np.int32), iperm.astype(np.int32), tuple(blocks),
+                         tuple(bases), coupling)
+
+
+def compressed_apply(cp: Compressed, q):
+    """``P q`` for q (3N, M) from the :class:`Compressed` factors: per cluster one diagonal
+    block and one basis product each way, and one product with the coupling (the clusters are
+    few and static, so they are unrolled)."""
+    qp = q[cp.perm]
+    off = np.cumsum([0] + [b.shape[0] for b in cp.blocks])
+    parts = [qp[off[i]:off[i + 1]] for i in range(len(cp.blocks))]
+    t = cp.coupling @ jnp.concatenate([u.T @ x for u, x in zip(cp.bases, parts, strict=True)])
+    ko = np.cumsum([0] + [u.shape[1] for u in cp.bases])
+    y = jnp.concatenate([d @ x + u @ t[ko[i]:ko[i + 1]] for i, (d, u, x) in enumerate(
+        zip(cp.blocks, cp.bases, parts, strict=True))])
+    return y[cp.iperm]
 
 
 def coarse_space(k0, mass_node, free3, h: float, alpha: float, beta: float, modes: int):

@@ -223,6 +223,13 @@ class SimConfig:
         :func:`tripod.fem.precond.coarse_space`), ``"block_jacobi"`` (3×3 node blocks
         alone), ``"auto"`` (dense up to ``dense_max_dofs``, two-level above).
       dense_max_dofs: size limit of the dense preconditioner.
+      precond_compression: the dense preconditioner kept as blocks of node clusters with
+        low-rank coupling (:func:`tripod.fem.precond.compress`): singular values of a
+        cluster's coupling below this share of ‖P0‖₂ are dropped. The compressed matrix
+        replaces P0 everywhere (contact slots, cable columns), and is used only where it costs
+        at most half the dense product and its spectrum against P0 stays within 1 ± 0.02
+        (tripod_coarse at 5e-7: 0.33 of the multiply-adds, eigenvalues of P0⁻¹ P within
+        1 ± 0.011). ``None``: the dense product.
       coarse_modes: size of the two-level preconditioner's coarse space (at most the free
         dofs less one). The slow bending modes are what node blocks cannot reach: on a
         clamped beam of 8,640 tetrahedra CG needed 591 iterations to a relative residual of
@@ -280,6 +287,7 @@ class SimConfig:
     tangent: str = "element"
     preconditioner: str = "auto"
     dense_max_dofs: int = 6000
+    precond_compression: float | None = 5e-7
     coarse_modes: int = 64
     rotation: str = "large"
     material: str = "corotational"
@@ -318,6 +326,11 @@ class SimConfig:
                 isinstance(self.cg_tol, (int, float)) and 0 < self.cg_tol < 1)):
             raise ValueError(f"SimConfig.cg_tol must be None, 'auto' or a number in (0, 1), "
                              f"got {self.cg_tol!r}")
+        if self.precond_compression is not None and not (
+                isinstance(self.precond_compression, (int, float))
+                and 0 < self.precond_compression < 1):
+            raise ValueError(f"SimConfig.precond_compression must be None or a number in "
+                             f"(0, 1), got {self.precond_compression!r}")
         for k in ("newton_iters", "cg_iters", "substeps", "coarse_modes"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"SimConfig.{k} must be >= 1, got {getattr(self, k)}")
