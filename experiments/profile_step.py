@@ -133,7 +133,8 @@ def main(argv=None) -> None:
         print(f"{d * scale:8.1f} µs  {part}")
     print("top ops:")
     for name, d in dur.most_common(a.top):
-        print(f"{d * scale:8.1f} µs  n={count[name] // (a.steps * k):2d}  {name:34s} {shapes[name]}  "
+        print(f"{d * scale:8.1f} µs  n={count[name] // (a.steps * k):2d}  {name:34s} "
+              f"{shapes[name]}  "
               f"{'/'.join(p for p in names.get(name, '').split('/') if p in SCOPES)}")
 
 
