@@ -6,7 +6,7 @@ import pytest
 
 from tripod import fem
 from tripod.fem import operators
-from tripod.fem.mesh import box_mesh, tet_volumes
+from tripod.fem.mesh import box_mesh, load_mesh, tet_volumes
 
 BOX = box_mesh(size=(60.0, 20.0, 20.0), cells=(3, 1, 1))
 
@@ -81,8 +81,6 @@ def test_the_compressed_preconditioner_is_close_to_the_exact_inverse_and_applies
     cross-section of 3 × 3 nodes, so the inverse's off-diagonal blocks have rank ≤ 27 per
     interface and the compression is exact; the robot's clusters touch along wider surfaces
     and its compression is not."""
-    from tripod.fem.mesh import load_mesh
-
     m, fixed = ((box_mesh(size=(240.0, 20.0, 20.0), cells=(24, 2, 2)), "x0") if mesh == "beam"
                 else (load_mesh(mesh), None))
     body = fem.make_body(m, fixed=fixed, dtype=jnp.float64)

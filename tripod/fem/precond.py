@@ -19,6 +19,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.cluster.vq
 import scipy.linalg
 import scipy.sparse
 import scipy.sparse.linalg
@@ -121,8 +122,6 @@ def compress(p0, nodes, tol: float | None, nodes_per_cluster: int = 64,
     where compression is off (``tol`` None), saves less than ``1 − max_cost`` of the dense
     product, or moves an eigenvalue of ``p0⁻¹ p`` more than ``spectrum`` from 1.
     """
-    import scipy.cluster.vq
-
     n3 = p0.shape[0]
     n = n3 // 3
     empty = (p0, None)
