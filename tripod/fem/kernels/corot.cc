@@ -67,7 +67,8 @@ void Block(const float* p, const float* q, const float* lam, const float* mu,
       for (int a = 0; a < 3; ++a) {
         qe[c][a] = q + ((c * 3 + a) * e_count + e) * b_count + b0;
         if (e + kPrefetch < e_count)
-          for (int64_t o = 0; o < nb; o += 16) __builtin_prefetch(qe[c][a] + kPrefetch * b_count + o);
+          for (int64_t o = 0; o < nb; o += 16)
+            __builtin_prefetch(qe[c][a] + kPrefetch * b_count + o);
       }
 #pragma omp simd
     for (int64_t b = 0; b < nb; ++b) {
@@ -98,6 +99,25 @@ void Block(const float* p, const float* q, const float* lam, const float* mu,
   for (int64_t r = 0; r < 3 * n; ++r) std::copy_n(so + r * kBlock, nb, out + r * b_count + b0);
 }
 
+// Runs body(b0, nb, scratch_a, scratch_b) for the blocks of `block` copies of a batch of
+// b_count, on one thread per core (at most one per block); thread w takes blocks w, w + T, …
+// with scratch of its own (size_a and size_b floats).
+template <typename Body>
+void ForBlocks(int64_t b_count, int64_t block, int64_t size_a, int64_t size_b, Body body) {
+  const int64_t blocks = (b_count + block - 1) / block;
+  const int64_t workers = std::max<int64_t>(
+      1, std::min<int64_t>(blocks, std::thread::hardware_concurrency()));
+  auto work = [&](int64_t w) {
+    std::vector<float> a(size_a), b(size_b);
+    for (int64_t k = w; k < blocks; k += workers)
+      body(k * block, std::min(block, b_count - k * block), a.data(), b.data());
+  };
+  std::vector<std::thread> pool;
+  for (int64_t w = 1; w < workers; ++w) pool.emplace_back(work, w);
+  work(0);
+  for (auto& th : pool) th.join();
+}
+
 ffi::Error Impl(ffi::Buffer<ffi::F32> p, ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> lam,
                 ffi::Buffer<ffi::F32> mu, ffi::Buffer<ffi::S32> tets,
                 ffi::Buffer<ffi::F32> grad, ffi::Buffer<ffi::F32> vol,
@@ -105,22 +125,13 @@ ffi::Error Impl(ffi::Buffer<ffi::F32> p, ffi::Buffer<ffi::F32> q, ffi::Buffer<ff
   const auto pd = p.dimensions();
   if (pd.size() != 3 || pd[0] != 3) return ffi::Error::InvalidArgument("p must be (3, N, B)");
   const int64_t n = pd[1], b_count = pd[2], e_count = tets.dimensions()[0];
-  const int64_t blocks = (b_count + kBlock - 1) / kBlock;
-  const int64_t workers = std::max<int64_t>(
-      1, std::min<int64_t>(blocks, std::thread::hardware_concurrency()));
-  auto work = [&](int64_t w) {
-    std::vector<float> sp(3 * n * kBlock), so(3 * n * kBlock);
-    for (int64_t k = w; k < blocks; k += workers) {
-      const int64_t b0 = k * kBlock, nb = std::min(kBlock, b_count - b0);
-      Block(p.typed_data(), q.typed_data(), lam.typed_data(), mu.typed_data(),
-            tets.typed_data(), grad.typed_data(), vol.typed_data(), shift.typed_data()[0],
-            out->typed_data(), n, e_count, b_count, b0, nb, sp.data(), so.data());
-    }
-  };
-  std::vector<std::thread> pool;
-  for (int64_t w = 1; w < workers; ++w) pool.emplace_back(work, w);
-  work(0);
-  for (auto& th : pool) th.join();
+  ForBlocks(b_count, kBlock, 3 * n * kBlock, 3 * n * kBlock,
+            [&](int64_t b0, int64_t nb, float* sp, float* so) {
+              Block(p.typed_data(), q.typed_data(), lam.typed_data(), mu.typed_data(),
+                    tets.typed_data(), grad.typed_data(), vol.typed_data(),
+                    shift.typed_data()[0], out->typed_data(), n, e_count, b_count, b0, nb, sp,
+                    so);
+            });
   return ffi::Error::Success();
 }
 
@@ -189,6 +200,7 @@ void RotBlock(const float* x, const int32_t* tets, const float* rest, const floa
       for (int64_t b = 0; b < nb; ++b) row[b] = a[b] * s;
     }
   }
+  _mm_sfence();  // the rotations' non-temporal stores, before the thread is joined
 }
 
 ffi::Error RotImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::S32> tets,
@@ -198,23 +210,12 @@ ffi::Error RotImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::S32> tets,
   const auto xd = x.dimensions();
   if (xd.size() != 3 || xd[0] != 3) return ffi::Error::InvalidArgument("x must be (3, N, B)");
   const int64_t n = xd[1], b_count = xd[2], e_count = tets.dimensions()[0];
-  const int64_t blocks = (b_count + kRotBlock - 1) / kRotBlock;
-  const int64_t workers = std::max<int64_t>(
-      1, std::min<int64_t>(blocks, std::thread::hardware_concurrency()));
-  auto work = [&](int64_t wk) {
-    std::vector<float> xs(3 * n * kRotBlock), acc(9 * n * kRotBlock);
-    for (int64_t k = wk; k < blocks; k += workers) {
-      const int64_t b0 = k * kRotBlock, nb = std::min(kRotBlock, b_count - b0);
-      RotBlock(x.typed_data(), tets.typed_data(), rest.typed_data(), w.typed_data(),
-               nvi.typed_data(), q->typed_data(), r->typed_data(), xs.data(), acc.data(), n,
-               e_count, b_count, b0, nb);
-    }
-  };
-  std::vector<std::thread> pool;
-  for (int64_t wk = 1; wk < workers; ++wk) pool.emplace_back(work, wk);
-  work(0);
-  for (auto& th : pool) th.join();
-  _mm_sfence();
+  ForBlocks(b_count, kRotBlock, 3 * n * kRotBlock, 9 * n * kRotBlock,
+            [&](int64_t b0, int64_t nb, float* xs, float* acc) {
+              RotBlock(x.typed_data(), tets.typed_data(), rest.typed_data(), w.typed_data(),
+                       nvi.typed_data(), q->typed_data(), r->typed_data(), xs, acc, n, e_count,
+                       b_count, b0, nb);
+            });
   return ffi::Error::Success();
 }
 
