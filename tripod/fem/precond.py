@@ -113,21 +113,20 @@ def compress(p0, nodes, tol: float | None, nodes_per_cluster: int = 64,
     ``nodes`` (N, 3), about ``nodes_per_cluster`` each). A cluster's coupling to the rest of
     the body ``p0[d_i, ¬d_i]`` is kept in its left singular vectors above ``tol · ‖p0‖₂``:
     the inverse of an elastic body is a smooth Green's function, and the robot's legs meet the
-    platform through narrow joints, so the coupling has low rank (tripod_coarse: 23–62 of a
-    cluster's 150–255 dofs at 5e-7, 0.30 of the dense product's multiply-adds).
+    platform through narrow joints, so the coupling has low rank (tripod_coarse: 6 clusters of
+    84–381 dofs, ranks 22–68 at 5e-7, 0.33 of the dense product's multiply-adds).
 
     Returns ``(p, compressed)``: ``p`` the dense form of the compressed matrix (symmetric; the
     contact slots and the cable columns take their columns from it, so that every part of the
-    solve uses one preconditioner) and its :class:`Compressed` factors; or ``(p0, empty)``
+    solve uses one preconditioner) and its :class:`Compressed` factors; or ``(p0, None)``
     where compression is off (``tol`` None), saves less than ``1 − max_cost`` of the dense
     product, or moves an eigenvalue of ``p0⁻¹ p`` more than ``spectrum`` from 1.
     """
     n3 = p0.shape[0]
     n = n3 // 3
-    empty = (p0, None)
     c = int(round(n / nodes_per_cluster))
     if tol is None or c < 2:
-        return empty
+        return p0, None
     _, label = scipy.cluster.vq.kmeans2(np.asarray(nodes, np.float64), c, minit="++", seed=0)
     groups = [np.flatnonzero(label == i) for i in range(c)]
     groups = [g for g in groups if len(g)]
@@ -142,7 +141,7 @@ def compress(p0, nodes, tol: float | None, nodes_per_cluster: int = 64,
     cost = (sum(m * m for m in sizes) + 2 * sum(m * k for m, k in zip(sizes, ranks, strict=True))
             + sum(ranks) ** 2) / n3 ** 2
     if cost > max_cost:
-        return empty
+        return p0, None
     perm = np.concatenate(dofs)
     big_u = scipy.linalg.block_diag(*bases)  # (3N, K) in the permuted order
     pp = p0[np.ix_(perm, perm)]
@@ -163,7 +162,7 @@ def compress(p0, nodes, tol: float | None, nodes_per_cluster: int = 64,
     chol = np.linalg.cholesky(np.linalg.inv(p0))  # p0⁻¹ = L Lᵀ: eig(p0⁻¹ p) = eig(Lᵀ p L)
     eig = np.linalg.eigvalsh(chol.T @ p @ chol)
     if eig.min() < 1.0 - spectrum or eig.max() > 1.0 + spectrum:
-        return empty
+        return p0, None
     return p, Compressed(perm.astype(np.int32), iperm.astype(np.int32), tuple(blocks),
                          tuple(bases), coupling)
 
