@@ -63,6 +63,9 @@ def main(argv=None) -> None:
     p.add_argument("--scan", type=int, default=1,
                    help="steps per call, as one lax.scan (the bench runs 50): the per-call "
                         "page faults of the buffers spread over them (default 1)")
+    p.add_argument("--hlo", default=None,
+                   help="also write the compiled program's HLO text to this file (to read a "
+                        "listed op's fusion)")
     a = p.parse_args(argv)
 
     from tripod import fem
@@ -112,6 +115,8 @@ def main(argv=None) -> None:
         trace = next(Path(tmp).rglob("*.trace.json.gz"))
         events = json.load(gzip.open(trace))["traceEvents"]
     hlo = step.lower(state, u).compile().as_text()
+    if a.hlo:
+        Path(a.hlo).write_text(hlo)
     shapes = {m.group(1): m.group(2) for m in re.finditer(r"^\s*(?:ROOT )?%(\S+) = (\S+) ",
                                                           hlo, re.M)}
     names = {m.group(1): m.group(2) for m in re.finditer(

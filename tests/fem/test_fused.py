@@ -12,8 +12,11 @@ import numpy as np
 import pytest
 
 from tripod import fem
+from tripod.fem import cables as cab
+from tripod.fem import contact as con
 from tripod.fem import elements as el
-from tripod.fem import fused, precond
+from tripod.fem import fused, operators, precond
+from tripod.fem.mesh import box_mesh
 from tripod.robot.scenes import leg_scene
 
 pytestmark = pytest.mark.skipif(
@@ -172,14 +175,12 @@ def test_the_custom_call_is_in_the_step_only_where_asked_for():
         u = jnp.zeros((3,), dtype)
         return jax.jit(fem.step).lower(sc.body, sc.params, s, u).as_text()
 
-    assert fused.TARGET in hlo(_scene("fused"))
-    assert fused.ROTATIONS_TARGET in hlo(_scene("fused"))
-    assert fused.TARGET not in hlo(_scene("xla"))
-    assert fused.ROTATIONS_TARGET not in hlo(_scene("xla"))
+    targets = (fused.TARGET, fused.ROTATIONS_TARGET, fused.SCATTER_TARGET)
+    on, off = hlo(_scene("fused")), hlo(_scene("xla"))
+    assert all(t in on for t in targets) and not any(t in off for t in targets)
     f64 = leg_scene(config=fem.SimConfig(cg_iters=3, element_kernel="fused"))  # float64
     assert f64.body.rest_x.dtype == jnp.float64
-    assert fused.TARGET not in hlo(f64, jnp.float64)
-    assert fused.ROTATIONS_TARGET not in hlo(f64, jnp.float64)
+    assert not any(t in hlo(f64, jnp.float64) for t in targets)
 
 
 def test_a_missing_compiler_and_a_bad_setting_are_named(monkeypatch):
@@ -215,3 +216,114 @@ def test_auto_runs_the_fused_kernel_where_it_builds_and_xla_where_not(monkeypatc
     finally:
         fused.load.cache_clear()
         fused.available.cache_clear()
+
+
+def _spd(copies, n, seed=0, dtype=np.float32):
+    """``copies`` symmetric positive definite (n, n) matrices, condition numbers ~10–100."""
+    a = np.random.default_rng(seed).normal(size=(copies, n, n))
+    return (a @ np.swapaxes(a, 1, 2) / n + 0.05 * np.eye(n)).astype(dtype)
+
+
+@pytest.mark.parametrize("copies, n", [(21, 72), (8, 96), (3, 15)])
+def test_fused_cholesky_inverse_is_the_inverse_factor(copies, n):
+    """Whole blocks of eight copies with 8 × 8 tiles, a tail block (21 = 8 + 8 + 5), and a
+    size that is no multiple of 8: X = L⁻¹ with L lower triangular, so X W Xᵀ = I (float64
+    check), equal to LAPACK's factor inverted (the XLA path) to float32 round-off."""
+    w = _spd(copies, n)
+    got = np.asarray(jax.jit(lambda w: fused.cholesky_inverse(
+        precond.cholesky_lower_inverse, w))(jnp.asarray(w)), np.float64)
+    assert np.all(np.triu(got, 1) == 0.0)
+    eye = np.broadcast_to(np.eye(n), w.shape)
+    np.testing.assert_allclose(got @ w.astype(np.float64) @ np.swapaxes(got, 1, 2), eye,
+                               atol=5e-4)
+    want = np.asarray(jax.jit(precond.cholesky_lower_inverse)(jnp.asarray(w)), np.float64)
+    np.testing.assert_allclose(got, want, atol=2e-4 * np.abs(want).max())
+    exact = np.linalg.inv(np.linalg.cholesky(w.astype(np.float64)))
+    assert np.abs(got - exact).max() <= 2.0 * np.abs(want - exact).max() + 1e-6
+
+
+def test_fused_cholesky_inverse_nan_where_not_positive_definite_jvp_and_vmap():
+    w = _spd(9, 24)
+    w[4] = -w[4]  # not positive definite: NaN there only, as LAPACK's factor gives
+    f = functools.partial(fused.cholesky_inverse, precond.cholesky_lower_inverse)
+    x = np.asarray(jax.jit(f)(jnp.asarray(w)))
+    assert np.isnan(x[4]).any() and np.isfinite(np.delete(x, 4, 0)).all()
+    w = jnp.asarray(_spd(6, 24, seed=1))
+    dw = jnp.asarray(np.random.default_rng(2).normal(size=w.shape), jnp.float32)
+    dw = dw + jnp.swapaxes(dw, 1, 2)
+    _, got = jax.jit(lambda w, dw: jax.jvp(f, (w,), (dw,)))(w, dw)  # the analytic rule
+    _, want = jax.jvp(precond.cholesky_lower_inverse, (w,), (dw,))  # LAPACK's, differentiated
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want),
+                               atol=1e-4 * float(jnp.abs(want).max()))
+    batched = jax.jit(jax.vmap(jax.vmap(f)))
+    v = batched(w.reshape(2, 3, 24, 24))
+    np.testing.assert_allclose(np.asarray(v).reshape(w.shape), np.asarray(jax.jit(f)(w)),
+                               atol=1e-6)
+    assert batched.lower(w.reshape(2, 3, 24, 24)).as_text().count(fused.CHOL_TARGET) == 1
+
+
+def test_smooth_contact_preconditioner_with_the_fused_factor_inverts_the_contact_system():
+    """float32, the box of tests/fem/test_smooth_contact.py pressed into a smooth floor: the
+    slot correction built on the fused factor inverts ``A0 + D`` as well as the XLA-built
+    one does (in float32 both to a few 1e-3: the stiff friction terms), and only the fused
+    kernel setting puts the call in the program."""
+    m = box_mesh((40.0, 40.0, 20.0), (3, 3, 2))
+    bottom = np.flatnonzero(m.nodes[:, 2] < 1e-9)  # 16 nodes
+    floor = fem.Floor(height=-5.0, distance=5.0, friction_model="smooth")
+    p = fem.Params.create(mass=0.1)
+    rng = np.random.default_rng(1)
+    b = 9
+    x = np.repeat(m.nodes.T[:, :, None], b, 2)
+    x[2, bottom[:10]] -= rng.uniform(0.0, 3.0, (10, b))
+    v = np.zeros_like(x)
+    v[:2, bottom] = rng.normal(0.0, 1.0, (2, 16, b)) * rng.choice([0.1, 10.0, 300.0],
+                                                                   (1, 16, b))
+    w = jax.random.normal(jax.random.PRNGKey(0), x.shape, jnp.float32)
+
+    def back(kernel):
+        body = fem.make_body(m, config=fem.SimConfig(floor=floor, element_kernel=kernel),
+                             params=p, contact_slots=16, contact_slot_nodes=bottom,
+                             dtype=jnp.float32)
+
+        def f(x, v, w):
+            cs = con.smooth_terms(floor, body.contact_mask, x, v, jnp.full((b,), 5.0),
+                                  jnp.full((b,), 0.1), 0.01)
+            ops = operators.Ops(body, operators.batched_params(p, b, jnp.float32),
+                                jnp.broadcast_to(body.rest_x.T[:, :, None], x.shape), None, cs)
+            return ops.precond(ops.system(w))
+
+        args = (jnp.asarray(x, jnp.float32), jnp.asarray(v, jnp.float32), w)
+        fn = jax.jit(f)
+        return np.asarray(fn(*args)), fn.lower(*args).as_text()
+
+    (got, hlo_f), (want, hlo_x) = back("fused"), back("xla")
+    assert fused.CHOL_TARGET in hlo_f and fused.CHOL_TARGET not in hlo_x
+    scale, w = float(jnp.abs(w).max()), np.asarray(w)
+    err_fused, err_xla = np.abs(got - w).max() / scale, np.abs(want - w).max() / scale
+    assert err_xla < 1e-2 and err_fused <= 1.5 * err_xla
+
+
+@pytest.mark.parametrize("copies", [3, 70])
+def test_fused_point_scatter_equals_the_xla_scatter_with_its_gradient(copies):
+    """The cables' points onto the nodes: one block and a tail block of 64 copies."""
+    body = leg_scene(dtype=jnp.float32).body
+    nodes, w, n = body.cable_nodes, body.cable_w, body.n_nodes
+    pf = jnp.asarray(np.random.default_rng(3).normal(size=(3,) + nodes.shape[:2] + (copies,)),
+                     jnp.float32)
+
+    def spread(pf, kernel):
+        return cab._scatter_points(pf, nodes, w, n, kernel=kernel)
+
+    got, want = (jax.jit(functools.partial(spread, kernel=k))(pf) for k in (True, False))
+    assert got.shape == (3, n, copies)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want),
+                               atol=1e-6 * float(jnp.abs(want).max()))
+    g_k, g_x = (jax.jit(jax.grad(lambda pf, k=k: jnp.sum(jnp.sin(spread(pf, k)))))(pf)
+                for k in (True, False))
+    np.testing.assert_allclose(np.asarray(g_k), np.asarray(g_x), atol=1e-5)
+    batched = jax.jit(jax.vmap(functools.partial(spread, kernel=True), 3, 2))
+    two = jnp.stack([pf, 2.0 * pf], 3)  # (3, C, P, 2, B): a vmap over axis 3
+    out = batched(two)
+    np.testing.assert_allclose(np.asarray(out[:, :, 1]), 2.0 * np.asarray(got), rtol=1e-6,
+                               atol=1e-6)
+    assert batched.lower(two).as_text().count(fused.SCATTER_TARGET) == 1

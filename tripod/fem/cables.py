@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tripod.fem import fused
 from tripod.fem.elements import segment_sum_planes
 
 
@@ -179,7 +180,7 @@ def segment_frames(x, cnodes, cweights, seg_mask):
     return d * inv_len, inv_len
 
 
-def hessian_apply(segments, cnodes, cweights, weight, v, n_nodes: int):
+def hessian_apply(segments, cnodes, cweights, weight, v, n_nodes: int, kernel: bool = False):
     """Σ_c weight_c ∂²L_c/∂x² · v — the geometric stiffness of cables under tension.
 
     Each segment contributes ``(I − t tᵀ)/ℓ`` acting on the difference of its end points' v
@@ -188,6 +189,8 @@ def hessian_apply(segments, cnodes, cweights, weight, v, n_nodes: int):
     Args:
       segments: ``(t, 1/ℓ)`` from :func:`segment_frames` at the linearisation point.
       weight: (C, B) (e.g. tensions, kg·mm/s²); v: (3, N, B).
+      kernel: spread the points onto the nodes in C++ (:func:`tripod.fem.fused.
+        scatter_points`; ``SimConfig.element_kernel`` resolved to ``"fused"``).
 
     Returns:
       (3, N, B) node vectors.
@@ -199,11 +202,16 @@ def hessian_apply(segments, cnodes, cweights, weight, v, n_nodes: int):
     proj = (dv - t * tdv[None]) * (inv_len * weight[:, None, :])
     zero = jnp.zeros_like(proj[:, :, :1])
     pf = jnp.concatenate([zero, proj], axis=2) - jnp.concatenate([proj, zero], axis=2)
-    return _scatter_points(pf, cnodes, cweights, n_nodes)
+    return _scatter_points(pf, cnodes, cweights, n_nodes, kernel=kernel)
 
 
-def _scatter_points(pf, cnodes, cweights, n_nodes: int, ids=None):
-    """Spread point vectors (3, C, P, B) to nodes through the embedding weights."""
+def _scatter_points(pf, cnodes, cweights, n_nodes: int, ids=None, kernel: bool = False):
+    """Spread point vectors (3, C, P, B) to nodes through the embedding weights (with
+    ``kernel`` and no ``ids`` in one C++ pass, :func:`tripod.fem.fused.scatter_points`)."""
+    if kernel and ids is None:
+        return fused.scatter_points(
+            lambda pf, cnodes, cweights: _scatter_points(pf, cnodes, cweights, n_nodes),
+            pf, cnodes, cweights, n_nodes)
     nf = pf[:, :, :, None, :] * cweights[None, :, :, :, None]  # (3, C, P, K, B)
     flat = nf.reshape(3, -1, nf.shape[-1])
     return segment_sum_planes(flat, cnodes.reshape(-1) if ids is None else ids, n_nodes)
@@ -236,6 +244,7 @@ def jac_apply(grad, cnodes, cweights, v):
     return jnp.sum(grad * cable_points(v, cnodes, cweights), axis=(0, 2))
 
 
-def jac_transpose_apply(grad, cnodes, cweights, mu, n_nodes: int):
-    """Jᵀ μ: μ (C, B) → node vectors (3, N, B)."""
-    return _scatter_points(grad * mu[None, :, None, :], cnodes, cweights, n_nodes)
+def jac_transpose_apply(grad, cnodes, cweights, mu, n_nodes: int, kernel: bool = False):
+    """Jᵀ μ: μ (C, B) → node vectors (3, N, B) (``kernel``: as in :func:`hessian_apply`)."""
+    return _scatter_points(grad * mu[None, :, None, :], cnodes, cweights, n_nodes,
+                           kernel=kernel)

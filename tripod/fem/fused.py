@@ -1,5 +1,6 @@
 """The corotational element's products as one C++ pass per product on CPU
-(``SimConfig.element_kernel``: ``"fused"``, or ``"auto"``, the default, where it builds).
+(``SimConfig.element_kernel``: ``"fused"``, or ``"auto"``, the default, where it builds), and
+with them the contact slots' Cholesky factor and its inverse (:func:`cholesky_inverse`).
 
 XLA CPU emits each of an element's 12 nodal outputs as a loop of its own, and each loop
 re-reads the rotations and the gathered nodes and recomputes the stress chain
@@ -7,7 +8,9 @@ re-reads the rotations and the gathered nodes and recomputes the stress chain
 is an XLA FFI custom call that computes an element's outputs in one pass and adds them into
 the nodes, for blocks of 64 copies, one block per thread. It computes what
 :func:`tripod.fem.elements.corotational_stress_product` and a scatter compute, to float32
-round-off.
+round-off. ``kernels/dense.cc`` factors and inverts the slots' small matrices (72 × 72 per
+copy on the robot) with eight copies in the vector lanes, where XLA runs a LAPACK call per
+copy after a transpose.
 
 * **Build.** :func:`load` compiles the source with the host's C++ compiler (``$CXX``, else
   ``g++``) against jaxlib's FFI headers, into ``$TRIPOD_KERNEL_DIR`` (default
@@ -42,9 +45,13 @@ import jax
 import jax.numpy as jnp
 import jaxlib
 
-SOURCE = Path(__file__).with_name("kernels") / "corot.cc"
+#: the C++ sources, built into one shared library
+SOURCES = tuple(Path(__file__).with_name("kernels") / f for f in ("corot.cc", "dense.cc",
+                                                                       "cables.cc"))
 TARGET = "tripod_corot_product"
 ROTATIONS_TARGET = "tripod_corot_rotations"
+CHOL_TARGET = "tripod_chol_inverse"
+SCATTER_TARGET = "tripod_point_scatter"
 #: g++ flags (with errno semantics g++ does not vectorise the rotations' square roots)
 FLAGS = ("-O3", "-march=native", "-fopenmp-simd", "-fno-math-errno", "-std=c++17")
 
@@ -80,13 +87,14 @@ def _host() -> bytes:
 
 def _build(cxx: str, so: Path):
     so.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [cxx, *FLAGS, "-shared", "-fPIC", "-w", f"-I{jax.ffi.include_dir()}", str(SOURCE),
-           "-lpthread"]
+    cmd = [cxx, *FLAGS, "-shared", "-fPIC", "-w", f"-I{jax.ffi.include_dir()}",
+           *map(str, SOURCES), "-lpthread"]
     with tempfile.TemporaryDirectory(dir=so.parent) as tmp:  # atomic: concurrent builds
         out = Path(tmp) / so.name
         done = subprocess.run(cmd + ["-o", str(out)], capture_output=True, text=True)
         if done.returncode:
-            raise FusedKernelError(f"compiling {SOURCE.name} with {cxx} failed: "
+            raise FusedKernelError(f"compiling {' and '.join(f.name for f in SOURCES)} with "
+                                   f"{cxx} failed: "
                                    f"{done.stderr.strip()[-400:]}")
         os.replace(out, so)
 
@@ -96,7 +104,7 @@ def load() -> Path:
     """Compile (unless a build of this source, jaxlib, compiler and host exists) and register
     the custom call; the shared library's path. Raises :class:`FusedKernelError`."""
     cxx = _compiler()
-    src = SOURCE.read_bytes()
+    src = b"".join(f.read_bytes() for f in SOURCES)
     key = hashlib.sha256(src + jaxlib.__version__.encode() + cxx.encode()
                          + " ".join(FLAGS).encode() + _host()).hexdigest()[:16]
     so = kernel_dir() / f"corot-{key}.so"
@@ -108,6 +116,10 @@ def load() -> Path:
         raise FusedKernelError(f"building or loading {so} failed: {e}") from None
     jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.CorotProduct), platform="cpu")
     jax.ffi.register_ffi_target(ROTATIONS_TARGET, jax.ffi.pycapsule(lib.CorotRotations),
+                                platform="cpu")
+    jax.ffi.register_ffi_target(CHOL_TARGET, jax.ffi.pycapsule(lib.CholInverse),
+                                platform="cpu")
+    jax.ffi.register_ffi_target(SCATTER_TARGET, jax.ffi.pycapsule(lib.PointScatter),
                                 platform="cpu")
     return so
 
@@ -191,8 +203,16 @@ def _folding(ffi, n_batched: int):
     return call
 
 
+def _scatter_ffi(pf, nodes, w, n_nodes):
+    # (3, C, P, B), (C, P, K) int32, (C, P, K), (N,) (only its length) → (3, N, B)
+    return jax.ffi.ffi_call(SCATTER_TARGET, jax.ShapeDtypeStruct(
+        (3, n_nodes.shape[0], pf.shape[-1]), jnp.float32), vmap_method="sequential")(
+            pf, nodes, w)
+
+
 _batched_call = _folding(_ffi, 4)  # p, Q, lam, mu
 _batched_rotations = _folding(_rotations_ffi, 1)  # x
+_batched_scatter = _folding(_scatter_ffi, 1)  # pf
 
 
 def _call(p, Q, lam, mu, tets, grad_n, vol, shift: float):
@@ -263,3 +283,77 @@ def rotations_and_frames(xla_rotations, x, tets, rest_frame, w, nvi):
         return xla_rotations(x, tets, rest_frame, w, nvi)
     load()
     return _rotations(xla_rotations, x, tets, rest_frame, w, nvi)
+
+
+def _chol_ffi(w):
+    # (..., n, n) → (..., n, n); the kernel takes every leading axis as copies, so a vmap
+    # is the same call on the stacked batch
+    return jax.ffi.ffi_call(CHOL_TARGET, jax.ShapeDtypeStruct(w.shape, jnp.float32),
+                            vmap_method="broadcast_all")(w)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _chol_inverse(xla_chol_inverse, w):
+    return jax.lax.platform_dependent(w, cpu=_chol_ffi, default=xla_chol_inverse)
+
+
+@_chol_inverse.defjvp
+def _chol_inverse_jvp(xla_chol_inverse, primals, tangents):
+    # X = L⁻¹ with L Lᵀ = W: dL = L Φ(X dW Xᵀ) (Φ: the lower triangle, half the diagonal),
+    # so dX = −X dL X = −Φ(X dW Xᵀ) X, with dW read from its lower triangle as W is
+    (w,), (dw,) = primals, tangents
+    x = _chol_inverse(xla_chol_inverse, w)
+    dw = jnp.tril(dw) + jnp.swapaxes(jnp.tril(dw, -1), -1, -2)
+    s = x @ dw @ jnp.swapaxes(x, -1, -2)
+    phi = jnp.tril(s) - 0.5 * jnp.eye(w.shape[-1], dtype=w.dtype) * s
+    return x, -phi @ x
+
+
+def cholesky_inverse(xla_chol_inverse, w):
+    """``L⁻¹`` (…, n, n), zero above the diagonal, for the lower Cholesky factor L of each
+    symmetric positive definite ``w`` (…, n, n) (its lower triangle read): one C++ pass
+    with eight matrices in the vector lanes (float32 on CPU; NaN where a ``w`` is not
+    positive definite, as LAPACK's factor gives).
+
+    Args:
+      xla_chol_inverse: the same in XLA, ``w → L⁻¹`` (Cholesky and
+        :func:`tripod.fem.precond.lower_inverse`): run on other backends and in float64.
+        The JVP is the factor's own, ``dX = −Φ(X dW Xᵀ) X``.
+      w: (…, n, n) matrices, e.g. the contact slots' W (B, 3F, 3F).
+    """
+    if w.dtype != jnp.float32:
+        return xla_chol_inverse(w)
+    load()
+    return _chol_inverse(xla_chol_inverse, w)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _scatter(xla_scatter, pf, nodes, w, like):
+    return jax.lax.platform_dependent(
+        pf, nodes, w, like, default=lambda pf, nodes, w, like: xla_scatter(pf, nodes, w),
+        cpu=lambda pf, nodes, w, like: _batched_scatter(pf, nodes.astype(jnp.int32),
+                                                        w.astype(jnp.float32), like))
+
+
+@_scatter.defjvp
+def _scatter_jvp(xla_scatter, primals, tangents):
+    pf, nodes, w, _ = primals
+    return (_scatter(xla_scatter, *primals),
+            jax.jvp(lambda pf, w: xla_scatter(pf, nodes, w), (pf, w),
+                    (tangents[0], tangents[2]))[1])
+
+
+def scatter_points(xla_scatter, pf, nodes, w, n_nodes: int):
+    """``Σ_{c,p,k} w[c,p,k] pf[:, c, p]`` added at node ``nodes[c,p,k]``, (3, N, B): the cables'
+    embedded point vectors spread onto the mesh in one C++ pass (float32 on CPU).
+
+    Args:
+      xla_scatter: the same in XLA, ``(pf, nodes, w) → (3, N, B)``: run on other backends and
+        in float64, and differentiated for the JVP.
+      pf: (3, C, P, B) point vectors. nodes: (C, P, K) embedding nodes. w: (C, P, K) weights.
+      n_nodes: N.
+    """
+    if pf.dtype != jnp.float32:
+        return xla_scatter(pf, nodes, w)
+    load()
+    return _scatter(xla_scatter, pf, nodes, w, jnp.zeros((n_nodes,), jnp.float32))

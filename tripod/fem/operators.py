@@ -82,6 +82,8 @@ class Ops:
             segments = cab.segment_frames(x, body.cable_nodes, body.cable_w, body.cable_seg)
             self.cable_tension, self.cable_segments = materialise((cable_tension, segments))
         self.body, self.pb, self.cfg = body, pb, cfg
+        # the C++ kernels (element products, rotations, slot factor, cable points) or XLA's
+        self.fused = fused.resolve(cfg.element_kernel) == "fused"
         self.cg_tol = (None if cfg.cg_tol is None or (cfg.cg_tol == "auto" and body.dense_precond)
                        else 1e-4 if cfg.cg_tol == "auto" else float(cfg.cg_tol))
         self.res_scale_sq = None  # (B,) the residual's scale² (tolerance mode; see _step_core)
@@ -99,7 +101,7 @@ class Ops:
             y = x - jnp.mean(x, axis=1, keepdims=True)
             self.rigid = (y, el.inverse3(el.second_moment(y)))
         self.F = F
-        if cfg.rotation == "large" and fused.resolve(cfg.element_kernel) == "fused":
+        if cfg.rotation == "large" and self.fused:
             # one C++ pass (the XLA form gathers, transposes and scatters in separate passes)
             self.Q, self.R = fused.rotations_and_frames(
                 large_rotations_and_frames, x, body.tets, body.rest_frame, body.vol / 4.0,
@@ -122,7 +124,7 @@ class Ops:
         None (no contact, or a body without slots: make_body gives those a shared P0)."""
         if contact is None or not body.contact_slots:
             return None
-        return slot_correction(body, contact, self.R)
+        return slot_correction(body, contact, self.R, self.fused)
 
     def with_slots(self, body: Body):
         """The same linearisation with the contact-slot correction of ``body`` (this body
@@ -167,7 +169,7 @@ class Ops:
         xla = functools.partial(el.element_product, n_nodes=self.n,
                                 planes_=self.grad is el.grad_planes,
                                 subtract_identity=subtract_identity)
-        if fused.resolve(self.cfg.element_kernel) == "fused":
+        if self.fused:
             return fused.corot_product(xla, p, self.Q, pb["lam"], pb["mu"], b.tets, b.grad_n,
                                        b.vol, 1.0 if subtract_identity else 0.0)
         return xla(p, self.Qp, pb["lam"], pb["mu"], b.tets, b.grad_n, b.vol)
@@ -215,7 +217,7 @@ class Ops:
         if self.cable_tension is not None:
             b = self.body
             ap = ap + h * h * cab.hessian_apply(self.cable_segments, b.cable_nodes, b.cable_w,
-                                                self.cable_tension, pf, self.n)
+                                                self.cable_tension, pf, self.n, self.fused)
         if isinstance(self.contact, con.SmoothContact):
             ap = ap + self.contact.apply(pf)
         return ap * self.free + p * (1.0 - self.free)

@@ -172,7 +172,7 @@ def _newton_solve(body: Body, pb, k: int, x, v, tension, u, cs, it):
     length, grad = cab.lengths_and_tangents(x_lin, body.cable_nodes, body.cable_w,
                                             body.cable_seg)
     jac_t = functools.partial(cab.jac_transpose_apply, grad, body.cable_nodes, body.cable_w,
-                              n_nodes=body.n_nodes)
+                              n_nodes=body.n_nodes, kernel=ops.fused)
     if k == 0 and target is not None and cfg.max_cable_speed is not None:
         reach = cfg.max_cable_speed * h
         target = jnp.clip(target, length - reach, length + reach)
@@ -254,7 +254,8 @@ def _cable_solve(ops: Ops, k: int, grad, rhs, c, delta_c, length, target, tensio
         if k == 0:
             held, t_fixed = solver.held_cables(cfg.max_cable_tension, tension, length, target)
             rhs = rhs - h * cab.jac_transpose_apply(grad, body.cable_nodes, body.cable_w,
-                                                    t_fixed, n_nodes=body.n_nodes) * ops.free
+                                                    t_fixed, n_nodes=body.n_nodes,
+                                                    kernel=ops.fused) * ops.free
         free_rows = 1.0 - held
     if cfg.cable_mode == "two_sided":
         active = free_rows

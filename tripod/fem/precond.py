@@ -26,6 +26,7 @@ import scipy.sparse.linalg
 
 from tripod.fem import contact as con
 from tripod.fem import elements as el
+from tripod.fem import fused
 from tripod.fem.xla import materialise
 
 #: Batches at least this big (copies) build the roaming slots for a share of their copies
@@ -277,7 +278,7 @@ class SlotCorrection:
     """
 
     @jax.named_scope("slot_factor")
-    def __init__(self, body, cs, R):
+    def __init__(self, body, cs, R, fused_kernels: bool = False):
         f = body.contact_slots
         dt = R.dtype
         nodes = body.slot_nodes  # (S,) the static candidates
@@ -341,8 +342,10 @@ class SlotCorrection:
         # instead of the two triangular solves of a full inverse. W is symmetric to round-off
         # (P0's block is) and LAPACK reads one triangle: ``jnp.linalg.cholesky``'s (W + Wᵀ)/2
         # read W transposed into LAPACK's column-major layout (21 against 14 µs per
-        # copy-step at 64 copies)
-        self.l_inv = lower_inverse(jax.lax.linalg.cholesky(w, symmetrize_input=False))
+        # copy-step at 64 copies). The fused kernels do both in one C++ pass with eight
+        # copies in the vector lanes (~40 → ~6 µs per copy-step at 1,024 copies)
+        self.l_inv = (fused.cholesky_inverse(cholesky_lower_inverse, w) if fused_kernels
+                      else cholesky_lower_inverse(w))
 
     @jax.named_scope("slot_correction")
     def correction(self, a, R):
@@ -471,11 +474,15 @@ def roaming_shares(body, batch: int) -> tuple:
     return tuple(out)
 
 
-def slot_correction(body, cs, R):
+def slot_correction(body, cs, R, fused_kernels: bool = False):
     """The step's contact-slot correction: :class:`RoamingSubset` when only some copies get
-    roaming slots (:func:`roaming_copies`), else :class:`SlotCorrection`."""
+    roaming slots (:func:`roaming_copies`), else :class:`SlotCorrection`; with
+    ``fused_kernels`` the factor's Cholesky and inverse in one C++ pass
+    (:func:`tripod.fem.fused.cholesky_inverse`)."""
     copies = roaming_copies(body, R.shape[-1])
-    return SlotCorrection(body, cs, R) if copies is None else RoamingSubset(body, cs, R, copies)
+    if copies is None:
+        return SlotCorrection(body, cs, R, fused_kernels)
+    return RoamingSubset(body, cs, R, copies, fused_kernels)
 
 
 class RoamingSubset:
@@ -502,7 +509,7 @@ class RoamingSubset:
     25 for the scatter.)
     """
 
-    def __init__(self, body, cs, R, copies: int):
+    def __init__(self, body, cs, R, copies: int, fused_kernels: bool = False):
         if not isinstance(cs, con.SmoothContact):
             raise ValueError("roaming slots for a share of the copies need the smooth contact")
         _, self.sub = jax.lax.top_k(roaming_need(body, cs), copies)  # (C,)
@@ -512,8 +519,9 @@ class RoamingSubset:
 
         names = [f.name for f in dataclasses.fields(cs) if f.name != "normal"]
         cs_sub = dataclasses.replace(cs, **{k: take(getattr(cs, k)) for k in names})
-        self.static = SlotCorrection(body.replace(contact_roaming_slots=0), cs, R)
-        self.full = SlotCorrection(body, cs_sub, take(R))
+        self.static = SlotCorrection(body.replace(contact_roaming_slots=0), cs, R,
+                                     fused_kernels)
+        self.full = SlotCorrection(body, cs_sub, take(R), fused_kernels)
 
     @jax.named_scope("slot_correction")
     def correction(self, a, R):
@@ -593,6 +601,14 @@ def _merge(xa, xd, c):
     zero = jnp.zeros(xa.shape[:-1] + xd.shape[-1:], xa.dtype)
     return jnp.concatenate([jnp.concatenate([xa, zero], -1),
                             jnp.concatenate([-_block_mm(xd, _block_mm(c, xa)), xd], -1)], -2)
+
+
+def cholesky_lower_inverse(w):
+    """``L⁻¹`` for the lower Cholesky factor L of each symmetric positive definite ``w``
+    (…, n, n), n a multiple of 3, from its lower triangle."""
+    flat = w.reshape((-1,) + w.shape[-2:])
+    return lower_inverse(jax.lax.linalg.cholesky(flat, symmetrize_input=False)).reshape(
+        w.shape)
 
 
 def lower_inverse(low):

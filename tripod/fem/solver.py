@@ -166,7 +166,7 @@ def kkt_solve(ops: Ops, grad, rhs, c, active, iters: int, delta_c=None):
     n_c = body.n_cables
     jac = functools.partial(cab.jac_apply, grad, body.cable_nodes, body.cable_w)
     jac_t = functools.partial(cab.jac_transpose_apply, grad, body.cable_nodes, body.cable_w,
-                              n_nodes=body.n_nodes)
+                              n_nodes=body.n_nodes, kernel=ops.fused)
     x0 = jnp.zeros_like(rhs) if delta_c is None else delta_c
     if n_c == 0:
         delta, _, r, n = pcg(ops, rhs, x0, _plain_split(ops), iters, None, _no_split)
@@ -229,7 +229,7 @@ def resolve_limited(ops: Ops, grad, rhs, c, active, dmu, delta_c):
     body, h = ops.body, ops.h
     saturated, t_fixed = _limit_tensions(ops, dmu, active)
     jac_t = functools.partial(cab.jac_transpose_apply, grad, body.cable_nodes, body.cable_w,
-                              n_nodes=body.n_nodes)
+                              n_nodes=body.n_nodes, kernel=ops.fused)
     rhs2 = (rhs - h * jac_t(t_fixed)) * ops.free
     delta, dmu2, r, n = kkt_solve(ops, grad, rhs2, c, active * (1.0 - saturated),
                                    ops.cfg.cg_iters, delta_c)

@@ -270,9 +270,10 @@ class SimConfig:
         256: 830 against 113), while their plain costs are alike (9 against 6; 37 against 38).
       element_kernel: how the corotational element's products (the CG's stiffness product
         and the step's elastic force, element tangent) and, with ``rotation="large"``, its
-        rotations and the preconditioner's node frames are computed: ``"fused"`` as one C++
-        pass each on CPU (:mod:`tripod.fem.fused`: compiled on first use with the
-        host's C++ compiler; the same values to float32 round-off, derivatives from the XLA
+        rotations and the preconditioner's node frames (and the contact slots' Cholesky factor
+        and its inverse) are computed: ``"fused"`` as one C++ pass each on CPU
+        (:mod:`tripod.fem.fused`: compiled on first use with the host's C++ compiler; the
+        same values to float32 round-off, derivatives from the XLA
         kernel; float64 and other backends run the XLA kernel), ``"xla"`` as JAX array code,
         or ``"auto"`` (default): fused where the host can build it, else XLA with a warning.
         The fused kernel makes the robot's step 1.2–2.0× faster on the 2-core CPU

@@ -1,0 +1,68 @@
+// The cables' embedded points spread onto the mesh nodes: an XLA FFI custom call for CPU (see
+// tripod/fem/fused.py, which compiles and registers it), for the cables' geometric stiffness
+// and the constraint rows J^T mu inside every CG iteration (tripod.fem.cables._scatter_points).
+//   pf (3, C, P, B) point vectors; nodes (C, P, K) int32 and w (C, P, K) each point's embedding
+//   nodes and weights; out (3, N, B) = sum_{c,p,k} w[c,p,k] pf[:, c, p] at node nodes[c,p,k].
+// XLA CPU broadcasts the products to (3, C, P, K, B), transposes them and scatters them
+// (~4 us per copy and call at 1,024 copies on the 2-core CPU); here each block of 64 copies
+// zeroes its part of out and adds the weighted rows in, row by row.
+#include <algorithm>
+#include <cstdint>
+#include <thread>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+constexpr int64_t kBlock = 64;  // copies per block
+
+ffi::Error PointScatterImpl(ffi::Buffer<ffi::F32> pf, ffi::Buffer<ffi::S32> nodes,
+                            ffi::Buffer<ffi::F32> w, ffi::ResultBuffer<ffi::F32> out) {
+  const auto pd = pf.dimensions(), od = out->dimensions(), nd = nodes.dimensions();
+  if (pd.size() != 4 || pd[0] != 3 || od.size() != 3 || od[0] != 3 || od[2] != pd[3] ||
+      nd.size() != 3 || nd[0] != pd[1] || nd[1] != pd[2])
+    return ffi::Error::InvalidArgument("pf (3, C, P, B), nodes (C, P, K), out (3, N, B)");
+  const int64_t cp = pd[1] * pd[2], b_count = pd[3], n = od[1], k_count = nd[2];
+  const float* src = pf.typed_data();
+  const int32_t* id = nodes.typed_data();
+  const float* wt = w.typed_data();
+  float* dst = out->typed_data();
+  const int64_t blocks = (b_count + kBlock - 1) / kBlock;
+  const int64_t workers = std::max<int64_t>(
+      1, std::min<int64_t>(blocks, std::thread::hardware_concurrency()));
+  auto work = [&](int64_t t) {
+    for (int64_t blk = t; blk < blocks; blk += workers) {
+      const int64_t b0 = blk * kBlock, nb = std::min(kBlock, b_count - b0);
+      for (int64_t r = 0; r < 3 * n; ++r) std::fill_n(dst + r * b_count + b0, nb, 0.0f);
+      for (int64_t q = 0; q < cp; ++q)
+        for (int64_t k = 0; k < k_count; ++k) {
+          const float a = wt[q * k_count + k];
+          if (a == 0.0f) continue;  // padding
+          const int64_t m = id[q * k_count + k];
+          for (int c = 0; c < 3; ++c) {
+            const float* s = src + (c * cp + q) * b_count + b0;
+            float* d = dst + (c * n + m) * b_count + b0;
+#pragma omp simd
+            for (int64_t b = 0; b < nb; ++b) d[b] += a * s[b];
+          }
+        }
+    }
+  };
+  std::vector<std::thread> pool;
+  for (int64_t t = 1; t < workers; ++t) pool.emplace_back(work, t);
+  work(0);
+  for (auto& th : pool) th.join();
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(PointScatter, PointScatterImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());

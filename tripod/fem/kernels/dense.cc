@@ -1,0 +1,186 @@
+// Small dense factorisations of a batch, with eight copies side by side in the AVX lanes:
+// XLA FFI custom calls for CPU (see tripod/fem/fused.py, which compiles and registers them).
+//
+// CholInverse: the inverse X = L^-1 of the lower Cholesky factor L of each symmetric
+// positive definite W of a batch, for the contact slots' Woodbury factor (tripod.fem.precond.
+// SlotCorrection: W is 72 x 72 or 96 x 96 per copy and step on the robot).
+//   w (..., n, n), its lower triangle read; x (..., n, n), zero above the diagonal.
+// XLA CPU runs this as a LAPACK potrf per copy after a transpose into column-major order and
+// then the library's blocked triangular inverse (tripod.fem.precond.lower_inverse), ~40 us per
+// copy-step at 1,024 copies on the 2-core CPU. Here each block of eight copies is interleaved
+// into scratch (entry (i, j) of copy l at (i n + j) 8 + l), factored with every operation on
+// eight lanes at once, inverted by forward substitution column by column, and written back.
+// The arithmetic is that of the unblocked algorithms, in float32: the same values to
+// round-off. A W that is not positive definite gives NaN, as potrf's output does here.
+#include <immintrin.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <thread>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+constexpr int64_t kLanes = 8;
+typedef float v8 __attribute__((vector_size(32)));
+
+// Runs body(b0, nb, scratch) for the blocks of `block` copies of a batch of b_count, on one
+// thread per core (at most one per block), each thread with scratch of its own (size floats).
+template <typename Body>
+void ForBlocks(int64_t b_count, int64_t block, int64_t size, Body body) {
+  const int64_t blocks = (b_count + block - 1) / block;
+  const int64_t workers = std::max<int64_t>(
+      1, std::min<int64_t>(blocks, std::thread::hardware_concurrency()));
+  auto work = [&](int64_t w) {
+    std::vector<v8> s(size);
+    for (int64_t k = w; k < blocks; k += workers)
+      body(k * block, std::min(block, b_count - k * block), s.data());
+  };
+  std::vector<std::thread> pool;
+  for (int64_t w = 1; w < workers; ++w) pool.emplace_back(work, w);
+  work(0);
+  for (auto& th : pool) th.join();
+}
+
+// The 8 x 8 block of eight rows (r[l] + j, j < 8) as eight lane vectors: out[j][l] = r[l][j].
+inline void Transpose8(const float* const r[8], v8* out) {
+  __m256 t[8], u[8];
+  for (int l = 0; l < 8; l += 2) {
+    const __m256 a = _mm256_loadu_ps(r[l]), b = _mm256_loadu_ps(r[l + 1]);
+    t[l] = _mm256_unpacklo_ps(a, b);
+    t[l + 1] = _mm256_unpackhi_ps(a, b);
+  }
+  for (int h = 0; h < 8; h += 4)
+    for (int k = 0; k < 2; ++k) {
+      u[h + k] = _mm256_shuffle_ps(t[h + k], t[h + 2 + k], _MM_SHUFFLE(1, 0, 1, 0));
+      u[h + 2 + k] = _mm256_shuffle_ps(t[h + k], t[h + 2 + k], _MM_SHUFFLE(3, 2, 3, 2));
+    }
+  // u[0]: rows 0-3, cols 0,4; u[1]: cols 2,6; u[2]: cols 1,5; u[3]: cols 3,7 (u[4..7]: rows 4-7)
+  const int col[4] = {0, 2, 1, 3};
+  for (int k = 0; k < 4; ++k) {
+    out[col[k]] = (v8)_mm256_permute2f128_ps(u[k], u[4 + k], 0x20);
+    out[col[k] + 4] = (v8)_mm256_permute2f128_ps(u[k], u[4 + k], 0x31);
+  }
+}
+
+// Copies [b0, b0 + nb) of w (n x n each) → x. Scratch: a (n n) and xi (n n) lanes.
+void CholInvBlock(const float* w, float* x, int64_t n, int64_t b0, int64_t nb, v8* a,
+                  v8* xi) {
+  const int64_t nn = n * n;
+  const bool fast = nb == kLanes && n % 8 == 0;  // whole 8 x 8 tiles
+  if (fast) {
+    for (int64_t i = 0; i < n; ++i)
+      for (int64_t j = 0; j <= i; j += 8) {
+        const float* r[8];
+        for (int l = 0; l < 8; ++l) r[l] = w + (b0 + l) * nn + i * n + j;
+        Transpose8(r, a + i * n + j);
+      }
+  } else {
+    for (int64_t i = 0; i < n; ++i)
+      for (int64_t j = 0; j <= i; ++j) {
+        v8 v;
+        for (int64_t l = 0; l < kLanes; ++l)  // unused lanes: the identity, harmlessly
+          v[l] = l < nb ? w[(b0 + l) * nn + i * n + j] : (i == j ? 1.0f : 0.0f);
+        a[i * n + j] = v;
+      }
+  }
+  // Cholesky, left-looking by columns: L(i, j) = (W(i, j) - sum_k<j L(i, k) L(j, k)) / L(j, j);
+  // eight rows at once share the loads of row j and keep eight independent sums in flight
+  v8 inv[256];
+  v8* const invp = n <= 256 ? inv : xi;  // (xi is free until the inverse)
+  for (int64_t j = 0; j < n; ++j) {
+    const v8* rj = a + j * n;
+    v8 s0 = rj[j], s1 = {};
+    int64_t k = 0;
+    for (; k + 2 <= j; k += 2) {
+      s0 -= rj[k] * rj[k];
+      s1 -= rj[k + 1] * rj[k + 1];
+    }
+    if (k < j) s0 -= rj[k] * rj[k];
+    s0 += s1;
+    v8 d;
+    for (int64_t l = 0; l < kLanes; ++l) d[l] = std::sqrt(s0[l]);
+    a[j * n + j] = d;
+    const v8 id = 1.0f / d;
+    invp[j] = id;
+    int64_t i = j + 1;
+    for (; i + 8 <= n; i += 8) {
+      const v8* r = a + i * n;
+      v8 t[8];
+      for (int m = 0; m < 8; ++m) t[m] = r[m * n + j];
+      for (int64_t k = 0; k < j; ++k) {
+        const v8 c = rj[k];
+        for (int m = 0; m < 8; ++m) t[m] -= r[m * n + k] * c;
+      }
+      for (int m = 0; m < 8; ++m) a[(i + m) * n + j] = t[m] * id;
+    }
+    for (; i < n; ++i) {
+      const v8* ri = a + i * n;
+      v8 t = ri[j];
+      for (int64_t k = 0; k < j; ++k) t -= ri[k] * rj[k];
+      a[i * n + j] = t * id;
+    }
+  }
+  if (invp == xi) return;  // (n > 256: not reached from the library; see CholInvImpl)
+  // X = L^-1 by forward substitution, L X e_j = e_j, for eight columns j0 + c at once
+  // (X(k, j) = 0 for k < j, so every column sums over k from j0)
+  for (int64_t j0 = 0; j0 < n; j0 += 8) {
+    const int64_t nc = std::min<int64_t>(8, n - j0);
+    for (int64_t c = 0; c < nc; ++c)
+      for (int64_t k = j0; k <= j0 + c; ++k) xi[k * n + j0 + c] = k == j0 + c ? inv[k] : v8{};
+    for (int64_t i = j0 + 1; i < n; ++i) {
+      const v8* ri = a + i * n;
+      v8 t[8] = {};
+      for (int64_t k = j0; k < i; ++k) {
+        const v8 l = ri[k];
+        const v8* xk = xi + k * n + j0;
+        for (int c = 0; c < 8; ++c) t[c] += l * xk[c];
+      }
+      for (int64_t c = 0; c < nc; ++c)
+        if (j0 + c < i) xi[i * n + j0 + c] = -t[c] * inv[i];
+    }
+  }
+  for (int64_t i = 0; i < n; ++i)  // zero above the diagonal
+    for (int64_t j = i + 1; j < n; ++j) xi[i * n + j] = v8{};
+  if (fast) {
+    for (int64_t i = 0; i < n; ++i)
+      for (int64_t j = 0; j < n; j += 8) {
+        v8 t[8];
+        const float* r[8];
+        for (int c = 0; c < 8; ++c) r[c] = reinterpret_cast<const float*>(xi + i * n + j + c);
+        Transpose8(r, t);
+        for (int l = 0; l < 8; ++l)
+          _mm256_storeu_ps(x + (b0 + l) * nn + i * n + j, (__m256)t[l]);
+      }
+  } else {
+    for (int64_t l = 0; l < nb; ++l)
+      for (int64_t i = 0; i < n; ++i)
+        for (int64_t j = 0; j < n; ++j) x[(b0 + l) * nn + i * n + j] = xi[i * n + j][l];
+  }
+}
+
+ffi::Error CholInvImpl(ffi::Buffer<ffi::F32> w, ffi::ResultBuffer<ffi::F32> x) {
+  const auto d = w.dimensions();
+  if (d.size() < 2 || d[d.size() - 1] != d[d.size() - 2])
+    return ffi::Error::InvalidArgument("w must be (..., n, n)");
+  const int64_t n = d[d.size() - 1];
+  int64_t b_count = 1;
+  for (size_t k = 0; k + 2 < d.size(); ++k) b_count *= d[k];
+  if (n > 256) return ffi::Error::InvalidArgument("w larger than 256 x 256");
+  ForBlocks(b_count, kLanes, 2 * n * n + 8, [&](int64_t b0, int64_t nb, v8* s) {
+    CholInvBlock(w.typed_data(), x->typed_data(), n, b0, nb, s, s + n * n);
+  });
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(CholInverse, CholInvImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
