@@ -57,7 +57,7 @@ def extract_old(rev: str, dest: Path) -> str:
         s = re.sub(r"\bfrom tripod import\b", "from tripod_old import", s)
         s = re.sub(r"^import tripod$", "import tripod_old", s, flags=re.M)
         # its own FFI target names: two builds of a changed kernel source cannot share one
-        s = re.sub(r'"tripod_corot_', '"tripod_old_corot_', s)
+        s = re.sub(r'"tripod_(corot|chol|point|slot)_', r'"tripod_old_\1_', s)
         f.write_text(s)
     return sha.stdout.strip()
 

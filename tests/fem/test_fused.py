@@ -297,7 +297,8 @@ def test_smooth_contact_preconditioner_with_the_fused_factor_inverts_the_contact
         return np.asarray(fn(*args)), fn.lower(*args).as_text()
 
     (got, hlo_f), (want, hlo_x) = back("fused"), back("xla")
-    assert fused.CHOL_TARGET in hlo_f and fused.CHOL_TARGET not in hlo_x
+    for t in (fused.CHOL_TARGET, fused.SOLVE_TARGET):
+        assert t in hlo_f and t not in hlo_x
     scale, w = float(jnp.abs(w).max()), np.asarray(w)
     err_fused, err_xla = np.abs(got - w).max() / scale, np.abs(want - w).max() / scale
     assert err_xla < 1e-2 and err_fused <= 1.5 * err_xla
@@ -327,3 +328,32 @@ def test_fused_point_scatter_equals_the_xla_scatter_with_its_gradient(copies):
     np.testing.assert_allclose(np.asarray(out[:, :, 1]), 2.0 * np.asarray(got), rtol=1e-6,
                                atol=1e-6)
     assert batched.lower(two).as_text().count(fused.SCATTER_TARGET) == 1
+
+
+@pytest.mark.parametrize("copies, n, m", [(21, 72, 1), (8, 72, 9), (5, 15, 2)])
+def test_fused_slot_solve_is_xt_x_c_with_its_gradient_and_vmap(copies, n, m):
+    """``Xᵀ X c`` for whole and partial blocks of eight copies, one and several columns,
+    against float64, with the XLA einsums' gradient; a vmap is one call of all copies."""
+    rng = np.random.default_rng(4)
+    x = jnp.asarray(np.tril(rng.normal(size=(copies, n, n))), jnp.float32)
+    c = jnp.asarray(rng.normal(size=(n, m, copies)), jnp.float32)
+    got = np.asarray(jax.jit(fused.slot_solve)(x, c))
+    x64, c64 = np.asarray(x, np.float64), np.asarray(c, np.float64)
+    want = np.einsum("blk,lmb->kmb", x64, np.einsum("bkl,lmb->kmb", x64, c64))
+    np.testing.assert_allclose(got, want, atol=2e-6 * np.abs(want).max())
+
+    def loss(solve):
+        return jax.jit(jax.grad(lambda x, c: jnp.sum(jnp.sin(solve(x, c) / 50.0)), (0, 1)))
+
+    for g, w in zip(loss(fused.slot_solve)(x, c), loss(fused._xla_solve)(x, c), strict=True):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(w), atol=1e-5 * float(
+            jnp.abs(w).max()))
+    if copies % 3 == 0 or copies == 8:
+        s = 2 if copies == 8 else 3
+        xs = x.reshape((s, copies // s, n, n))
+        cs = jnp.moveaxis(c.reshape(n, m, s, copies // s), 2, 0)
+        batched = jax.jit(jax.vmap(fused.slot_solve))
+        v = np.asarray(batched(xs, cs))
+        np.testing.assert_allclose(np.moveaxis(v, 0, 2).reshape(got.shape), got, atol=1e-6 *
+                                   np.abs(got).max())
+        assert batched.lower(xs, cs).as_text().count(fused.SOLVE_TARGET) == 1

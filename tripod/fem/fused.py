@@ -52,6 +52,7 @@ TARGET = "tripod_corot_product"
 ROTATIONS_TARGET = "tripod_corot_rotations"
 CHOL_TARGET = "tripod_chol_inverse"
 SCATTER_TARGET = "tripod_point_scatter"
+SOLVE_TARGET = "tripod_slot_solve"
 #: g++ flags (with errno semantics g++ does not vectorise the rotations' square roots)
 FLAGS = ("-O3", "-march=native", "-fopenmp-simd", "-fno-math-errno", "-std=c++17")
 
@@ -121,6 +122,7 @@ def load() -> Path:
                                 platform="cpu")
     jax.ffi.register_ffi_target(SCATTER_TARGET, jax.ffi.pycapsule(lib.PointScatter),
                                 platform="cpu")
+    jax.ffi.register_ffi_target(SOLVE_TARGET, jax.ffi.pycapsule(lib.SlotSolve), platform="cpu")
     return so
 
 
@@ -357,3 +359,53 @@ def scatter_points(xla_scatter, pf, nodes, w, n_nodes: int):
         return xla_scatter(pf, nodes, w)
     load()
     return _scatter(xla_scatter, pf, nodes, w, jnp.zeros((n_nodes,), jnp.float32))
+
+
+def _solve_ffi(x, c):
+    # (B, n, n), (n, M, B) → (n, M, B)
+    return jax.ffi.ffi_call(SOLVE_TARGET, jax.ShapeDtypeStruct(c.shape, jnp.float32),
+                            vmap_method="sequential")(x, c)
+
+
+@jax.custom_batching.custom_vmap
+def _batched_solve(x, c):
+    return _solve_ffi(x, c)
+
+
+@_batched_solve.def_vmap
+def _batched_solve_rule(axis_size, in_batched, x, c):
+    # S mapped batches of B copies as one call of S·B (copy s·B + b): x's copies lead, c's
+    # are minor
+    x = x if in_batched[0] else jnp.broadcast_to(x, (axis_size,) + x.shape)
+    c = c if in_batched[1] else jnp.broadcast_to(c, (axis_size,) + c.shape)
+    b = x.shape[1]
+    out = _batched_solve(x.reshape((-1,) + x.shape[2:]),
+                         jnp.moveaxis(c, 0, -2).reshape(c.shape[1:-1] + (-1,)))
+    return jnp.moveaxis(out.reshape(out.shape[:-1] + (axis_size, b)), -2, 0), True
+
+
+def _xla_solve(x, c):
+    y = jnp.einsum("bkl,lmb->kmb", x, c)
+    return jnp.einsum("blk,lmb->kmb", x, y)
+
+
+@jax.custom_jvp
+def _solve(x, c):
+    return jax.lax.platform_dependent(x, c, cpu=_batched_solve, default=_xla_solve)
+
+
+@_solve.defjvp
+def _solve_jvp(primals, tangents):
+    return _solve(*primals), jax.jvp(_xla_solve, primals, tangents)[1]
+
+
+def slot_solve(x, c):
+    """``Xᵀ X c`` (n, M, B) for each copy's lower-triangular ``x`` (B, n, n) (the inverse
+    Cholesky factor of :func:`cholesky_inverse`, so ``W⁻¹ c``) and its M columns of ``c``
+    (n, M, B), in one C++ pass with eight copies in the vector lanes (float32 on CPU; other
+    backends and float64 run the same two products as XLA einsums, which also give the JVP).
+    """
+    if x.dtype != jnp.float32 or c.dtype != jnp.float32:
+        return _xla_solve(x, c)
+    load()
+    return _solve(x, c)

@@ -344,6 +344,7 @@ class SlotCorrection:
         # read W transposed into LAPACK's column-major layout (21 against 14 µs per
         # copy-step at 64 copies). The fused kernels do both in one C++ pass with eight
         # copies in the vector lanes (~40 → ~6 µs per copy-step at 1,024 copies)
+        self.fused = fused_kernels
         self.l_inv = (fused.cholesky_inverse(cholesky_lower_inverse, w) if fused_kernels
                       else cholesky_lower_inverse(w))
 
@@ -361,9 +362,14 @@ class SlotCorrection:
         """``Rᵀ Π W⁻¹ Π a`` at the slots (3, F, B) or (3, F, M, B) from a = P r' there (the
         same shape): what the P0 columns at the slots multiply."""
         f = self.idx.shape[0]
+        proj, rs = ((self.proj, self.rs) if a_s.ndim == 3
+                    else (self.proj[:, :, :, None], self.rs[:, :, :, None]))
+        ca = el.matvec(proj, a_s)  # (3, F, [M,] B)
+        if self.fused:  # both triangular products in one C++ pass, copies minor throughout
+            y = fused.slot_solve(self.l_inv, ca.reshape(3 * f, -1, ca.shape[-1]))
+            return el.tmatvec(rs, el.matvec(proj, y.reshape(ca.shape)))
         if a_s.ndim == 4:
             m = a_s.shape[2]
-            ca = el.matvec(self.proj[:, :, :, None], a_s)  # (3, F, M, B)
             # the two triangular products batch-leading, (B, 3F, M), between one transpose in
             # and one out: under vmap over the M columns the gather, the transpose and the
             # product fused into one loop that read the columns element by element (90 µs
@@ -372,15 +378,14 @@ class SlotCorrection:
             y = jnp.einsum("bkl,blm->bkm", self.l_inv, ct)
             y = jnp.einsum("blk,blm->bkm", self.l_inv, y)  # W⁻¹ C a
             y = materialise(jnp.transpose(y, (1, 2, 0))).reshape(ca.shape)
-            return el.tmatvec(self.rs[:, :, :, None], el.matvec(self.proj[:, :, :, None], y))
-        ca = el.matvec(self.proj, a_s)  # (3, F, B)
+            return el.tmatvec(rs, el.matvec(proj, y))
         # A batched matmul, not a broadcast multiply-and-sum: under a vmap over columns (how
         # the M-column case once ran) XLA CPU in jaxlib 0.10.2 miscompiles that sum for
         # batches of a few hundred copies and more (jax-ml/jax#39103; copies stopped being
         # independent at B >= 400; tested in tests/fem/test_contact.py). It was also 3x faster.
         y = jnp.einsum("bkl,lb->kb", self.l_inv, ca.reshape(3 * f, -1))
         y = jnp.einsum("blk,lb->kb", self.l_inv, y).reshape(ca.shape)  # W⁻¹ C a
-        return el.tmatvec(self.rs, el.matvec(self.proj, y))  # Rᵀ Π y at the slot nodes
+        return el.tmatvec(rs, el.matvec(proj, y))  # Rᵀ Π y at the slot nodes
 
     def roaming_part(self, q_r, shape):
         """``P0 Cᵣᵀ q_r``: the roaming slots' values q_r (3, K, B) or (3, K, M, B) through

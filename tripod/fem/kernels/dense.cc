@@ -5,7 +5,12 @@
 // positive definite W of a batch, for the contact slots' Woodbury factor (tripod.fem.precond.
 // SlotCorrection: W is 72 x 72 or 96 x 96 per copy and step on the robot).
 //   w (..., n, n), its lower triangle read; x (..., n, n), zero above the diagonal.
-// XLA CPU runs this as a LAPACK potrf per copy after a transpose into column-major order and
+// SlotSolve: W^-1 c = X^T X c for each copy's X = L^-1 (from CholInverse) and M right-hand
+// sides: the slot correction's two triangular products in every CG iteration and for the
+// cable columns.
+//   x (B, n, n) lower triangular; c (n, M, B), copies minor (the solver's layout); out (n, M, B).
+//
+// XLA CPU runs CholInverse as a LAPACK potrf per copy after a transpose into column-major order and
 // then the library's blocked triangular inverse (tripod.fem.precond.lower_inverse), ~40 us per
 // copy-step at 1,024 copies on the 2-core CPU. Here each block of eight copies is interleaved
 // into scratch (entry (i, j) of copy l at (i n + j) 8 + l), factored with every operation on
@@ -164,6 +169,74 @@ void CholInvBlock(const float* w, float* x, int64_t n, int64_t b0, int64_t nb, v
   }
 }
 
+// Copies [b0, b0 + nb) of out = X^T X c. Scratch: xt (n n) X's tiles in lanes, y and z (n M).
+void SlotSolveBlock(const float* x, const float* c, float* out, int64_t n, int64_t m,
+                    int64_t b_count, int64_t b0, int64_t nb, v8* xt, v8* y, v8* z) {
+  const int64_t nn = n * n;
+  if (nb == kLanes && n % 8 == 0) {
+    for (int64_t i = 0; i < n; ++i)
+      for (int64_t k = 0; k <= i; k += 8) {
+        const float* r[8];
+        for (int l = 0; l < 8; ++l) r[l] = x + (b0 + l) * nn + i * n + k;
+        Transpose8(r, xt + i * n + k);
+      }
+  } else {
+    for (int64_t i = 0; i < n; ++i)
+      for (int64_t k = 0; k <= i; ++k) {
+        v8 v = {};
+        for (int64_t l = 0; l < nb; ++l) v[l] = x[(b0 + l) * nn + i * n + k];
+        xt[i * n + k] = v;
+      }
+  }
+  for (int64_t q = 0; q < n * m; ++q) {  // c's rows (k, j) for the block, into z for now
+    v8 v = {};
+    if (nb == kLanes)
+      __builtin_memcpy(&v, c + q * b_count + b0, sizeof(v));
+    else
+      for (int64_t l = 0; l < nb; ++l) v[l] = c[q * b_count + b0 + l];
+    z[q] = v;
+  }
+  for (int64_t i = 0; i < n; ++i) {  // y = X c
+    const v8* xi = xt + i * n;
+    v8* yi = y + i * m;
+    for (int64_t j = 0; j < m; ++j) yi[j] = v8{};
+    for (int64_t k = 0; k <= i; ++k) {
+      const v8 a = xi[k];
+      const v8* ck = z + k * m;
+      for (int64_t j = 0; j < m; ++j) yi[j] += a * ck[j];
+    }
+  }
+  for (int64_t q = 0; q < n * m; ++q) z[q] = v8{};
+  for (int64_t i = 0; i < n; ++i) {  // z = X^T y
+    const v8* xi = xt + i * n;
+    const v8* yi = y + i * m;
+    for (int64_t k = 0; k <= i; ++k) {
+      const v8 a = xi[k];
+      v8* zk = z + k * m;
+      for (int64_t j = 0; j < m; ++j) zk[j] += a * yi[j];
+    }
+  }
+  for (int64_t q = 0; q < n * m; ++q) {
+    if (nb == kLanes)
+      __builtin_memcpy(out + q * b_count + b0, &z[q], sizeof(v8));
+    else
+      for (int64_t l = 0; l < nb; ++l) out[q * b_count + b0 + l] = z[q][l];
+  }
+}
+
+ffi::Error SlotSolveImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> c,
+                         ffi::ResultBuffer<ffi::F32> out) {
+  const auto xd = x.dimensions(), cd = c.dimensions();
+  if (xd.size() != 3 || xd[1] != xd[2] || cd.size() != 3 || cd[0] != xd[1] || cd[2] != xd[0])
+    return ffi::Error::InvalidArgument("x must be (B, n, n) and c (n, M, B)");
+  const int64_t b_count = xd[0], n = xd[1], m = cd[1];
+  ForBlocks(b_count, kLanes, n * n + 2 * n * m, [&](int64_t b0, int64_t nb, v8* s) {
+    SlotSolveBlock(x.typed_data(), c.typed_data(), out->typed_data(), n, m, b_count, b0, nb,
+                   s, s + n * n, s + n * n + n * m);
+  });
+  return ffi::Error::Success();
+}
+
 ffi::Error CholInvImpl(ffi::Buffer<ffi::F32> w, ffi::ResultBuffer<ffi::F32> x) {
   const auto d = w.dimensions();
   if (d.size() < 2 || d[d.size() - 1] != d[d.size() - 2])
@@ -182,5 +255,11 @@ ffi::Error CholInvImpl(ffi::Buffer<ffi::F32> w, ffi::ResultBuffer<ffi::F32> x) {
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(CholInverse, CholInvImpl,
                               ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SlotSolve, SlotSolveImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>());
