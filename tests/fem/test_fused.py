@@ -175,7 +175,8 @@ def test_the_custom_call_is_in_the_step_only_where_asked_for():
         u = jnp.zeros((3,), dtype)
         return jax.jit(fem.step).lower(sc.body, sc.params, s, u).as_text()
 
-    targets = (fused.TARGET, fused.ROTATIONS_TARGET, fused.SCATTER_TARGET)
+    targets = (fused.TARGET, fused.ROTATIONS_TARGET, fused.SCATTER_TARGET, fused.DOT_TARGET,
+               fused.CHOL_TARGET, fused.SOLVE_TARGET)
     on, off = hlo(_scene("fused")), hlo(_scene("xla"))
     assert all(t in on for t in targets) and not any(t in off for t in targets)
     f64 = leg_scene(config=fem.SimConfig(cg_iters=3, element_kernel="fused"))  # float64
@@ -357,3 +358,18 @@ def test_fused_slot_solve_is_xt_x_c_with_its_gradient_and_vmap(copies, n, m):
         np.testing.assert_allclose(np.moveaxis(v, 0, 2).reshape(got.shape), got, atol=1e-6 *
                                    np.abs(got).max())
         assert batched.lower(xs, cs).as_text().count(fused.SOLVE_TARGET) == 1
+
+
+@pytest.mark.parametrize("copies", [3, 600])
+def test_fused_column_dot_is_the_sum_over_nodes_with_its_gradient(copies):
+    """One block and a tail block of 512 copies."""
+    rng = np.random.default_rng(5)
+    cols = jnp.asarray(rng.normal(size=(3, 40, 9, copies)), jnp.float32)
+    r = jnp.asarray(rng.normal(size=(3, 40, copies)), jnp.float32)
+    got = np.asarray(jax.jit(fused.column_dot)(cols, r))
+    want = np.einsum("ancb,anb->cb", np.asarray(cols, np.float64), np.asarray(r, np.float64))
+    np.testing.assert_allclose(got, want, atol=1e-5 * np.abs(want).max())
+    g = jax.jit(jax.grad(lambda c, r: jnp.sum(jnp.sin(fused.column_dot(c, r))), (0, 1)))
+    gx = jax.grad(lambda c, r: jnp.sum(jnp.sin(fused._xla_column_dot(c, r))), (0, 1))
+    for a, b in zip(g(cols, r), gx(cols, r), strict=True):  # (sin' at round-off apart)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-4)

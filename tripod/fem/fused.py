@@ -53,6 +53,7 @@ ROTATIONS_TARGET = "tripod_corot_rotations"
 CHOL_TARGET = "tripod_chol_inverse"
 SCATTER_TARGET = "tripod_point_scatter"
 SOLVE_TARGET = "tripod_slot_solve"
+DOT_TARGET = "tripod_column_dot"
 #: g++ flags (with errno semantics g++ does not vectorise the rotations' square roots)
 FLAGS = ("-O3", "-march=native", "-fopenmp-simd", "-fno-math-errno", "-std=c++17")
 
@@ -123,6 +124,7 @@ def load() -> Path:
     jax.ffi.register_ffi_target(SCATTER_TARGET, jax.ffi.pycapsule(lib.PointScatter),
                                 platform="cpu")
     jax.ffi.register_ffi_target(SOLVE_TARGET, jax.ffi.pycapsule(lib.SlotSolve), platform="cpu")
+    jax.ffi.register_ffi_target(DOT_TARGET, jax.ffi.pycapsule(lib.ColumnDot), platform="cpu")
     return so
 
 
@@ -215,6 +217,9 @@ def _scatter_ffi(pf, nodes, w, n_nodes):
 _batched_call = _folding(_ffi, 4)  # p, Q, lam, mu
 _batched_rotations = _folding(_rotations_ffi, 1)  # x
 _batched_scatter = _folding(_scatter_ffi, 1)  # pf
+_batched_dot = _folding(lambda cols, r: jax.ffi.ffi_call(
+    DOT_TARGET, jax.ShapeDtypeStruct(cols.shape[2:], jnp.float32), vmap_method="sequential")(
+        cols, r), 2)  # (3, N, C, B), (3, N, B) → (C, B)
 
 
 def _call(p, Q, lam, mu, tets, grad_n, vol, shift: float):
@@ -409,3 +414,27 @@ def slot_solve(x, c):
         return _xla_solve(x, c)
     load()
     return _solve(x, c)
+
+
+def _xla_column_dot(cols, r):
+    return jnp.sum(cols * r[:, :, None, :], axis=(0, 1))
+
+
+@jax.custom_jvp
+def _column_dot(cols, r):
+    return jax.lax.platform_dependent(cols, r, cpu=_batched_dot, default=_xla_column_dot)
+
+
+@_column_dot.defjvp
+def _column_dot_jvp(primals, tangents):
+    return _column_dot(*primals), jax.jvp(_xla_column_dot, primals, tangents)[1]
+
+
+def column_dot(cols, r):
+    """``Σ_{a,n} cols[a, n, c] r[a, n]`` per copy, (C, B), for columns ``cols`` (3, N, C, B)
+    and a field ``r`` (3, N, B): the cable rows J P r from the held columns P Jᵀ, in one C++
+    pass (float32 on CPU; the JVP and other backends from the same sum in XLA)."""
+    if cols.dtype != jnp.float32 or r.dtype != jnp.float32:
+        return _xla_column_dot(cols, r)
+    load()
+    return _column_dot(cols, r)

@@ -12,10 +12,12 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import jax.scipy.linalg
 
 from tripod.fem import cables as cab
 from tripod.fem import contact as con
 from tripod.fem import elements as el
+from tripod.fem import fused
 from tripod.fem.operators import TINY, Ops, dot
 from tripod.fem.xla import materialise
 
@@ -111,6 +113,13 @@ def plain_solve(ops: Ops, rhs, delta_c, cable_force, iters: int):
     return delta, r, n
 
 
+def _cholesky_inverse(w):
+    """L⁻¹ of the lower Cholesky factor of each of ``w`` (B, n, n), any n (XLA; other backends
+    and float64)."""
+    eye = jnp.broadcast_to(jnp.eye(w.shape[-1], dtype=w.dtype), w.shape)
+    return jax.scipy.linalg.solve_triangular(jnp.linalg.cholesky(w), eye, lower=True)
+
+
 @jax.named_scope("cable_columns")
 def cable_columns(ops: Ops, grad, active):
     """Preconditioned cable columns P Jᵀ (3, N, C, B) of the active cables, and the projector
@@ -172,9 +181,18 @@ def kkt_solve(ops: Ops, grad, rhs, c, active, iters: int, delta_c=None):
         delta, _, r, n = pcg(ops, rhs, x0, _plain_split(ops), iters, None, _no_split)
         return delta, jnp.zeros_like(c), r, n
     pcols, W = cable_columns(ops, grad, active)
+    if ops.fused:
+        # W (symmetric positive definite) factored once per linearisation and applied in C++.
+        # Not LAPACK: its batched kernels split big batches over XLA's intra-op pool and wait
+        # for the parts on a pool thread, and two such calls at once on the 2-core CPU's
+        # 2-thread pool wait for each other forever (every step program at 4,096 copies hung)
+        w_inv = fused.cholesky_inverse(_cholesky_inverse, W)
 
-    def w_solve(y):  # y (C, B)
-        return jnp.linalg.solve(W, y.T[..., None])[..., 0].T
+        def w_solve(y):  # y (C, B)
+            return fused.slot_solve(w_inv, y[:, None, :])[:, 0, :]
+    else:
+        def w_solve(y):  # y (C, B)
+            return jnp.linalg.solve(W, y.T[..., None])[..., 0].T
 
     def combine(coef):  # Σ_j P Jᵀ_j coef_j → (3, N, B)
         # unrolled: XLA CPU turned the multiply-and-reduce over the cable axis into an XNNPACK
@@ -192,7 +210,9 @@ def kkt_solve(ops: Ops, grad, rhs, c, active, iters: int, delta_c=None):
 
     def split_last(r):
         """``split`` without P r: J P r = (P Jᵀ)ᵀ r (P is symmetric), from the columns held."""
-        y = w_solve(jnp.sum(pcols * r[:, :, None, :], axis=(0, 1)) * active) * active
+        jpr = (fused.column_dot(pcols, r) if ops.fused  # (XLA's sum: 145 µs at 4,096 copies)
+               else jnp.sum(pcols * r[:, :, None, :], axis=(0, 1)))
+        y = w_solve(jpr * active) * active
         return r - jac_t(y) * ops.free, y
 
     delta0 = x0 + combine(w_solve((c - (jac(x0) if delta_c is not None else 0.0)) * active))
@@ -284,7 +304,8 @@ def rigid_balance(ops: Ops, delta, r):
     torque = jnp.sum(jnp.cross(d, rk, axis=0), 1)
     inertia = el.second_moment(d, m)  # (3, 3, B)
     dv = -force / mt
-    dw = -jnp.linalg.solve(jnp.moveaxis(inertia, -1, 0), torque.T[..., None])[..., 0].T
+    # closed form, not LAPACK's batched LU: see ``kkt_solve``'s W
+    dw = -el.matvec(el.inverse3(inertia), torque)
     corr = dv[:, None, :] + jnp.cross(dw[:, None, :], d, axis=0)
     cs = ops.contact
     if isinstance(cs, con.SmoothContact):  # faded out as the floor takes the weight

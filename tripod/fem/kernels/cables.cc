@@ -6,6 +6,11 @@
 // XLA CPU broadcasts the products to (3, C, P, K, B), transposes them and scatters them
 // (~4 us per copy and call at 1,024 copies on the 2-core CPU); here each block of 64 copies
 // zeroes its part of out and adds the weighted rows in, row by row.
+//
+// ColumnDot: y[c] = sum_k cols[k, c] r[k] per copy, cols (3, N, C, B) and r (3, N, B) read as
+// (K, C, B) and (K, B), y (C, B): J P r from the held cable columns P J^T (tripod.fem.solver.
+// kkt_solve). XLA CPU runs this sum over the leading axes as a YNNPACK reduction at 5 us per
+// copy at 1,024 copies and 145 at 4,096 (every other way of writing it: 33-90).
 #include <algorithm>
 #include <cstdint>
 #include <thread>
@@ -17,7 +22,8 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-constexpr int64_t kBlock = 64;  // copies per block
+constexpr int64_t kBlock = 64;      // copies per block
+constexpr int64_t kDotBlock = 512;  // copies per block of ColumnDot
 
 ffi::Error PointScatterImpl(ffi::Buffer<ffi::F32> pf, ffi::Buffer<ffi::S32> nodes,
                             ffi::Buffer<ffi::F32> w, ffi::ResultBuffer<ffi::F32> out) {
@@ -58,7 +64,52 @@ ffi::Error PointScatterImpl(ffi::Buffer<ffi::F32> pf, ffi::Buffer<ffi::S32> node
   return ffi::Error::Success();
 }
 
+ffi::Error ColumnDotImpl(ffi::Buffer<ffi::F32> cols, ffi::Buffer<ffi::F32> r,
+                         ffi::ResultBuffer<ffi::F32> y) {
+  const auto cd = cols.dimensions(), rd = r.dimensions();
+  if (cd.size() != 4 || rd.size() != 3 || cd[0] != rd[0] || cd[1] != rd[1] || cd[3] != rd[2])
+    return ffi::Error::InvalidArgument("cols (3, N, C, B) and r (3, N, B)");
+  const int64_t k_count = cd[0] * cd[1], c_count = cd[2], b_count = cd[3];
+  const float* col = cols.typed_data();
+  const float* rv = r.typed_data();
+  float* out = y->typed_data();
+  // wide blocks: each (k, c) row of a block is one stretch of memory, so a block touches a
+  // page per row only once per kDotBlock copies (64 copies ran at 9 GB/s)
+  const int64_t blocks = (b_count + kDotBlock - 1) / kDotBlock;
+  const int64_t workers = std::max<int64_t>(
+      1, std::min<int64_t>(blocks, std::thread::hardware_concurrency()));
+  auto work = [&](int64_t t) {
+    std::vector<float> acc(c_count * kDotBlock);
+    for (int64_t blk = t; blk < blocks; blk += workers) {
+      const int64_t b0 = blk * kDotBlock, nb = std::min(kDotBlock, b_count - b0);
+      std::fill(acc.begin(), acc.end(), 0.0f);
+      for (int64_t k = 0; k < k_count; ++k) {
+        const float* rk = rv + k * b_count + b0;
+        for (int64_t c = 0; c < c_count; ++c) {
+          const float* ck = col + (k * c_count + c) * b_count + b0;
+          float* a = acc.data() + c * kDotBlock;
+#pragma omp simd
+          for (int64_t b = 0; b < nb; ++b) a[b] += ck[b] * rk[b];
+        }
+      }
+      for (int64_t c = 0; c < c_count; ++c)
+        std::copy_n(acc.data() + c * kDotBlock, nb, out + c * b_count + b0);
+    }
+  };
+  std::vector<std::thread> pool;
+  for (int64_t t = 1; t < workers; ++t) pool.emplace_back(work, t);
+  work(0);
+  for (auto& th : pool) th.join();
+  return ffi::Error::Success();
+}
+
 }  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(ColumnDot, ColumnDotImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(PointScatter, PointScatterImpl,
                               ffi::Ffi::Bind()
