@@ -2,10 +2,18 @@
 body calls ``fem.step_batch`` twice on the same state.
 
 It compiles, is dispatched, and then ``block_until_ready`` waits forever with the process at
-0 % CPU. Not a library code path (every shipped program calls the step once per scan body);
-kept to test XLA versions and flags against. Prints ``done`` when the run finished::
+0 % CPU. The cause (gdb, 2026-12-25): both threads of XLA's intra-op pool sat in
+``lapack_strsm_ffi`` → ``jax::ParallelBatchMap`` → ``BlockingCounter::Wait``: jaxlib's
+batched LAPACK kernels split a batch into tasks on that same pool and wait for them on a pool
+thread, so two such calls running at once on a 2-thread pool wait for each other forever
+(the two independent steps here; at 4,096 copies every step program, whose cable and balance
+solves were batched LU solves). Since then the fused step calls no LAPACK kernel (the cable
+matrix and the contact slots are factored and solved by the C++ kernels, the balance's 3 × 3
+inverse in closed form): 5 of 5 runs of this finished, against 1 of 2 on the tree before.
+``--element-kernel xla`` keeps the LAPACK solves, to test XLA versions and flags against::
 
     timeout 60 python experiments/xla_hang_repro.py --copies 8
+    timeout 60 python experiments/xla_hang_repro.py --copies 8 --element-kernel xla
     XLA_FLAGS=--xla_cpu_use_thunk_runtime=false timeout 60 python experiments/xla_hang_repro.py
 """
 
@@ -19,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tripod import fem
-from tripod.robot.scenes import study_floor, tripod_scene
+from tripod.robot.scenes import robot_config, study_floor, tripod_scene
 
 
 def main(argv=None):
@@ -27,8 +35,11 @@ def main(argv=None):
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--copies", type=int, default=8)
     p.add_argument("--steps", type=int, default=5)
+    p.add_argument("--element-kernel", default="auto", choices=("auto", "xla", "fused"))
     a = p.parse_args(argv)
-    sc = tripod_scene("tripod_coarse", floor=study_floor(1, "smooth"), dtype=jnp.float32)
+    cfg = robot_config("smooth").replace(element_kernel=a.element_kernel)
+    sc = tripod_scene("tripod_coarse", floor=study_floor(1, "smooth"), dtype=jnp.float32,
+                      config=cfg)
     body, params = sc.body, sc.params
     s0 = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (a.copies,) + x.shape),
                                 sc.settled)

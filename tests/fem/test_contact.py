@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tripod import fem
-from tripod.fem import operators, solver
+from tripod.fem import fused, operators, solver
 from tripod.fem.mesh import box_mesh
 from tripod.robot import geometry as geo
 from tripod.robot.pose import fit_pose, rotation_zyx
@@ -310,14 +310,18 @@ def test_study_robot_mesh_runs_through_the_scene_builder(reference_dir, rollout_
     assert float(sc.body.config.floor.gap(s.x).min()) > -0.5
 
 
+@pytest.mark.parametrize("kernel", ["xla", "fused"])
 @pytest.mark.parametrize("roaming", [0, 4])
-def test_contact_slot_correction_is_exact_at_large_batches(roaming):
+def test_contact_slot_correction_is_exact_at_large_batches(roaming, kernel):
     """The Woodbury slot correction on (3, N, M, B) columns at B = 512 against float64 numpy,
     without and with roaming slots (the last ``roaming`` slots, whose P0 columns are per
-    copy). A broadcast multiply-and-sum here was miscompiled by XLA CPU (jaxlib 0.10.2,
-    jax-ml/jax #39103) for B >= ~400: copies stopped being independent. Must fail if that
-    comes back."""
+    copy), with XLA's triangular products and with the C++ slot solve. A broadcast
+    multiply-and-sum here was miscompiled by XLA CPU (jaxlib 0.10.2, jax-ml/jax #39103) for
+    B >= ~400: copies stopped being independent. Must fail if that comes back."""
     from tripod.fem.precond import SlotCorrection as _SlotCorrection
+
+    if kernel == "fused" and fused.resolve("auto") != "fused":
+        pytest.skip("the fused kernels do not build here")
 
     rng = np.random.default_rng(0)
     n, f, m, b = 40, 32, 9, 512
@@ -329,6 +333,7 @@ def test_contact_slot_correction_is_exact_at_large_batches(roaming):
     sc.p0s = jnp.asarray(rng.normal(size=(3 * n, 3 * n)) / n, jnp.float32)
     sc.loc = sc.idx[:f - roaming]  # the slot candidates are all n nodes
     sc.static = False  # slots chosen per copy (F < S)
+    sc.fused = kernel == "fused"
     sc.n_roam = roaming
     sc.cols_r = jnp.asarray(rng.normal(size=(b, 3 * roaming, 3 * n)) / n, jnp.float32)
     R = jnp.asarray(rng.normal(size=(3, 3, n, b)), jnp.float32)

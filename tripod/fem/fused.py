@@ -116,15 +116,18 @@ def load() -> Path:
         lib = ctypes.cdll.LoadLibrary(str(so))
     except OSError as e:  # an unwritable cache, a compiler that does not run, a bad build
         raise FusedKernelError(f"building or loading {so} failed: {e}") from None
-    jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.CorotProduct), platform="cpu")
-    jax.ffi.register_ffi_target(ROTATIONS_TARGET, jax.ffi.pycapsule(lib.CorotRotations),
-                                platform="cpu")
-    jax.ffi.register_ffi_target(CHOL_TARGET, jax.ffi.pycapsule(lib.CholInverse),
-                                platform="cpu")
-    jax.ffi.register_ffi_target(SCATTER_TARGET, jax.ffi.pycapsule(lib.PointScatter),
-                                platform="cpu")
-    jax.ffi.register_ffi_target(SOLVE_TARGET, jax.ffi.pycapsule(lib.SlotSolve), platform="cpu")
-    jax.ffi.register_ffi_target(DOT_TARGET, jax.ffi.pycapsule(lib.ColumnDot), platform="cpu")
+    targets = {TARGET: lib.CorotProduct, ROTATIONS_TARGET: lib.CorotRotations,
+               CHOL_TARGET: lib.CholInverse, SCATTER_TARGET: lib.PointScatter,
+               SOLVE_TARGET: lib.SlotSolve, DOT_TARGET: lib.ColumnDot}
+    for name, fn in targets.items():
+        try:
+            jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(fn), platform="cpu")
+        except jax.errors.JaxRuntimeError as e:
+            # XLA keeps the first registration of a name for the process: a later build
+            # (another kernel folder, after ``load.cache_clear()``) is built and loaded, and
+            # the calls keep going to the first
+            if "Duplicate FFI handler registration" not in str(e):
+                raise
     return so
 
 
@@ -394,14 +397,22 @@ def _xla_solve(x, c):
     return jnp.einsum("blk,lmb->kmb", x, y)
 
 
-@jax.custom_jvp
-def _solve(x, c):
-    return jax.lax.platform_dependent(x, c, cpu=_batched_solve, default=_xla_solve)
+def _with_xla_jvp(kernel, xla):
+    """``kernel`` on CPU and ``xla`` elsewhere, with ``xla``'s JVP (the kernels compute what
+    the XLA forms do, so their derivatives are the XLA forms' own)."""
+
+    @jax.custom_jvp
+    def call(*args):
+        return jax.lax.platform_dependent(*args, cpu=kernel, default=xla)
+
+    @call.defjvp
+    def _jvp(primals, tangents):
+        return call(*primals), jax.jvp(xla, primals, tangents)[1]
+
+    return call
 
 
-@_solve.defjvp
-def _solve_jvp(primals, tangents):
-    return _solve(*primals), jax.jvp(_xla_solve, primals, tangents)[1]
+_solve = _with_xla_jvp(_batched_solve, _xla_solve)
 
 
 def slot_solve(x, c):
@@ -420,14 +431,7 @@ def _xla_column_dot(cols, r):
     return jnp.sum(cols * r[:, :, None, :], axis=(0, 1))
 
 
-@jax.custom_jvp
-def _column_dot(cols, r):
-    return jax.lax.platform_dependent(cols, r, cpu=_batched_dot, default=_xla_column_dot)
-
-
-@_column_dot.defjvp
-def _column_dot_jvp(primals, tangents):
-    return _column_dot(*primals), jax.jvp(_xla_column_dot, primals, tangents)[1]
+_column_dot = _with_xla_jvp(_batched_dot, _xla_column_dot)
 
 
 def column_dot(cols, r):
