@@ -34,6 +34,9 @@ def test_wheel_holds_the_package_data(wheel):
     assert {f"tripod/robot/gaits/dir{d:03d}.json" for d in (0, 90, 180, 270)} <= names
     assert {f"tripod/robot/gaits/smooth/{f}.json"
             for f in ("dir000", "dir090", "check-robust")} <= names
+    # the C++ kernels' sources and their shared header (compiled on first use)
+    assert {f"tripod/fem/kernels/{f}" for f in ("corot.cc", "dense.cc", "cables.cc",
+                                                "blocks.h")} <= names
     for p in ("tripod_walk", "tripod_walk_raw"):
         assert f"tripod/_data/policies/{p}/config.json" in names
         assert any(n.startswith(f"tripod/_data/policies/{p}/final/") for n in names)

@@ -50,6 +50,8 @@ SOURCES = tuple(Path(__file__).with_name("kernels") / f for f in ("corot.cc", "d
                                                                        "cables.cc"))
 TARGET = "tripod_corot_product"
 ROTATIONS_TARGET = "tripod_corot_rotations"
+#: the header the sources share (in the build's cache key)
+HEADER = SOURCES[0].with_name("blocks.h")
 CHOL_TARGET = "tripod_chol_inverse"
 SCATTER_TARGET = "tripod_point_scatter"
 SOLVE_TARGET = "tripod_slot_solve"
@@ -106,7 +108,7 @@ def load() -> Path:
     """Compile (unless a build of this source, jaxlib, compiler and host exists) and register
     the custom call; the shared library's path. Raises :class:`FusedKernelError`."""
     cxx = _compiler()
-    src = b"".join(f.read_bytes() for f in SOURCES)
+    src = b"".join(f.read_bytes() for f in SOURCES + (HEADER,))
     key = hashlib.sha256(src + jaxlib.__version__.encode() + cxx.encode()
                          + " ".join(FLAGS).encode() + _host()).hexdigest()[:16]
     so = kernel_dir() / f"corot-{key}.so"

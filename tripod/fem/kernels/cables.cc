@@ -16,6 +16,7 @@
 #include <thread>
 #include <vector>
 
+#include "blocks.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -36,31 +37,21 @@ ffi::Error PointScatterImpl(ffi::Buffer<ffi::F32> pf, ffi::Buffer<ffi::S32> node
   const int32_t* id = nodes.typed_data();
   const float* wt = w.typed_data();
   float* dst = out->typed_data();
-  const int64_t blocks = (b_count + kBlock - 1) / kBlock;
-  const int64_t workers = std::max<int64_t>(
-      1, std::min<int64_t>(blocks, std::thread::hardware_concurrency()));
-  auto work = [&](int64_t t) {
-    for (int64_t blk = t; blk < blocks; blk += workers) {
-      const int64_t b0 = blk * kBlock, nb = std::min(kBlock, b_count - b0);
-      for (int64_t r = 0; r < 3 * n; ++r) std::fill_n(dst + r * b_count + b0, nb, 0.0f);
-      for (int64_t q = 0; q < cp; ++q)
-        for (int64_t k = 0; k < k_count; ++k) {
-          const float a = wt[q * k_count + k];
-          if (a == 0.0f) continue;  // padding
-          const int64_t m = id[q * k_count + k];
-          for (int c = 0; c < 3; ++c) {
-            const float* s = src + (c * cp + q) * b_count + b0;
-            float* d = dst + (c * n + m) * b_count + b0;
+  tripod::ForBlocks<float>(b_count, kBlock, 0, [&](int64_t b0, int64_t nb, float*) {
+    for (int64_t r = 0; r < 3 * n; ++r) std::fill_n(dst + r * b_count + b0, nb, 0.0f);
+    for (int64_t q = 0; q < cp; ++q)
+      for (int64_t k = 0; k < k_count; ++k) {
+        const float a = wt[q * k_count + k];
+        if (a == 0.0f) continue;  // padding
+        const int64_t m = id[q * k_count + k];
+        for (int c = 0; c < 3; ++c) {
+          const float* s = src + (c * cp + q) * b_count + b0;
+          float* d = dst + (c * n + m) * b_count + b0;
 #pragma omp simd
-            for (int64_t b = 0; b < nb; ++b) d[b] += a * s[b];
-          }
+          for (int64_t b = 0; b < nb; ++b) d[b] += a * s[b];
         }
-    }
-  };
-  std::vector<std::thread> pool;
-  for (int64_t t = 1; t < workers; ++t) pool.emplace_back(work, t);
-  work(0);
-  for (auto& th : pool) th.join();
+      }
+  });
   return ffi::Error::Success();
 }
 
@@ -75,31 +66,21 @@ ffi::Error ColumnDotImpl(ffi::Buffer<ffi::F32> cols, ffi::Buffer<ffi::F32> r,
   float* out = y->typed_data();
   // wide blocks: each (k, c) row of a block is one stretch of memory, so a block touches a
   // page per row only once per kDotBlock copies (64 copies ran at 9 GB/s)
-  const int64_t blocks = (b_count + kDotBlock - 1) / kDotBlock;
-  const int64_t workers = std::max<int64_t>(
-      1, std::min<int64_t>(blocks, std::thread::hardware_concurrency()));
-  auto work = [&](int64_t t) {
-    std::vector<float> acc(c_count * kDotBlock);
-    for (int64_t blk = t; blk < blocks; blk += workers) {
-      const int64_t b0 = blk * kDotBlock, nb = std::min(kDotBlock, b_count - b0);
-      std::fill(acc.begin(), acc.end(), 0.0f);
-      for (int64_t k = 0; k < k_count; ++k) {
-        const float* rk = rv + k * b_count + b0;
-        for (int64_t c = 0; c < c_count; ++c) {
-          const float* ck = col + (k * c_count + c) * b_count + b0;
-          float* a = acc.data() + c * kDotBlock;
+  tripod::ForBlocks<float>(b_count, kDotBlock, c_count * kDotBlock,
+                           [&](int64_t b0, int64_t nb, float* acc) {
+    std::fill_n(acc, c_count * kDotBlock, 0.0f);
+    for (int64_t k = 0; k < k_count; ++k) {
+      const float* rk = rv + k * b_count + b0;
+      for (int64_t c = 0; c < c_count; ++c) {
+        const float* ck = col + (k * c_count + c) * b_count + b0;
+        float* a = acc + c * kDotBlock;
 #pragma omp simd
-          for (int64_t b = 0; b < nb; ++b) a[b] += ck[b] * rk[b];
-        }
+        for (int64_t b = 0; b < nb; ++b) a[b] += ck[b] * rk[b];
       }
-      for (int64_t c = 0; c < c_count; ++c)
-        std::copy_n(acc.data() + c * kDotBlock, nb, out + c * b_count + b0);
     }
-  };
-  std::vector<std::thread> pool;
-  for (int64_t t = 1; t < workers; ++t) pool.emplace_back(work, t);
-  work(0);
-  for (auto& th : pool) th.join();
+    for (int64_t c = 0; c < c_count; ++c)
+      std::copy_n(acc + c * kDotBlock, nb, out + c * b_count + b0);
+  });
   return ffi::Error::Success();
 }
 

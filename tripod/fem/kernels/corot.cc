@@ -29,6 +29,7 @@
 #include <thread>
 #include <vector>
 
+#include "blocks.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -99,25 +100,6 @@ void Block(const float* p, const float* q, const float* lam, const float* mu,
   for (int64_t r = 0; r < 3 * n; ++r) std::copy_n(so + r * kBlock, nb, out + r * b_count + b0);
 }
 
-// Runs body(b0, nb, scratch_a, scratch_b) for the blocks of `block` copies of a batch of
-// b_count, on one thread per core (at most one per block); thread w takes blocks w, w + T, …
-// with scratch of its own (size_a and size_b floats).
-template <typename Body>
-void ForBlocks(int64_t b_count, int64_t block, int64_t size_a, int64_t size_b, Body body) {
-  const int64_t blocks = (b_count + block - 1) / block;
-  const int64_t workers = std::max<int64_t>(
-      1, std::min<int64_t>(blocks, std::thread::hardware_concurrency()));
-  auto work = [&](int64_t w) {
-    std::vector<float> a(size_a), b(size_b);
-    for (int64_t k = w; k < blocks; k += workers)
-      body(k * block, std::min(block, b_count - k * block), a.data(), b.data());
-  };
-  std::vector<std::thread> pool;
-  for (int64_t w = 1; w < workers; ++w) pool.emplace_back(work, w);
-  work(0);
-  for (auto& th : pool) th.join();
-}
-
 ffi::Error Impl(ffi::Buffer<ffi::F32> p, ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> lam,
                 ffi::Buffer<ffi::F32> mu, ffi::Buffer<ffi::S32> tets,
                 ffi::Buffer<ffi::F32> grad, ffi::Buffer<ffi::F32> vol,
@@ -125,8 +107,9 @@ ffi::Error Impl(ffi::Buffer<ffi::F32> p, ffi::Buffer<ffi::F32> q, ffi::Buffer<ff
   const auto pd = p.dimensions();
   if (pd.size() != 3 || pd[0] != 3) return ffi::Error::InvalidArgument("p must be (3, N, B)");
   const int64_t n = pd[1], b_count = pd[2], e_count = tets.dimensions()[0];
-  ForBlocks(b_count, kBlock, 3 * n * kBlock, 3 * n * kBlock,
-            [&](int64_t b0, int64_t nb, float* sp, float* so) {
+  tripod::ForBlocks<float>(b_count, kBlock, 6 * n * kBlock,
+            [&](int64_t b0, int64_t nb, float* sp) {
+              float* so = sp + 3 * n * kBlock;
               Block(p.typed_data(), q.typed_data(), lam.typed_data(), mu.typed_data(),
                     tets.typed_data(), grad.typed_data(), vol.typed_data(),
                     shift.typed_data()[0], out->typed_data(), n, e_count, b_count, b0, nb, sp,
@@ -210,8 +193,9 @@ ffi::Error RotImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::S32> tets,
   const auto xd = x.dimensions();
   if (xd.size() != 3 || xd[0] != 3) return ffi::Error::InvalidArgument("x must be (3, N, B)");
   const int64_t n = xd[1], b_count = xd[2], e_count = tets.dimensions()[0];
-  ForBlocks(b_count, kRotBlock, 3 * n * kRotBlock, 9 * n * kRotBlock,
-            [&](int64_t b0, int64_t nb, float* xs, float* acc) {
+  tripod::ForBlocks<float>(b_count, kRotBlock, 12 * n * kRotBlock,
+            [&](int64_t b0, int64_t nb, float* xs) {
+              float* acc = xs + 3 * n * kRotBlock;
               RotBlock(x.typed_data(), tets.typed_data(), rest.typed_data(), w.typed_data(),
                        nvi.typed_data(), q->typed_data(), r->typed_data(), xs, acc, n, e_count,
                        b_count, b0, nb);

@@ -25,6 +25,7 @@
 #include <thread>
 #include <vector>
 
+#include "blocks.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -33,24 +34,6 @@ namespace {
 
 constexpr int64_t kLanes = 8;
 typedef float v8 __attribute__((vector_size(32)));
-
-// Runs body(b0, nb, scratch) for the blocks of `block` copies of a batch of b_count, on one
-// thread per core (at most one per block), each thread with scratch of its own (size floats).
-template <typename Body>
-void ForBlocks(int64_t b_count, int64_t block, int64_t size, Body body) {
-  const int64_t blocks = (b_count + block - 1) / block;
-  const int64_t workers = std::max<int64_t>(
-      1, std::min<int64_t>(blocks, std::thread::hardware_concurrency()));
-  auto work = [&](int64_t w) {
-    std::vector<v8> s(size);
-    for (int64_t k = w; k < blocks; k += workers)
-      body(k * block, std::min(block, b_count - k * block), s.data());
-  };
-  std::vector<std::thread> pool;
-  for (int64_t w = 1; w < workers; ++w) pool.emplace_back(work, w);
-  work(0);
-  for (auto& th : pool) th.join();
-}
 
 // The 8 x 8 block of eight rows (r[l] + j, j < 8) as eight lane vectors: out[j][l] = r[l][j].
 inline void Transpose8(const float* const r[8], v8* out) {
@@ -230,7 +213,7 @@ ffi::Error SlotSolveImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> c,
   if (xd.size() != 3 || xd[1] != xd[2] || cd.size() != 3 || cd[0] != xd[1] || cd[2] != xd[0])
     return ffi::Error::InvalidArgument("x must be (B, n, n) and c (n, M, B)");
   const int64_t b_count = xd[0], n = xd[1], m = cd[1];
-  ForBlocks(b_count, kLanes, n * n + 2 * n * m, [&](int64_t b0, int64_t nb, v8* s) {
+  tripod::ForBlocks<v8>(b_count, kLanes, n * n + 2 * n * m, [&](int64_t b0, int64_t nb, v8* s) {
     SlotSolveBlock(x.typed_data(), c.typed_data(), out->typed_data(), n, m, b_count, b0, nb,
                    s, s + n * n, s + n * n + n * m);
   });
@@ -245,7 +228,7 @@ ffi::Error CholInvImpl(ffi::Buffer<ffi::F32> w, ffi::ResultBuffer<ffi::F32> x) {
   int64_t b_count = 1;
   for (size_t k = 0; k + 2 < d.size(); ++k) b_count *= d[k];
   if (n > 256) return ffi::Error::InvalidArgument("w larger than 256 x 256");
-  ForBlocks(b_count, kLanes, 2 * n * n + 8, [&](int64_t b0, int64_t nb, v8* s) {
+  tripod::ForBlocks<v8>(b_count, kLanes, 2 * n * n + 8, [&](int64_t b0, int64_t nb, v8* s) {
     CholInvBlock(w.typed_data(), x->typed_data(), n, b0, nb, s, s + n * n);
   });
   return ffi::Error::Success();
