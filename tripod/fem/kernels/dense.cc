@@ -56,27 +56,35 @@ inline void Transpose8(const float* const r[8], v8* out) {
   }
 }
 
+// The lower triangles of copies [b0, b0 + nb) of the n x n matrices m, in lanes: out[i n + j]
+// [l] = m[b0 + l][i][j] for j <= i (whole 8 x 8 tiles on the diagonal, so a few entries above
+// it too); the lanes of missing copies get `pad` on the diagonal and 0 elsewhere.
+void LowerToLanes(const float* m, int64_t n, int64_t b0, int64_t nb, float pad, v8* out) {
+  const int64_t nn = n * n;
+  if (nb == kLanes && n % 8 == 0) {
+    for (int64_t i = 0; i < n; ++i)
+      for (int64_t j = 0; j <= i; j += 8) {
+        const float* r[8];
+        for (int l = 0; l < 8; ++l) r[l] = m + (b0 + l) * nn + i * n + j;
+        Transpose8(r, out + i * n + j);
+      }
+    return;
+  }
+  for (int64_t i = 0; i < n; ++i)
+    for (int64_t j = 0; j <= i; ++j) {
+      v8 v;
+      for (int64_t l = 0; l < kLanes; ++l)
+        v[l] = l < nb ? m[(b0 + l) * nn + i * n + j] : (i == j ? pad : 0.0f);
+      out[i * n + j] = v;
+    }
+}
+
 // Copies [b0, b0 + nb) of w (n x n each) → x. Scratch: a (n n) and xi (n n) lanes.
 void CholInvBlock(const float* w, float* x, int64_t n, int64_t b0, int64_t nb, v8* a,
                   v8* xi) {
   const int64_t nn = n * n;
   const bool fast = nb == kLanes && n % 8 == 0;  // whole 8 x 8 tiles
-  if (fast) {
-    for (int64_t i = 0; i < n; ++i)
-      for (int64_t j = 0; j <= i; j += 8) {
-        const float* r[8];
-        for (int l = 0; l < 8; ++l) r[l] = w + (b0 + l) * nn + i * n + j;
-        Transpose8(r, a + i * n + j);
-      }
-  } else {
-    for (int64_t i = 0; i < n; ++i)
-      for (int64_t j = 0; j <= i; ++j) {
-        v8 v;
-        for (int64_t l = 0; l < kLanes; ++l)  // unused lanes: the identity, harmlessly
-          v[l] = l < nb ? w[(b0 + l) * nn + i * n + j] : (i == j ? 1.0f : 0.0f);
-        a[i * n + j] = v;
-      }
-  }
+  LowerToLanes(w, n, b0, nb, 1.0f, a);  // unused lanes: the identity, factored harmlessly
   // Cholesky, left-looking by columns: L(i, j) = (W(i, j) - sum_k<j L(i, k) L(j, k)) / L(j, j);
   // eight rows at once share the loads of row j and keep eight independent sums in flight
   v8 inv[256];
@@ -155,22 +163,7 @@ void CholInvBlock(const float* w, float* x, int64_t n, int64_t b0, int64_t nb, v
 // Copies [b0, b0 + nb) of out = X^T X c. Scratch: xt (n n) X's tiles in lanes, y and z (n M).
 void SlotSolveBlock(const float* x, const float* c, float* out, int64_t n, int64_t m,
                     int64_t b_count, int64_t b0, int64_t nb, v8* xt, v8* y, v8* z) {
-  const int64_t nn = n * n;
-  if (nb == kLanes && n % 8 == 0) {
-    for (int64_t i = 0; i < n; ++i)
-      for (int64_t k = 0; k <= i; k += 8) {
-        const float* r[8];
-        for (int l = 0; l < 8; ++l) r[l] = x + (b0 + l) * nn + i * n + k;
-        Transpose8(r, xt + i * n + k);
-      }
-  } else {
-    for (int64_t i = 0; i < n; ++i)
-      for (int64_t k = 0; k <= i; ++k) {
-        v8 v = {};
-        for (int64_t l = 0; l < nb; ++l) v[l] = x[(b0 + l) * nn + i * n + k];
-        xt[i * n + k] = v;
-      }
-  }
+  LowerToLanes(x, n, b0, nb, 0.0f, xt);
   for (int64_t q = 0; q < n * m; ++q) {  // c's rows (k, j) for the block, into z for now
     v8 v = {};
     if (nb == kLanes)
